@@ -1,0 +1,5 @@
+import sys
+
+from morphcomp.cli import main
+
+sys.exit(main())

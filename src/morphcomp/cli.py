@@ -1,0 +1,47 @@
+"""The ``morphcomp`` command. Each subcommand lives in ``morphcomp.commands.<name>``.
+
+Command modules keep their top-level imports light (no torch, EvoGym or matplotlib), so that
+``morphcomp --help`` and quick commands start fast; heavy imports happen inside ``run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from morphcomp import __version__
+from morphcomp.errors import MorphcompError
+
+COMMAND_MODULES = (
+    "morphcomp.commands.metrics",
+    "morphcomp.commands.validate",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="morphcomp",
+        description="Morphological vs. control complexity of EvoGym soft robots.",
+    )
+    parser.add_argument("--version", action="version", version=f"morphcomp {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module_name in COMMAND_MODULES:
+        importlib.import_module(module_name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except MorphcompError as err:
+        print(f"morphcomp {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"morphcomp {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

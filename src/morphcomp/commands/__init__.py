@@ -1,0 +1,1 @@
+"""One module per ``morphcomp`` subcommand, each with ``register(subparsers)``."""

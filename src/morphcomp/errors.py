@@ -1,0 +1,9 @@
+"""The exception every user-facing error derives from.
+
+The CLI prints a :class:`MorphcompError` as one line on stderr and exits 2; anything else is a bug
+and keeps its traceback.
+"""
+
+
+class MorphcompError(Exception):
+    """Bad input or a failed precondition; the message names the problem and, where it can, the fix."""
