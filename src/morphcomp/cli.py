@@ -1,4 +1,5 @@
-"""The ``morphcomp`` command. Each subcommand lives in ``morphcomp.commands.<name>``.
+"""The ``morphcomp`` command. Each subcommand is a module ``morphcomp.commands.<name>`` with a
+``register(subparsers)`` function; modules are discovered, so adding a command adds a file only.
 
 Command modules keep their top-level imports light (no torch, EvoGym or matplotlib), so that
 ``morphcomp --help`` and quick commands start fast; heavy imports happen inside ``run``.
@@ -8,15 +9,23 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import pkgutil
 import sys
+
+import morphcomp.commands
 
 from morphcomp import __version__
 from morphcomp.errors import MorphcompError
 
-COMMAND_MODULES = (
-    "morphcomp.commands.metrics",
-    "morphcomp.commands.validate",
-)
+
+
+def command_modules() -> list[str]:
+    """The subcommand modules, in alphabetical order (the order ``--help`` lists them)."""
+    return sorted(
+        f"morphcomp.commands.{info.name}"
+        for info in pkgutil.iter_modules(morphcomp.commands.__path__)
+        if not info.name.startswith("_")
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"morphcomp {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module_name in COMMAND_MODULES:
+    for module_name in command_modules():
         importlib.import_module(module_name).register(subparsers)
     return parser
 
