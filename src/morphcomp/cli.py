@@ -13,10 +13,8 @@ import pkgutil
 import sys
 
 import morphcomp.commands
-
 from morphcomp import __version__
 from morphcomp.errors import MorphcompError
-
 
 
 def command_modules() -> list[str]:
