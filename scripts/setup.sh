@@ -19,9 +19,9 @@ fingerprint() {
 }
 
 # EvoGym links libGL/libX11 even headless; the -dev packages, cmake and g++ build it;
-# Xvfb and xauth give the renderer a virtual display.
+# Xvfb and xauth give the renderer a virtual display; chromium renders the HTML report headless in its test.
 SYSTEM_PACKAGES=(cmake g++ make libgl1 libgl1-mesa-dev libglu1-mesa-dev libx11-dev libxrandr-dev
-  libxinerama-dev libxcursor-dev libxi-dev xvfb xauth)
+  libxinerama-dev libxcursor-dev libxi-dev xvfb xauth chromium)
 
 install_system_packages() {
   local missing=()
