@@ -1,0 +1,415 @@
+"""The study store: ``STUDY_DIR/study.sqlite`` (stdlib sqlite3, WAL) and ``STUDY_DIR/runs/<key>/``.
+
+The study driver is the only writer. Every change of state is one transaction, so a study killed
+at any instant leaves the store as it was before or after that change, never between: a run is
+``done`` exactly when its result, its evaluation curve and its artefact folder all exist.
+
+Tables:
+    meta     key/value: spec hash, spec text, creation time, morphcomp version.
+    bodies   one row per body: key, text, grid, MAP-Elites cell, metrics.
+    runs     one row per run: key (body, task, algo, controller, seed), status
+             (pending/running/done/failed), attempts, error, times.
+    results  one row per done run: fitness, final_return, dims, FLOPs, throughput, full run.json.
+    evals    evaluation curve points (run_key, timestep, mean_return).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+import tarfile
+import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+from morphcomp.errors import MorphcompError
+from morphcomp.metrics import METRIC_NAMES
+
+STATUSES = ("pending", "running", "done", "failed")
+DB_NAME = "study.sqlite"
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS bodies (
+    body_key TEXT PRIMARY KEY,
+    body_text TEXT NOT NULL,
+    grid_json TEXT NOT NULL,
+    cell_json TEXT,
+    metrics_json TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    run_key TEXT PRIMARY KEY,
+    body_key TEXT NOT NULL REFERENCES bodies(body_key),
+    task TEXT NOT NULL,
+    algo TEXT NOT NULL,
+    controller TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
+    attempts INTEGER NOT NULL DEFAULT 0,
+    error TEXT,
+    started_at REAL,
+    finished_at REAL,
+    UNIQUE (body_key, task, algo, controller, seed)
+);
+CREATE TABLE IF NOT EXISTS results (
+    run_key TEXT PRIMARY KEY REFERENCES runs(run_key),
+    fitness REAL,
+    final_return REAL,
+    obs_dim INTEGER,
+    act_dim INTEGER,
+    flops INTEGER,
+    log2_flops REAL,
+    timesteps INTEGER,
+    wall_time_s REAL,
+    env_steps_per_s REAL,
+    unstable_count INTEGER,
+    result_json TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS evals (
+    run_key TEXT NOT NULL REFERENCES runs(run_key),
+    timestep INTEGER NOT NULL,
+    mean_return REAL NOT NULL,
+    PRIMARY KEY (run_key, timestep)
+);
+"""
+
+
+@dataclass(frozen=True)
+class RunRow:
+    """One row of the ``runs`` table."""
+
+    run_key: str
+    body_key: str
+    task: str
+    algo: str
+    controller: str
+    seed: int
+    status: str
+    attempts: int
+    error: str | None
+    started_at: float | None
+    finished_at: float | None
+
+
+class StudyStore:
+    """Read and write access to one study folder.
+
+    Args:
+        study_dir: the folder; ``study.sqlite`` and ``runs/`` live in it.
+        create: create the folder and the database if they do not exist.
+    """
+
+    def __init__(self, study_dir: Path, *, create: bool = False) -> None:
+        self.study_dir = Path(study_dir)
+        self.db_path = self.study_dir / DB_NAME
+        if not self.db_path.exists() and not create:
+            raise MorphcompError(
+                f"{self.study_dir} is not a study folder (no {DB_NAME}); run `morphcomp study run`"
+            )
+        self.study_dir.mkdir(parents=True, exist_ok=True)
+        self.runs_dir.mkdir(exist_ok=True)
+        # isolation_level=None: transactions are explicit (see `transaction`), never implicit.
+        self._db = sqlite3.connect(self.db_path, isolation_level=None, timeout=30)
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(SCHEMA)
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.study_dir / "runs"
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> StudyStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """BEGIN IMMEDIATE … COMMIT, rolled back on any exception."""
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield self._db
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        self._db.execute("COMMIT")
+
+    # --- meta -------------------------------------------------------------------------------
+
+    def get_meta(self, key: str) -> str | None:
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return None if row is None else row["value"]
+
+    def init_spec(self, *, spec_hash: str, spec_text: str, spec_json: str, version: str) -> None:
+        """Records the spec of a new study, or refuses a different spec for an existing one."""
+        existing = self.get_meta("spec_hash")
+        if existing is None:
+            with self.transaction() as db:
+                db.executemany(
+                    "INSERT INTO meta (key, value) VALUES (?, ?)",
+                    [
+                        ("spec_hash", spec_hash),
+                        ("spec_text", spec_text),
+                        ("spec_json", spec_json),
+                        ("created_at", str(time.time())),
+                        ("morphcomp_version", version),
+                    ],
+                )
+            return
+        if existing != spec_hash:
+            raise MorphcompError(
+                f"{self.study_dir} holds a study with a different spec (hash {existing[:12]}, this spec "
+                f"{spec_hash[:12]}); use a new --out folder, or the original spec to resume"
+            )
+
+    # --- bodies and runs --------------------------------------------------------------------
+
+    def add_bodies(
+        self, rows: Iterable[tuple[str, str, list[list[int]], list[int] | None, dict[str, Any]]]
+    ) -> None:
+        """Inserts (key, text, grid, cell, metrics) rows; existing keys are kept as they are."""
+        with self.transaction() as db:
+            db.executemany(
+                "INSERT OR IGNORE INTO bodies (body_key, body_text, grid_json, cell_json, metrics_json) "
+                "VALUES (?, ?, ?, ?, ?)",
+                [
+                    (
+                        key,
+                        text,
+                        json.dumps(grid),
+                        None if cell is None else json.dumps(cell),
+                        json.dumps(metrics),
+                    )
+                    for key, text, grid, cell, metrics in rows
+                ],
+            )
+
+    def add_runs(self, rows: Iterable[tuple[str, str, str, str, str, int]]) -> None:
+        """Inserts (run_key, body_key, task, algo, controller, seed) as pending; keeps existing runs."""
+        with self.transaction() as db:
+            db.executemany(
+                "INSERT OR IGNORE INTO runs (run_key, body_key, task, algo, controller, seed, status) "
+                "VALUES (?, ?, ?, ?, ?, ?, 'pending')",
+                list(rows),
+            )
+
+    def runs(self, status: str | None = None) -> list[RunRow]:
+        query = "SELECT * FROM runs" + (" WHERE status = ?" if status else "") + " ORDER BY rowid"
+        return [RunRow(**dict(row)) for row in self._db.execute(query, (status,) if status else ())]
+
+    def counts(self) -> dict[str, int]:
+        counts = dict.fromkeys(STATUSES, 0)
+        for row in self._db.execute("SELECT status, COUNT(*) AS n FROM runs GROUP BY status"):
+            counts[row["status"]] = row["n"]
+        return counts
+
+    def recover_interrupted(self) -> int:
+        """Marks runs left ``running`` by a driver that stopped as failed-interrupted; returns how many.
+
+        Their started attempt counts, so a run that takes the whole driver down each time is
+        still bounded by max_attempts.
+        """
+        with self.transaction() as db:
+            cursor = db.execute(
+                "UPDATE runs SET status = 'failed', error = 'interrupted: the study stopped while it ran', "
+                "finished_at = ? WHERE status = 'running'",
+                (time.time(),),
+            )
+        return cursor.rowcount
+
+    def runs_to_start(self, max_attempts: int) -> list[RunRow]:
+        """Pending runs, then failed runs with attempts left, in insertion order."""
+        rows = self._db.execute(
+            "SELECT * FROM runs WHERE status = 'pending' OR (status = 'failed' AND attempts < ?) "
+            "ORDER BY rowid",
+            (max_attempts,),
+        )
+        return [RunRow(**dict(row)) for row in rows]
+
+    def mark_running(self, run_key: str) -> None:
+        with self.transaction() as db:
+            db.execute(
+                "UPDATE runs SET status = 'running', attempts = attempts + 1, error = NULL, started_at = ?, "
+                "finished_at = NULL WHERE run_key = ?",
+                (time.time(), run_key),
+            )
+
+    def mark_failed(self, run_key: str, error: str) -> None:
+        with self.transaction() as db:
+            db.execute(
+                "UPDATE runs SET status = 'failed', error = ?, finished_at = ? WHERE run_key = ?",
+                (error, time.time(), run_key),
+            )
+
+    def complete_run(self, run_key: str, result: dict[str, Any], artefacts: bytes) -> None:
+        """Stores a finished run: its artefact folder first (atomically), then one transaction.
+
+        ``artefacts`` is the run folder as an uncompressed tar. A run that failed inside training
+        (status ``failed`` in ``result``, e.g. a NaN observation) keeps its artefacts and reason.
+        """
+        self._write_run_dir(run_key, artefacts)
+        failed = result.get("status") != "done"
+        with self.transaction() as db:
+            db.execute("DELETE FROM evals WHERE run_key = ?", (run_key,))
+            db.execute("DELETE FROM results WHERE run_key = ?", (run_key,))
+            if failed:
+                db.execute(
+                    "UPDATE runs SET status = 'failed', error = ?, finished_at = ? WHERE run_key = ?",
+                    (result.get("error") or "training failed", time.time(), run_key),
+                )
+                return
+            db.execute(
+                "INSERT INTO results (run_key, fitness, final_return, obs_dim, act_dim, flops, log2_flops, "
+                "timesteps, wall_time_s, env_steps_per_s, unstable_count, result_json) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    run_key,
+                    result["fitness"],
+                    result["final_return"],
+                    result["obs_dim"],
+                    result["act_dim"],
+                    result["flops"],
+                    result["log2_flops"],
+                    result["timesteps"],
+                    result["wall_time_s"],
+                    result["env_steps_per_s"],
+                    result["unstable_count"],
+                    json.dumps(result),
+                ),
+            )
+            db.executemany(
+                "INSERT INTO evals (run_key, timestep, mean_return) VALUES (?, ?, ?)",
+                [(run_key, int(step), float(ret)) for step, ret in result["evals"]],
+            )
+            db.execute(
+                "UPDATE runs SET status = 'done', error = NULL, finished_at = ? WHERE run_key = ?",
+                (time.time(), run_key),
+            )
+
+    def _write_run_dir(self, run_key: str, artefacts: bytes) -> None:
+        final = self.runs_dir / run_key
+        staging = self.runs_dir / f".{run_key}.incoming"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
+            tar.extractall(staging, filter="data")
+        # A rename cannot replace a non-empty folder: move an older attempt aside first.
+        if final.exists():
+            old = self.runs_dir / f".{run_key}.old"
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+            staging.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            staging.rename(final)
+
+    # --- reading ---------------------------------------------------------------------------
+
+    def done_rows(self) -> list[dict[str, Any]]:
+        """One joined dict per done run: run, body and result columns."""
+        query = (
+            "SELECT runs.*, bodies.body_text, bodies.cell_json, bodies.metrics_json, results.* "
+            "FROM runs JOIN bodies USING (body_key) JOIN results USING (run_key) "
+            "WHERE runs.status = 'done' ORDER BY runs.rowid"
+        )
+        return [dict(row) for row in self._db.execute(query)]
+
+    def eval_rows(self) -> list[dict[str, Any]]:
+        query = (
+            "SELECT evals.run_key, runs.task, runs.controller, runs.body_key, runs.seed, evals.timestep, "
+            "evals.mean_return FROM evals JOIN runs USING (run_key) WHERE runs.status = 'done' "
+            "ORDER BY runs.rowid, evals.timestep"
+        )
+        return [dict(row) for row in self._db.execute(query)]
+
+
+def pack_run_dir(run_dir: Path) -> bytes:
+    """The files of a run folder as an uncompressed tar (policies are already zip-compressed)."""
+    buffer = BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:") as tar:
+        for path in sorted(Path(run_dir).rglob("*")):
+            if path.is_file():
+                tar.add(path, arcname=str(path.relative_to(run_dir)))
+    return buffer.getvalue()
+
+
+def dataset_records(store: StudyStore) -> list[dict[str, Any]]:
+    """The dataset of docs/architecture.md: one flat record per done run."""
+    records = []
+    for row in store.done_rows():
+        metrics = json.loads(row["metrics_json"])
+        cell = json.loads(row["cell_json"]) if row["cell_json"] else None
+        result = json.loads(row["result_json"])
+        record: dict[str, Any] = {
+            "run_key": row["run_key"],
+            "task": row["task"],
+            "algo": row["algo"],
+            "preset": result.get("preset"),
+            "controller": row["controller"],
+            "seed": row["seed"],
+            "timesteps": row["timesteps"],
+            "body_key": row["body_key"],
+            "body": row["body_text"],
+        }
+        for name in METRIC_NAMES:
+            record[name] = metrics[name]
+        for name in METRIC_NAMES:
+            record[f"{name}_norm"] = metrics["normalized"][name]
+        record["composite"] = metrics["composite"]
+        for i, name in enumerate(METRIC_NAMES):
+            record[f"{name}_level"] = None if cell is None else cell[i]
+        for name in ("obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return"):
+            record[name] = row[name]
+        records.append(record)
+    return records
+
+
+def load_dataset(study_dir: Path):
+    """The study's dataset as a pandas DataFrame (columns of docs/architecture.md)."""
+    import pandas as pd
+
+    with StudyStore(study_dir) as store:
+        records = dataset_records(store)
+    columns = dataset_columns()
+    return pd.DataFrame.from_records(records, columns=columns)
+
+
+def dataset_columns() -> list[str]:
+    """Column order of the exported dataset."""
+    return [
+        "run_key", "task", "algo", "preset", "controller", "seed", "timesteps", "body_key", "body",
+        *METRIC_NAMES, *(f"{m}_norm" for m in METRIC_NAMES), "composite",
+        *(f"{m}_level" for m in METRIC_NAMES),
+        "obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return",
+    ]  # fmt: skip
+
+
+def load_eval_curves(study_dir: Path):
+    """Evaluation curves of done runs: run_key, task, controller, body_key, seed, timestep, mean_return."""
+    import pandas as pd
+
+    with StudyStore(study_dir) as store:
+        rows = store.eval_rows()
+    return pd.DataFrame.from_records(
+        rows, columns=["run_key", "task", "controller", "body_key", "seed", "timestep", "mean_return"]
+    )
+
+
+def load_spec_text(study_dir: Path) -> str:
+    """The TOML text of the spec the study was started with."""
+    with StudyStore(study_dir) as store:
+        text = store.get_meta("spec_text")
+    if text is None:
+        raise MorphcompError(f"{study_dir}: the study has no spec recorded")
+    return text

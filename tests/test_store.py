@@ -1,0 +1,154 @@
+"""The SQLite store: transactions, resume semantics, spec refusal, atomic run folders, export rows."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import tarfile
+from io import BytesIO
+
+import pytest
+
+from morphcomp.body import Body
+from morphcomp.errors import MorphcompError
+from morphcomp.metrics import compute_metrics
+from morphcomp.store import StudyStore, dataset_columns, dataset_records, pack_run_dir
+
+
+def _store(tmp_path, **spec) -> StudyStore:
+    store = StudyStore(tmp_path / "study", create=True)
+    store.init_spec(spec_hash=spec.get("hash", "h1"), spec_text="name = 'x'", spec_json="{}", version="0")
+    body = Body.from_text("33/34")
+    store.add_bodies(
+        [(body.key, body.text, body.grid.tolist(), [0, 1, 2, 0], compute_metrics(body).to_json())]
+    )
+    store.add_runs([(f"r{i}", body.key, "Walker-v0", "ppo", "16x16", i) for i in range(3)])
+    return store
+
+
+def _result(fitness: float = 1.5) -> dict:
+    return {
+        "status": "done", "fitness": fitness, "final_return": 1.0, "obs_dim": 20, "act_dim": 3,
+        "flops": 2 * (20 * 16 + 16 * 16 + 16 * 3), "log2_flops": 10.3, "timesteps": 256,
+        "wall_time_s": 2.0, "env_steps_per_s": 128.0, "unstable_count": 0, "preset": "sane",
+        "evals": [[128, 0.5], [256, fitness]],
+    }  # fmt: skip
+
+
+def _tar(files: dict[str, bytes]) -> bytes:
+    buffer = BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:") as tar:
+        for name, data in files.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, BytesIO(data))
+    return buffer.getvalue()
+
+
+def test_a_missing_study_is_a_clear_error(tmp_path) -> None:
+    with pytest.raises(MorphcompError, match="is not a study folder"):
+        StudyStore(tmp_path / "nothing")
+
+
+def test_a_different_spec_is_refused(tmp_path) -> None:
+    _store(tmp_path).close()
+    with StudyStore(tmp_path / "study") as store:
+        store.init_spec(spec_hash="h1", spec_text="", spec_json="{}", version="0")  # same: fine
+        with pytest.raises(MorphcompError, match="different spec"):
+            store.init_spec(spec_hash="h2", spec_text="", spec_json="{}", version="0")
+
+
+def test_runs_are_added_once(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        body_key = store.runs()[0].body_key
+        store.add_runs([("r0", body_key, "Walker-v0", "ppo", "16x16", 0)])
+        assert [r.run_key for r in store.runs()] == ["r0", "r1", "r2"]
+        assert store.counts() == {"pending": 3, "running": 0, "done": 0, "failed": 0}
+
+
+def test_complete_run_is_all_or_nothing(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.mark_running("r0")
+        bad = _result()
+        del bad["flops"]  # a malformed result must leave no half-written state
+        with pytest.raises(KeyError):
+            store.complete_run("r0", bad, _tar({"run.json": b"{}"}))
+        assert store.counts()["running"] == 1
+        assert store.done_rows() == []
+        store.complete_run("r0", _result(2.5), _tar({"run.json": b"{}", "policies/best.zip": b"zip"}))
+        assert store.counts() == {"pending": 2, "running": 0, "done": 1, "failed": 0}
+        assert (store.runs_dir / "r0" / "policies" / "best.zip").read_bytes() == b"zip"
+        assert [(r["timestep"], r["mean_return"]) for r in store.eval_rows()] == [(128, 0.5), (256, 2.5)]
+
+
+def test_a_retried_run_replaces_its_folder_and_rows(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.complete_run("r1", _result(1.0), _tar({"a.txt": b"first", "old.txt": b"x"}))
+        store.complete_run("r1", _result(3.0), _tar({"a.txt": b"second"}))
+        assert (store.runs_dir / "r1" / "a.txt").read_bytes() == b"second"
+        assert not (store.runs_dir / "r1" / "old.txt").exists()
+        assert [row["fitness"] for row in store.done_rows()] == [3.0]
+        assert len(store.eval_rows()) == 2
+        assert sorted(p.name for p in store.runs_dir.iterdir()) == ["r1"]
+
+
+def test_interrupted_runs_are_retried_within_their_attempts(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.mark_running("r0")
+        store.mark_running("r1")
+        store.complete_run("r1", _result(), _tar({}))
+        assert store.recover_interrupted() == 1  # r0 was running when the driver died
+        [r0] = [r for r in store.runs() if r.run_key == "r0"]
+        assert (r0.status, r0.attempts) == ("failed", 1)
+        assert "interrupted" in r0.error
+        assert [r.run_key for r in store.runs_to_start(max_attempts=3)] == ["r0", "r2"]
+        store.mark_running("r0")
+        store.mark_failed("r0", "worker died from signal SIGSEGV")
+        store.mark_running("r0")
+        store.mark_failed("r0", "worker died from signal SIGSEGV")
+        assert [r.run_key for r in store.runs_to_start(max_attempts=3)] == ["r2"]
+
+
+def test_a_failed_training_result_records_its_reason(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.mark_running("r2")
+        store.complete_run(
+            "r2", {"status": "failed", "error": "NaN observation at step 17"}, _tar({"run.json": b"{}"})
+        )
+        [r2] = [r for r in store.runs() if r.run_key == "r2"]
+        assert (r2.status, r2.error) == ("failed", "NaN observation at step 17")
+        assert (store.runs_dir / "r2" / "run.json").exists()
+
+
+def test_wal_mode_and_readers_during_writes(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        reader = sqlite3.connect(store.db_path)
+        assert reader.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        with store.transaction() as db:
+            db.execute("UPDATE runs SET status = 'running' WHERE run_key = 'r0'")
+            # A reader (e.g. `morphcomp study status`) sees the last committed state meanwhile.
+            assert reader.execute("SELECT status FROM runs WHERE run_key = 'r0'").fetchone()[0] == "pending"
+        assert reader.execute("SELECT status FROM runs WHERE run_key = 'r0'").fetchone()[0] == "running"
+        reader.close()
+
+
+def test_dataset_records_have_every_column(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.complete_run("r0", _result(), _tar({}))
+        [record] = dataset_records(store)
+    assert list(record) == dataset_columns()
+    metrics = compute_metrics(Body.from_text("33/34"))
+    assert record["composite"] == metrics.composite
+    assert record["connectivity_norm"] == metrics.normalized["connectivity"]
+    assert (record["heterogeneity_level"], record["symmetry_level"]) == (0, 2)
+    assert record["flops"] == 2 * (20 * 16 + 16 * 16 + 16 * 3)
+    assert record["preset"] == "sane"
+
+
+def test_pack_run_dir_round_trips(tmp_path) -> None:
+    run = tmp_path / "run"
+    (run / "policies").mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"a": 1}))
+    (run / "policies" / "best.zip").write_bytes(b"\x00\x01")
+    with tarfile.open(fileobj=BytesIO(pack_run_dir(run))) as tar:
+        assert sorted(tar.getnames()) == ["policies/best.zip", "run.json"]
