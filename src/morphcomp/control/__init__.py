@@ -1,0 +1,28 @@
+"""Controllers: architecture and FLOPs, training presets, training, evaluation and rendering.
+
+The study stage uses :class:`ControllerSpec`, :func:`flops`, :func:`log2_flops`,
+:func:`flops_detailed`, :func:`env_dims`, :func:`train` (returning a :class:`RunResult`) and
+:func:`evaluate_run`; ``morphcomp.control.render`` draws a trained policy as a GIF.
+"""
+
+from morphcomp.control.evaluation import evaluate_run
+from morphcomp.control.presets import ALGOS, PRESETS, RunSettings, TrainConfig, resolve_config
+from morphcomp.control.spec import ControllerSpec, env_dims, flops, flops_detailed, log2_flops, parse_hidden
+from morphcomp.control.training import RunResult, train
+
+__all__ = [
+    "ALGOS",
+    "PRESETS",
+    "ControllerSpec",
+    "RunResult",
+    "RunSettings",
+    "TrainConfig",
+    "env_dims",
+    "evaluate_run",
+    "flops",
+    "flops_detailed",
+    "log2_flops",
+    "parse_hidden",
+    "resolve_config",
+    "train",
+]

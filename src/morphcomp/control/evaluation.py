@@ -1,0 +1,164 @@
+"""Deterministic evaluation of a policy, and re-evaluation of a saved run.
+
+An evaluation runs full episodes with the deterministic policy (the Gaussian's mean for PPO) and
+sums every step's reward, the last one included: EvoGym's own example zeroes the reward of the step
+on which an episode ends, so its fitness misses the goal bonus and the -3 instability penalty.
+
+Episode ``k`` of every evaluation starts with ``reset(seed=eval_seed + k)``. The physics is
+deterministic, so for most tasks this only matters for BidirectionalWalker-v0, whose goal sequence
+it fixes: every evaluation of a run sees the same goals, and a re-evaluation of a saved policy
+reproduces the evaluation made during training exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from morphcomp.body import Body
+from morphcomp.errors import MorphcompError
+
+RUN_JSON = "run.json"
+POLICY_FILES = {"best": "policy_best.zip", "final": "policy_final.zip"}
+EVAL_SEED_OFFSET = 1_000_000
+
+
+class NonFiniteObservation(Exception):
+    """The simulator produced a NaN or infinite observation or reward: the simulation diverged."""
+
+
+class FiniteCheck(gym.Wrapper):
+    """Raises :class:`NonFiniteObservation` as soon as an observation or a reward is not finite."""
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        if not np.all(np.isfinite(obs)):
+            raise NonFiniteObservation("non-finite observation after reset")
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if not (np.all(np.isfinite(obs)) and math.isfinite(float(reward))):
+            raise NonFiniteObservation("non-finite observation or reward: the simulation diverged")
+        return obs, reward, terminated, truncated, info
+
+
+def build_env(
+    task: str, body: Body, *, seed: int, rescale_actions: bool, render_mode: str | None = None
+) -> gym.Env:
+    """The environment a policy of this run acts in: the task, optionally with actions in [-1, 1].
+
+    Args:
+        task: an EvoGym task id.
+        body: the robot.
+        seed: passed to :func:`morphcomp.tasks.make_env`.
+        rescale_actions: map the policy's [-1, 1] linearly onto EvoGym's [0.6, 1.6].
+        render_mode: EvoGym's render mode, or None.
+    """
+    from morphcomp.tasks import make_env
+
+    env = FiniteCheck(make_env(task, body, seed=seed, render_mode=render_mode))
+    if rescale_actions:
+        env = gym.wrappers.RescaleAction(env, min_action=-1.0, max_action=1.0)
+    return env
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One evaluation episode: its return (every step's reward summed), length and instability."""
+
+    total_return: float
+    length: int
+    unstable: bool
+
+
+def run_episode(model: Any, env: gym.Env, *, seed: int, on_frame: Any = None) -> Episode:
+    """Runs one full episode of ``model``'s deterministic policy in ``env``.
+
+    Args:
+        model: a Stable-Baselines3 model.
+        env: from :func:`build_env`.
+        seed: the reset seed.
+        on_frame: called after the reset and after every step (e.g. to render), or None.
+    """
+    obs, _ = env.reset(seed=seed)
+    if on_frame is not None:
+        on_frame()
+    total, length, unstable = 0.0, 0, False
+    while True:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += float(reward)
+        length += 1
+        unstable = unstable or bool(info.get("unstable", False))
+        if on_frame is not None:
+            on_frame()
+        if terminated or truncated:
+            return Episode(total_return=total, length=length, unstable=unstable)
+
+
+def evaluate_policy(model: Any, env: gym.Env, *, episodes: int, eval_seed: int) -> list[Episode]:
+    """Runs ``episodes`` deterministic episodes, episode ``k`` reset with ``eval_seed + k``."""
+    return [run_episode(model, env, seed=eval_seed + k) for k in range(episodes)]
+
+
+def load_run(run_dir: Path) -> dict[str, Any]:
+    """Reads ``run_dir/run.json``, or raises MorphcompError naming what is missing."""
+    path = Path(run_dir) / RUN_JSON
+    if not path.is_file():
+        raise MorphcompError(
+            f"{run_dir}: not a run directory (no {RUN_JSON}); train one with morphcomp train"
+        )
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise MorphcompError(f"{path}: unreadable run.json ({err})") from None
+
+
+def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
+    """Loads the policy saved at the best evaluation (``best``) or at the end (``final``)."""
+    from morphcomp.control.presets import algo_class
+
+    if which not in POLICY_FILES:
+        raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_FILES)}")
+    path = Path(run_dir) / POLICY_FILES[which]
+    if not path.is_file():
+        raise MorphcompError(f"{run_dir}: no {which} policy ({POLICY_FILES[which]}); the run saved none")
+    return algo_class(run["algo"]).load(path, device="cpu")
+
+
+def evaluate_run(run_dir: Path, *, episodes: int = 1, which: str = "best") -> list[float]:
+    """Re-evaluates a saved policy: the returns of ``episodes`` deterministic full episodes.
+
+    With ``episodes`` equal to the run's ``eval_episodes``, the mean of the ``best`` policy's
+    returns equals the run's ``fitness`` exactly, and the ``final`` policy's its ``final_return``.
+
+    Args:
+        run_dir: a folder written by :func:`morphcomp.control.train`.
+        episodes: number of episodes (episode ``k`` uses the same reset seed as in training).
+        which: ``best`` or ``final``.
+    """
+    import torch
+
+    if episodes < 1:
+        raise MorphcompError(f"episodes must be at least 1, got {episodes}")
+    run = load_run(Path(run_dir))
+    model = load_policy(Path(run_dir), run, which)
+    body = Body.from_json(run["body"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    env = build_env(
+        run["task"], body, seed=run["eval_seed"], rescale_actions=run["settings"]["rescale_actions"]
+    )
+    try:
+        played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
+    finally:
+        env.close()
+        torch.set_num_threads(threads)
+    return [episode.total_return for episode in played]

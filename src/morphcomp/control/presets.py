@@ -1,0 +1,217 @@
+"""Training presets: the paper's PPO table, a corrected ``sane`` variant, and SAC/TD3 defaults.
+
+A preset is the algorithm's Stable-Baselines3 hyperparameters plus the run settings
+(:class:`RunSettings`): the training budget, the evaluation schedule and whether actions are
+rescaled. ``--set key=value`` overrides either.
+
+- ``ppo/paper`` is exactly the paper's table (EvoGym's v2 PPO example): lr 2.5e-4, n_steps 128,
+  batch_size 4, n_epochs 4, gamma 0.99, ent_coef 0.01, vf_coef 0.5, clip_range 0.1,
+  max_grad_norm 0.5, 1e6 timesteps, 1 env, an evaluation of 1 episode every 1e5 steps.
+  gae_lambda is not in the table; it is 0.95, EvoGym's and SB3's default.
+- ``ppo/sane`` changes two things. ``batch_size`` 32: in SB3 it is the minibatch *size*, and EvoGym
+  v1's ``--num-mini-batch 4`` meant 4 minibatches of a 128-step rollout, i.e. 32 samples (batch 4
+  makes 128 Adam steps per 128 env steps and halves throughput). And actions are rescaled from
+  [-1, 1] to EvoGym's [0.6, 1.6]: SB3's Gaussian starts around 0 with std 1, which EvoGym's
+  [0.6, 1.6] box clips to 0.6 (full contraction) on most early steps.
+- ``sac`` and ``td3`` use SB3's defaults with the paper's budget and evaluation schedule; TD3 adds
+  Gaussian exploration noise (std 0.1 of the half-range), which SB3 leaves off by default. Both
+  squash actions into the box themselves, so ``sane`` only adds the (equivalent) rescaling and keeps
+  SB3's batch size of 256. The replay buffer is capped at the run's timesteps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from morphcomp.errors import MorphcompError
+
+ALGOS = ("ppo", "sac", "td3")
+PRESETS = ("paper", "sane")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunSettings:
+    """What a preset sets besides the algorithm's own hyperparameters.
+
+    Args:
+        timesteps: training budget in env steps.
+        eval_interval: evaluate the deterministic policy every this many env steps (and at the end).
+        eval_episodes: episodes per evaluation.
+        log_interval: SB3's log interval (PPO: rollouts; SAC/TD3: episodes) for progress.csv.
+        rescale_actions: the policy acts in [-1, 1], mapped linearly onto EvoGym's [0.6, 1.6].
+        action_noise_std: TD3's Gaussian exploration noise, as a fraction of the action half-range.
+    """
+
+    timesteps: int = 1_000_000
+    eval_interval: int = 100_000
+    eval_episodes: int = 1
+    log_interval: int = 50
+    rescale_actions: bool = False
+    action_noise_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("timesteps", "eval_interval", "eval_episodes", "log_interval"):
+            if getattr(self, name) < 1:
+                raise MorphcompError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not math.isfinite(self.action_noise_std) or self.action_noise_std < 0:
+            raise MorphcompError(f"action_noise_std must be >= 0, got {self.action_noise_std}")
+
+
+_PPO_PAPER = {
+    "learning_rate": 2.5e-4,
+    "n_steps": 128,
+    "batch_size": 4,
+    "n_epochs": 4,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "ent_coef": 0.01,
+    "vf_coef": 0.5,
+    "clip_range": 0.1,
+    "max_grad_norm": 0.5,
+}
+_SAC = {
+    "learning_rate": 3e-4,
+    "buffer_size": 1_000_000,
+    "learning_starts": 100,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "ent_coef": "auto",
+}
+_TD3 = {
+    "learning_rate": 1e-3,
+    "buffer_size": 1_000_000,
+    "learning_starts": 100,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "policy_delay": 2,
+    "target_policy_noise": 0.2,
+    "target_noise_clip": 0.5,
+}
+
+_TABLE: dict[tuple[str, str], tuple[dict[str, Any], RunSettings]] = {
+    ("ppo", "paper"): (_PPO_PAPER, RunSettings()),
+    ("ppo", "sane"): ({**_PPO_PAPER, "batch_size": 32}, RunSettings(rescale_actions=True)),
+    ("sac", "paper"): (_SAC, RunSettings(log_interval=4)),
+    ("sac", "sane"): (_SAC, RunSettings(log_interval=4, rescale_actions=True)),
+    ("td3", "paper"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1)),
+    ("td3", "sane"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1, rescale_actions=True)),
+}
+
+# Constructor arguments that morphcomp sets itself and --set must not change.
+_RESERVED = {"policy", "env", "seed", "device", "verbose", "policy_kwargs", "tensorboard_log", "action_noise"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """A resolved preset: algorithm, hyperparameters and run settings.
+
+    Args:
+        algo: ``ppo``, ``sac`` or ``td3``.
+        preset: ``paper`` or ``sane``.
+        hyperparameters: keyword arguments of the SB3 algorithm's constructor.
+        settings: budget, evaluation schedule and action handling.
+    """
+
+    algo: str
+    preset: str
+    hyperparameters: dict[str, Any]
+    settings: RunSettings
+
+
+def algo_class(algo: str) -> type:
+    """The Stable-Baselines3 class of ``algo``."""
+    import stable_baselines3
+
+    return {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC, "td3": stable_baselines3.TD3}[algo]
+
+
+def _allowed_hyperparameters(algo: str) -> set[str]:
+    import inspect
+
+    parameters = inspect.signature(algo_class(algo).__init__).parameters
+    return {name for name in parameters if name != "self" and not name.startswith("_")} - _RESERVED
+
+
+def parse_value(text: str) -> bool | int | float | str | None:
+    """Reads a ``--set`` value: true/false, none, an integer, a float, or else the text itself."""
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Makes ``value`` the type of the preset's ``default`` where that is a number or a bool."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise MorphcompError(f"--set {key} needs true or false, got {value!r}")
+        return value
+    if isinstance(default, int) and not isinstance(default, bool):
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise MorphcompError(f"--set {key} needs an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        raise MorphcompError(f"--set {key} needs a number, got {value!r}")
+    return value
+
+
+def resolve_config(
+    algo: str, preset: str, *, timesteps: int | None = None, overrides: dict[str, object] | None = None
+) -> TrainConfig:
+    """The preset ``algo``/``preset`` with ``overrides`` applied, or MorphcompError on bad input.
+
+    Args:
+        algo: ``ppo``, ``sac`` or ``td3``.
+        preset: ``paper`` or ``sane``.
+        timesteps: the training budget, replacing the preset's.
+        overrides: ``{key: value}``: SB3 constructor arguments of ``algo`` or :class:`RunSettings`
+            fields; string values are parsed with :func:`parse_value`.
+    """
+    if algo not in ALGOS:
+        raise MorphcompError(f"unknown algorithm {algo!r}: use one of {', '.join(ALGOS)}")
+    if preset not in PRESETS:
+        raise MorphcompError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
+    base, settings = _TABLE[(algo, preset)]
+    hyperparameters = dict(base)
+    setting_values = dataclasses.asdict(settings)
+    allowed = _allowed_hyperparameters(algo)
+    for key, raw in (overrides or {}).items():
+        value = parse_value(raw) if isinstance(raw, str) else raw
+        if key in setting_values:
+            setting_values[key] = _coerce(key, value, setting_values[key])
+        elif key in allowed:
+            hyperparameters[key] = _coerce(key, value, base[key]) if key in base else value
+        else:
+            raise MorphcompError(
+                f"unknown --set key {key!r} for {algo}: use one of "
+                f"{', '.join(sorted(allowed | set(setting_values)))}"
+            )
+    if timesteps is not None:
+        if isinstance(timesteps, bool) or not isinstance(timesteps, int):
+            raise MorphcompError(f"timesteps must be an integer, got {timesteps!r}")
+        setting_values["timesteps"] = timesteps
+    resolved = RunSettings(**setting_values)
+    if "buffer_size" in hyperparameters and "buffer_size" not in (overrides or {}):
+        # A buffer longer than the run is never filled; capping it saves memory on short runs.
+        hyperparameters["buffer_size"] = min(int(hyperparameters["buffer_size"]), resolved.timesteps)
+    return TrainConfig(algo=algo, preset=preset, hyperparameters=hyperparameters, settings=resolved)

@@ -1,0 +1,178 @@
+"""Controller architecture and its control complexity, measured in FLOPs.
+
+The controller is an MLP with tanh activations; the actor and the critic are separate networks of
+the same hidden sizes (the paper: 2 x 256). Control complexity is the cost of one deterministic
+forward pass of the **actor only** (the critic is not needed at deployment), at batch 1:
+
+- ``flops = 2 * sum(in * out)`` over the actor's linear layers. This is the convention of
+  ``torch.utils.flop_counter.FlopCounterMode`` (one multiply-accumulate = 2 FLOPs; biases and
+  activations not counted). For a biased layer it equals the exact count of multiplies and adds
+  (``in`` multiplies, ``in - 1`` adds and one bias add per output).
+- ``log2_flops = log2(flops)``: the paper's values of about 17-18.
+- ``flops_detailed = flops + sum(out)`` (one add per bias) ``+`` one operation per activation
+  evaluation (the tanh of every hidden unit, plus the tanh that squashes SAC's and TD3's actions).
+
+See docs/controllers.md for the derivation and the cross-check against FlopCounterMode.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+from morphcomp.errors import MorphcompError
+
+ACTIVATION = "tanh"
+
+
+def parse_hidden(text: str) -> tuple[int, ...]:
+    """Reads hidden sizes written as ``256,256`` (or ``256x256``); an empty string is a linear policy."""
+    text = text.strip()
+    if not text:
+        return ()
+    parts = text.replace("x", ",").split(",")
+    try:
+        sizes = tuple(int(part) for part in parts)
+    except ValueError:
+        raise MorphcompError(
+            f"cannot read hidden sizes {text!r}: write positive integers separated by commas, e.g. 256,256"
+        ) from None
+    return validate_hidden(sizes)
+
+
+def validate_hidden(hidden: tuple[int, ...] | list[int]) -> tuple[int, ...]:
+    """Returns ``hidden`` as a tuple, or raises MorphcompError unless every size is a positive integer."""
+    sizes = tuple(hidden)
+    if not all(isinstance(size, int) and not isinstance(size, bool) and size > 0 for size in sizes):
+        raise MorphcompError(f"hidden sizes must be positive integers, got {list(sizes)}: e.g. 256,256")
+    return sizes
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerSpec:
+    """The controller's architecture.
+
+    Args:
+        hidden: hidden layer sizes of both the actor and the critic; ``()`` is a linear policy.
+    """
+
+    hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", validate_hidden(self.hidden))
+
+    @property
+    def activation(self) -> str:
+        """The activation of every hidden layer."""
+        return ACTIVATION
+
+    @property
+    def name(self) -> str:
+        """The hidden sizes as text, e.g. ``256x256`` (``linear`` without hidden layers)."""
+        return "x".join(str(size) for size in self.hidden) or "linear"
+
+    def policy_kwargs(self, algo: str) -> dict[str, object]:
+        """Stable-Baselines3 ``policy_kwargs``: separate actor and critic nets, tanh activations."""
+        import torch
+
+        critic = "vf" if algo == "ppo" else "qf"
+        return {
+            "net_arch": {"pi": list(self.hidden), critic: list(self.hidden)},
+            "activation_fn": torch.nn.Tanh,
+        }
+
+
+def layer_sizes(obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> list[tuple[int, int]]:
+    """The (in, out) sizes of the actor's linear layers."""
+    widths = [obs_dim, *validate_hidden(hidden), act_dim]
+    return list(itertools.pairwise(widths))
+
+
+def _check_dims(obs_dim: int, act_dim: int) -> None:
+    if obs_dim < 1 or act_dim < 1:
+        raise MorphcompError(f"obs_dim and act_dim must be positive, got {obs_dim} and {act_dim}")
+
+
+def flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)) -> int:
+    """FLOPs of one actor forward pass at batch 1: ``2 * sum(in * out)`` over its linear layers.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size (the body's number of actuators).
+        hidden: hidden layer sizes.
+    """
+    _check_dims(obs_dim, act_dim)
+    return 2 * sum(n_in * n_out for n_in, n_out in layer_sizes(obs_dim, act_dim, hidden))
+
+
+def log2_flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)) -> float:
+    """``log2`` of :func:`flops`, the scale the paper reports (about 17-18 for 2 x 256)."""
+    return math.log2(flops(obs_dim, act_dim, hidden))
+
+
+def flops_detailed(
+    obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256), *, squash_output: bool = False
+) -> int:
+    """:func:`flops` plus one add per bias and one operation per activation evaluation.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        hidden: hidden layer sizes (each unit's tanh counts one).
+        squash_output: the actor squashes its actions with tanh (SAC, TD3), counting ``act_dim`` more.
+    """
+    _check_dims(obs_dim, act_dim)
+    bias_adds = sum(n_out for _, n_out in layer_sizes(obs_dim, act_dim, hidden))
+    activations = sum(hidden) + (act_dim if squash_output else 0)
+    return flops(obs_dim, act_dim, hidden) + bias_adds + activations
+
+
+def env_dims(task: str, body) -> tuple[int, int]:
+    """(obs_dim, act_dim) of ``body`` in ``task``, read from the real EvoGym environment.
+
+    Args:
+        task: an EvoGym task id.
+        body: a :class:`~morphcomp.body.Body`.
+    """
+    from morphcomp.tasks import make_env
+
+    env = make_env(task, body, seed=0)
+    try:
+        return int(env.observation_space.shape[0]), int(env.action_space.shape[0])
+    finally:
+        env.close()
+
+
+def actor_network(model):
+    """The network a deterministic controller of a trained SB3 ``model`` runs, as one torch module.
+
+    PPO: the actor MLP and its action head (the Gaussian's mean). TD3: the actor (ending in tanh).
+    SAC: the actor MLP, the mean head and the tanh squash; SB3's SAC also evaluates a log-std head
+    on every call, which a deterministic controller does not need and which is left out.
+
+    Args:
+        model: a Stable-Baselines3 PPO, SAC or TD3 model with an MLP policy.
+    """
+    import torch
+    from stable_baselines3 import PPO, SAC, TD3
+
+    policy = model.policy
+    if isinstance(model, PPO):
+        return torch.nn.Sequential(policy.mlp_extractor.policy_net, policy.action_net)
+    if isinstance(model, SAC):
+        return torch.nn.Sequential(policy.actor.latent_pi, policy.actor.mu, torch.nn.Tanh())
+    if isinstance(model, TD3):
+        return policy.actor.mu
+    raise MorphcompError(f"no actor network rule for {type(model).__name__}: use PPO, SAC or TD3")
+
+
+def module_flops(network) -> int:
+    """``2 * sum(in * out)`` over the ``torch.nn.Linear`` layers of ``network``."""
+    import torch
+
+    return 2 * sum(
+        layer.in_features * layer.out_features
+        for layer in network.modules()
+        if isinstance(layer, torch.nn.Linear)
+    )
