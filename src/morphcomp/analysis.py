@@ -1,0 +1,743 @@
+"""The analysis of a study: its dataset, the paper's per-task regression, and the sensitivity analysis.
+
+The paper (§5, Table 2) fits, per task, ``fitness = β0 + β1·x1 + β2·x2`` by ordinary least squares,
+with x1 the composite morphological complexity and x2 the control complexity (log2 FLOPs of the
+actor's forward pass). :func:`analyze` reproduces that with statsmodels and adds what a reviewer
+asks for: standard errors, 95% confidence intervals, p-values, adjusted R², N and standardised
+coefficients. The sensitivity analysis (§5.2) summarises FLOPs and fitness per level of each metric,
+tests the level effect (Kruskal–Wallis), and fits fitness on the four normalised metrics plus
+log2 FLOPs so that each metric's contribution is a number.
+
+A fit that would be meaningless (too few runs, a constant or collinear predictor) is refused: its
+numbers are ``None`` and its warnings say why and what to change.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+
+from morphcomp.errors import MorphcompError
+from morphcomp.metrics import METRIC_NAMES
+
+X2Column = Literal["log2_flops", "flops"]
+X2_CHOICES: tuple[X2Column, ...] = ("log2_flops", "flops")
+REQUIRED_COLUMNS = ("task", "fitness", "composite")
+NORM_COLUMNS = tuple(f"{name}_norm" for name in METRIC_NAMES)
+LEVEL_COLUMNS = tuple(f"{name}_level" for name in METRIC_NAMES)
+DERIVED_LEVELS = 3
+# Below this many runs per coefficient the fit is shown, with a warning that it is unstable.
+RUNS_PER_COEFFICIENT = 10
+# Relative tolerance for calling a predictor constant, and for agreeing flops with log2_flops.
+_CONSTANT_RTOL = 1e-12
+_LOG2_ATOL = 1e-6
+
+
+@dataclass(frozen=True)
+class PaperRow:
+    """One row of the paper's Table 2 (its values as printed; the paper gives no SE or N)."""
+
+    beta0: float
+    beta1: float
+    beta2: float
+    r2: float
+
+
+PAPER_REGRESSION: dict[str, PaperRow] = {
+    "Walker": PaperRow(beta0=-7.169022, beta1=0.605433, beta2=0.581487, r2=0.193674),
+    "BidirectionalWalker": PaperRow(beta0=0.512562, beta1=0.194687, beta2=0.084043, r2=0.026908),
+    "ObstacleTraverser": PaperRow(beta0=-1.829218, beta1=0.127625, beta2=0.141235, r2=0.194629),
+}
+
+
+def paper_row(task: str) -> PaperRow | None:
+    """The paper's row for ``task`` (``Walker-v0`` matches ``Walker``), or None if it has none."""
+    return PAPER_REGRESSION.get(re.sub(r"-v\d+$", "", task))
+
+
+# --------------------------------------------------------------------------------------------------
+# Dataset
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A validated dataset: one row per done run, in the columns of docs/architecture.md.
+
+    Attributes:
+        frame: the rows; ``flops`` and ``log2_flops`` are both present, numeric columns are floats,
+            and ``*_level`` columns are present (integers) whenever all four ``*_norm`` columns are.
+        source: where it came from, for messages and the report.
+        notes: what was done to the data on the way in (rows dropped, levels derived).
+    """
+
+    frame: pd.DataFrame
+    source: str
+    notes: tuple[str, ...] = ()
+
+    @property
+    def tasks(self) -> list[str]:
+        """The tasks, in order of first appearance."""
+        return list(dict.fromkeys(self.frame["task"]))
+
+    @property
+    def has_metrics(self) -> bool:
+        """Whether the four normalised metrics and their levels are there (for the sensitivity analysis)."""
+        return all(column in self.frame for column in (*NORM_COLUMNS, *LEVEL_COLUMNS))
+
+    def task_frame(self, task: str) -> pd.DataFrame:
+        """The rows of one task."""
+        return self.frame[self.frame["task"] == task]
+
+
+def _numeric(frame: pd.DataFrame, column: str, source: str) -> pd.Series:
+    values = pd.to_numeric(frame[column], errors="coerce")
+    bad = values.isna() & frame[column].notna()
+    if bad.any():
+        first = frame.index[bad.to_numpy()][0]
+        raise MorphcompError(
+            f"{source}: column {column!r} has {int(bad.sum())} non-numeric values "
+            f"(first: {frame[column][first]!r} in data row {first + 1}); fix or remove those rows"
+        )
+    if np.isinf(values).any():
+        raise MorphcompError(f"{source}: column {column!r} has infinite values; fix or remove those rows")
+    return values.astype(float)
+
+
+def _tertile_levels(frame: pd.DataFrame, column: str) -> pd.Series:
+    """Levels 0, 1, 2 at the tertiles of ``column`` over the bodies (over rows without body_key).
+
+    Level 0 is ``x <= q(1/3)``, level 1 ``q(1/3) < x <= q(2/3)``, level 2 above; equal values always
+    share a level. Tertiles are taken over bodies so a body trained many times is counted once.
+    """
+    values = frame.drop_duplicates("body_key")[column] if "body_key" in frame else frame[column]
+    cuts = np.quantile(values.to_numpy(float), [1 / 3, 2 / 3])
+    return pd.Series(np.searchsorted(cuts, frame[column].to_numpy(float), side="left"), index=frame.index)
+
+
+def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
+    """Validates a run table and completes it (both FLOPs columns; metric levels).
+
+    Args:
+        frame: one row per run with at least ``task``, ``fitness``, ``composite`` and ``flops`` or
+            ``log2_flops``; optionally the four ``*_norm`` and ``*_level`` columns.
+        source: a name for messages, e.g. the CSV path.
+
+    Returns:
+        The dataset. Rows missing a value needed by the regression are dropped (and noted); if the
+        ``*_level`` columns are absent but the ``*_norm`` columns are present, levels are derived
+        at the tertiles of each metric (and noted).
+
+    Raises:
+        MorphcompError: a required column is missing, a value is not a number, FLOPs are not
+            positive, ``flops`` and ``log2_flops`` disagree, or no run is left.
+    """
+    frame = frame.reset_index(drop=True).copy()
+    notes: list[str] = []
+    missing = [column for column in REQUIRED_COLUMNS if column not in frame]
+    if "flops" not in frame and "log2_flops" not in frame:
+        missing.append("flops or log2_flops")
+    if missing:
+        raise MorphcompError(
+            f"{source}: missing column(s) {', '.join(missing)}; the dataset needs task, fitness, "
+            "composite and flops or log2_flops (see docs/analysis.md)"
+        )
+    if len(frame) == 0:
+        raise MorphcompError(f"{source}: the dataset has no runs; finish some runs or check the file")
+    numeric = [c for c in ("fitness", "composite", "flops", "log2_flops", *NORM_COLUMNS) if c in frame]
+    for column in [*numeric, *(c for c in LEVEL_COLUMNS if c in frame)]:
+        frame[column] = _numeric(frame, column, source)
+    if frame["task"].isna().any():
+        raise MorphcompError(f"{source}: {int(frame['task'].isna().sum())} rows have no task; fill them in")
+    frame["task"] = frame["task"].astype(str)
+
+    if "flops" in frame:
+        if (frame["flops"] <= 0).any():
+            raise MorphcompError(
+                f"{source}: column 'flops' has values <= 0; FLOPs of a controller are positive"
+            )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            derived = np.log2(frame["flops"])
+        if "log2_flops" in frame:
+            gap = (derived - frame["log2_flops"]).abs()
+            if (gap > _LOG2_ATOL).any():
+                first = int(np.flatnonzero(gap.to_numpy() > _LOG2_ATOL)[0])
+                raise MorphcompError(
+                    f"{source}: flops and log2_flops disagree in {int((gap > _LOG2_ATOL).sum())} rows "
+                    f"(first: data row {first + 1}, log2({frame['flops'][first]:g}) = {derived[first]:.6f} "
+                    f"vs {frame['log2_flops'][first]:.6f}); drop one of the two columns"
+                )
+        else:
+            frame["log2_flops"] = derived
+    else:
+        frame["flops"] = np.exp2(frame["log2_flops"])
+
+    needed = ["fitness", "composite", "flops"]
+    incomplete = frame[needed].isna().any(axis=1)
+    if incomplete.any():
+        counts = ", ".join(f"{c} {int(frame[c].isna().sum())}" for c in needed if frame[c].isna().any())
+        notes.append(f"dropped {int(incomplete.sum())} of {len(frame)} rows with missing values ({counts})")
+        frame = frame[~incomplete].reset_index(drop=True)
+        if len(frame) == 0:
+            raise MorphcompError(f"{source}: no row has fitness, composite and FLOPs all filled in")
+
+    if all(column in frame for column in NORM_COLUMNS):
+        if frame[list(NORM_COLUMNS)].isna().any().any():
+            raise MorphcompError(
+                f"{source}: some *_norm metric values are missing; fill them in or drop the columns"
+            )
+        derived_levels = []
+        for name, norm, level in zip(METRIC_NAMES, NORM_COLUMNS, LEVEL_COLUMNS, strict=True):
+            if level not in frame:
+                frame[level] = _tertile_levels(frame, norm)
+                derived_levels.append(name)
+        if derived_levels:
+            notes.append(
+                f"no level column for {', '.join(derived_levels)}: levels 0-2 derived at the tertiles of "
+                "the normalised metric over the bodies in this dataset, not the MAP-Elites bins"
+            )
+    for level in LEVEL_COLUMNS:
+        if level in frame:
+            values = frame[level]
+            if values.isna().any() or (values < 0).any() or (values != values.round()).any():
+                raise MorphcompError(
+                    f"{source}: column {level!r} must hold whole numbers >= 0 (the MAP-Elites bin)"
+                )
+            frame[level] = values.astype(int)
+    return Dataset(frame=frame, source=source, notes=tuple(notes))
+
+
+def load_csv_dataset(path: Path) -> Dataset:
+    """Reads and validates a dataset CSV (``morphcomp study export`` writes one).
+
+    Raises:
+        MorphcompError: the file is missing or unreadable, or its contents fail :func:`prepare_dataset`.
+    """
+    path = Path(path)
+    try:
+        frame = pd.read_csv(path)
+    except FileNotFoundError:
+        raise MorphcompError(f"no such dataset file: {path}") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise MorphcompError(f"{path}: not a readable CSV dataset ({reason})") from None
+    return prepare_dataset(frame, source=str(path))
+
+
+def _study_store() -> Any:
+    """``morphcomp.store``, or a clear error where this version has none."""
+    try:
+        import morphcomp.store as store
+    except ModuleNotFoundError as err:
+        if err.name != "morphcomp.store":
+            raise
+        raise MorphcompError(
+            "reading a study directory needs morphcomp.store, which this version lacks; "
+            "pass the study's dataset CSV instead"
+        ) from None
+    return store
+
+
+def load_study_dataset(study_dir: Path) -> Dataset:
+    """The dataset of a study directory (its done runs), validated."""
+    return prepare_dataset(_study_store().load_dataset(Path(study_dir)), source=str(study_dir))
+
+
+def load_dataset(path: Path) -> Dataset:
+    """A study directory's dataset, or a CSV's."""
+    path = Path(path)
+    if path.is_dir():
+        return load_study_dataset(path)
+    return load_csv_dataset(path)
+
+
+# --------------------------------------------------------------------------------------------------
+# Regression
+
+
+def _none_if_nan(value: float) -> float | None:
+    value = float(value)
+    return None if math.isnan(value) or math.isinf(value) else value
+
+
+@dataclass(frozen=True)
+class OlsFit:
+    """An OLS fit of one response on named terms. Every number is None when the fit was refused.
+
+    Attributes:
+        response: the response column.
+        terms: ``"const"`` then the predictors (an interaction is named ``"a:b"``).
+        n: number of runs.
+        params: the coefficients β0, β1, ... in ``terms`` order.
+        se: their standard errors.
+        ci95: their 95% confidence intervals (t distribution, n - k degrees of freedom).
+        p: their two-sided p-values (t test of β = 0).
+        standardized: ``β_j · sd(x_j) / sd(y)`` for each non-constant term (None for ``const``): the
+            change in y, in standard deviations, per standard deviation of x_j.
+        r2: R²; None when the response is constant.
+        r2_adj: adjusted R².
+        warnings: why a fit was refused, or why its numbers need care.
+    """
+
+    response: str
+    terms: tuple[str, ...]
+    n: int
+    params: tuple[float, ...] | None = None
+    se: tuple[float | None, ...] | None = None
+    ci95: tuple[tuple[float | None, float | None], ...] | None = None
+    p: tuple[float | None, ...] | None = None
+    standardized: tuple[float | None, ...] | None = None
+    r2: float | None = None
+    r2_adj: float | None = None
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def ok(self) -> bool:
+        """Whether the fit was made (its numbers are not None)."""
+        return self.params is not None
+
+    def predict(self, columns: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The fitted value at the predictor values ``columns`` (arrays of one shape), keyed by term."""
+        if self.params is None:
+            raise ValueError("the fit was refused; it has no coefficients")
+        total = np.full(np.shape(next(iter(columns.values()))), self.params[0], dtype=float)
+        for term, beta in zip(self.terms[1:], self.params[1:], strict=True):
+            factors = term.split(":")
+            total = total + beta * np.prod([np.asarray(columns[f], dtype=float) for f in factors], axis=0)
+        return total
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"terms", "beta0", "beta1", ..., "r2", "r2_adj", "n", "se", "ci95", "p", "standardized",
+        "warnings"}``; numbers are null where the fit was refused or a value is undefined."""
+        out: dict[str, Any] = {"terms": list(self.terms)}
+        for i in range(len(self.terms)):
+            out[f"beta{i}"] = None if self.params is None else self.params[i]
+        out.update(
+            r2=self.r2,
+            r2_adj=self.r2_adj,
+            n=self.n,
+            se=None if self.se is None else list(self.se),
+            ci95=None if self.ci95 is None else [list(pair) for pair in self.ci95],
+            p=None if self.p is None else list(self.p),
+            standardized=None if self.standardized is None else list(self.standardized),
+            warnings=list(self.warnings),
+        )
+        return out
+
+
+def _is_constant(values: np.ndarray) -> bool:
+    return bool(np.ptp(values) <= _CONSTANT_RTOL * max(1.0, float(np.abs(values).max())))
+
+
+def fit_ols(
+    frame: pd.DataFrame,
+    response: str,
+    predictors: Sequence[str],
+    *,
+    interaction: tuple[str, str] | None = None,
+    constant_hints: Mapping[str, str] | None = None,
+) -> OlsFit:
+    """Fits ``response ~ const + predictors [+ a:b]`` by OLS (statsmodels), or refuses with reasons.
+
+    A fit is refused when there are fewer runs than coefficients plus one (no residual degree of
+    freedom, so no standard error), when a predictor is constant, or when the predictors are
+    collinear. It is made with a warning when there are fewer than
+    :data:`RUNS_PER_COEFFICIENT` runs per coefficient, when the response is constant, or when the
+    residuals are all zero.
+
+    Args:
+        frame: the runs.
+        response: the response column.
+        predictors: predictor columns.
+        interaction: two predictors whose product is added as the term ``"a:b"``.
+        constant_hints: per predictor, a sentence added to the warning when it is constant.
+    """
+    import statsmodels.api as sm
+    from scipy import stats
+
+    columns = {name: frame[name].to_numpy(dtype=float) for name in predictors}
+    if interaction is not None:
+        a, b = interaction
+        columns[f"{a}:{b}"] = columns[a] * columns[b]
+    terms = ("const", *columns)
+    n, k = len(frame), len(terms)
+    y = frame[response].to_numpy(dtype=float)
+    refused: list[str] = []
+    if n < k + 1:
+        refused.append(
+            f"N = {n} runs is too few to fit {k} coefficients (at least {k + 1} are needed for standard "
+            "errors); add bodies, controllers or seeds"
+        )
+    for name, values in columns.items():
+        if n and _is_constant(values):
+            hint = (constant_hints or {}).get(name, "")
+            refused.append(
+                f"{name} is constant ({values[0]:.6g}) across all {n} runs, so its coefficient cannot be "
+                f"estimated{'; ' + hint if hint else ''}"
+            )
+    design = np.column_stack([np.ones(n), *columns.values()]) if n else np.zeros((0, k))
+    if not refused and np.linalg.matrix_rank(design) < k:
+        refused.append(
+            f"the predictors {', '.join(columns)} are collinear (design rank "
+            f"{np.linalg.matrix_rank(design)} < {k}), so their effects cannot be separated"
+        )
+    if refused:
+        return OlsFit(response=response, terms=terms, n=n, warnings=tuple(refused))
+
+    notes: list[str] = []
+    if n < RUNS_PER_COEFFICIENT * k:
+        notes.append(
+            f"only N = {n} runs for {k} coefficients (fewer than {RUNS_PER_COEFFICIENT} per coefficient): "
+            "estimates are unstable and standard errors unreliable"
+        )
+    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
+        # statsmodels warns (divide by zero) for an exact fit; that case is reported below instead.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = sm.OLS(y, design).fit()
+        params = np.asarray(result.params, dtype=float)
+        se = np.asarray(result.bse, dtype=float)
+        dof = n - k
+        half = stats.t.ppf(0.975, dof) * se
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_values = params / se
+        p = 2 * stats.t.sf(np.abs(t_values), dof)
+        ssr, tss = float(result.ssr), float(np.sum((y - y.mean()) ** 2))
+    y_constant = _is_constant(y)
+    if y_constant:
+        notes.append(f"{response} is constant, so R² and standardised coefficients are undefined")
+    elif ssr <= 1e-20 * tss:
+        notes.append("the runs lie exactly on the fitted plane (zero residuals): SE, CI and p are degenerate")
+    sd_y = float(np.std(y, ddof=1))
+    standardized = (
+        None,
+        *(
+            None if y_constant else _none_if_nan(beta * np.std(values, ddof=1) / sd_y)
+            for beta, values in zip(params[1:], columns.values(), strict=True)
+        ),
+    )
+    r2 = None if y_constant else 1.0 - ssr / tss
+    return OlsFit(
+        response=response,
+        terms=terms,
+        n=n,
+        params=tuple(float(v) for v in params),
+        se=tuple(_none_if_nan(v) for v in se),
+        ci95=tuple((_none_if_nan(b - h), _none_if_nan(b + h)) for b, h in zip(params, half, strict=True)),
+        p=tuple(_none_if_nan(v) for v in p),
+        standardized=standardized,
+        r2=r2,
+        r2_adj=None if r2 is None else 1.0 - (1.0 - r2) * (n - 1) / dof,
+        warnings=tuple(notes),
+    )
+
+
+_X2_HINT = (
+    "every run has the same controller and the same observation/action sizes; vary the controller "
+    "hidden sizes in the study spec"
+)
+
+
+def regress(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False) -> dict[str, OlsFit]:
+    """The paper's regression per task: ``fitness ~ composite + x2`` (``+ composite:x2``)."""
+    if x2 not in X2_CHOICES:
+        raise MorphcompError(f"unknown x2 {x2!r}: choose one of {', '.join(X2_CHOICES)}")
+    return {
+        task: fit_ols(
+            dataset.task_frame(task),
+            "fitness",
+            ("composite", x2),
+            interaction=("composite", x2) if interaction else None,
+            constant_hints={x2: _X2_HINT, "composite": "every run has the same composite complexity"},
+        )
+        for task in dataset.tasks
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Sensitivity
+
+
+@dataclass(frozen=True)
+class BoxStats:
+    """Five-number summary, mean and count of one group (what a box plot shows)."""
+
+    n: int
+    minimum: float
+    q1: float
+    median: float
+    q3: float
+    maximum: float
+    mean: float
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> BoxStats:
+        q = np.quantile(values, [0.0, 0.25, 0.5, 0.75, 1.0])
+        return cls(len(values), *(float(v) for v in q), float(np.mean(values)))
+
+    def to_json(self) -> dict[str, float | int]:
+        return {
+            "n": self.n,
+            "min": self.minimum,
+            "q1": self.q1,
+            "median": self.median,
+            "q3": self.q3,
+            "max": self.maximum,
+            "mean": self.mean,
+        }
+
+
+def _kruskal_p(groups: list[np.ndarray]) -> float | None:
+    """Kruskal–Wallis p-value that the groups share a distribution; None where it is undefined."""
+    from scipy import stats
+
+    groups = [g for g in groups if len(g)]
+    if len(groups) < 2 or _is_constant(np.concatenate(groups)):
+        return None
+    return _none_if_nan(stats.kruskal(*groups).pvalue)
+
+
+@dataclass(frozen=True)
+class MetricSensitivity:
+    """log2 FLOPs and fitness per level of one metric, within one task.
+
+    Attributes:
+        metric: the metric name.
+        levels: the levels present (sorted).
+        log2_flops: summary of log2 FLOPs at each level.
+        fitness: summary of fitness at each level.
+        log2_flops_p: Kruskal–Wallis p-value for a level effect on log2 FLOPs (None if undefined).
+        fitness_p: the same for fitness.
+    """
+
+    metric: str
+    levels: tuple[int, ...]
+    log2_flops: tuple[BoxStats, ...]
+    fitness: tuple[BoxStats, ...]
+    log2_flops_p: float | None
+    fitness_p: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "levels": {
+                str(level): {"log2_flops": flops.to_json(), "fitness": fit.to_json()}
+                for level, flops, fit in zip(self.levels, self.log2_flops, self.fitness, strict=True)
+            },
+            "kruskal_p": {"log2_flops": self.log2_flops_p, "fitness": self.fitness_p},
+        }
+
+
+@dataclass(frozen=True)
+class TaskSensitivity:
+    """The sensitivity analysis of one task: per-metric level summaries and the per-metric regression."""
+
+    task: str
+    metrics: tuple[MetricSensitivity, ...]
+    metric_regression: OlsFit
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "metrics": {m.metric: m.to_json() for m in self.metrics},
+            "metric_regression": self.metric_regression.to_json(),
+        }
+
+
+def _metric_sensitivity(frame: pd.DataFrame, metric: str) -> MetricSensitivity:
+    level_column = f"{metric}_level"
+    levels = tuple(sorted(int(v) for v in frame[level_column].unique()))
+    groups = [frame[frame[level_column] == level] for level in levels]
+    flops = [g["log2_flops"].to_numpy(float) for g in groups]
+    fitness = [g["fitness"].to_numpy(float) for g in groups]
+    return MetricSensitivity(
+        metric=metric,
+        levels=levels,
+        log2_flops=tuple(BoxStats.of(v) for v in flops),
+        fitness=tuple(BoxStats.of(v) for v in fitness),
+        log2_flops_p=_kruskal_p(flops),
+        fitness_p=_kruskal_p(fitness),
+    )
+
+
+def metric_regression(frame: pd.DataFrame) -> OlsFit:
+    """``fitness ~ the four *_norm metrics + log2_flops``; log2_flops is left out (with a warning)
+    where it is constant, since the metrics' contributions can still be estimated."""
+    predictors: tuple[str, ...] = (*NORM_COLUMNS, "log2_flops")
+    dropped = len(frame) > 0 and _is_constant(frame["log2_flops"].to_numpy(float))
+    if dropped:
+        predictors = NORM_COLUMNS
+    fit = fit_ols(frame, "fitness", predictors)
+    if dropped:
+        note = f"log2_flops is constant ({frame['log2_flops'].iloc[0]:.6g}), so it was left out of this fit"
+        fit = replace(fit, warnings=(note, *fit.warnings))
+    return fit
+
+
+def sensitivity(dataset: Dataset) -> dict[str, TaskSensitivity]:
+    """The sensitivity analysis per task; empty when the dataset has no metric columns."""
+    if not dataset.has_metrics:
+        return {}
+    out = {}
+    for task in dataset.tasks:
+        frame = dataset.task_frame(task)
+        out[task] = TaskSensitivity(
+            task=task,
+            metrics=tuple(_metric_sensitivity(frame, metric) for metric in METRIC_NAMES),
+            metric_regression=metric_regression(frame),
+        )
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole analysis
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """Everything ``morphcomp analyze`` prints and ``morphcomp report`` shows."""
+
+    dataset: Dataset
+    x2: X2Column
+    interaction: bool
+    regression: dict[str, OlsFit]
+    sensitivity: dict[str, TaskSensitivity]
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``--json`` document (see docs/analysis.md)."""
+        paper = {
+            task: {"beta0": row.beta0, "beta1": row.beta1, "beta2": row.beta2, "r2": row.r2}
+            for task in self.dataset.tasks
+            if (row := paper_row(task)) is not None
+        }
+        return {
+            "dataset": {
+                "source": self.dataset.source,
+                "n": len(self.dataset.frame),
+                "tasks": self.dataset.tasks,
+                "notes": list(self.dataset.notes),
+            },
+            "model": model_formula(self.x2, self.interaction),
+            "x2": self.x2,
+            "interaction": self.interaction,
+            "regression": {task: fit.to_json() for task, fit in self.regression.items()},
+            "paper": paper,
+            "sensitivity": {task: s.to_json() for task, s in self.sensitivity.items()},
+        }
+
+
+def model_formula(x2: X2Column, interaction: bool) -> str:
+    """The fitted model as text, e.g. ``fitness ~ composite + log2_flops``."""
+    return f"fitness ~ composite + {x2}" + (f" + composite:{x2}" if interaction else "")
+
+
+def analyze(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False) -> Analysis:
+    """Runs the regression and the sensitivity analysis on ``dataset``."""
+    return Analysis(
+        dataset=dataset,
+        x2=x2,
+        interaction=interaction,
+        regression=regress(dataset, x2=x2, interaction=interaction),
+        sensitivity=sensitivity(dataset),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Text
+
+
+def _num(value: float | None, spec: str = ".6f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _p(value: float | None) -> str:
+    if value is None:
+        return "-"
+    return "<1e-16" if value < 1e-16 else f"{value:.3g}"
+
+
+def format_table(analysis: Analysis) -> list[str]:
+    """The paper's Table 2 layout, each task's row followed by the paper's."""
+    extra = ["β3"] if analysis.interaction else []
+    header = ["Task", "β0", "β1", "β2", *extra, "R²", "N"]
+    widths = [24] + [12] * (len(header) - 2) + [6]
+    lines = [
+        "".join(
+            f"{h:<{w}}" if i == 0 else f"{h:>{w}}"
+            for i, (h, w) in enumerate(zip(header, widths, strict=True))
+        )
+    ]
+    for task, fit in analysis.regression.items():
+        k = len(fit.terms)
+        cells = [_num(None if fit.params is None else fit.params[i]) for i in range(k)]
+        cells += [_num(fit.r2), str(fit.n)]
+        lines.append(f"{task:<24}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths[1:], strict=True)))
+        row = paper_row(task)
+        if row is not None:
+            paper = [f"{row.beta0:.6f}", f"{row.beta1:.6f}", f"{row.beta2:.6f}", *(["-"] * len(extra))]
+            paper += [f"{row.r2:.6f}", "-"]
+            lines.append(
+                f"{'  paper':<24}" + "".join(f"{c:>{w}}" for c, w in zip(paper, widths[1:], strict=True))
+            )
+    return lines
+
+
+def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
+    """The coefficient table of one fit: estimate, SE, 95% CI, p and standardised coefficient."""
+    if not fit.ok:
+        return [f"{indent}not estimated: {w}" for w in fit.warnings]
+    assert fit.params is not None and fit.se is not None and fit.ci95 is not None and fit.p is not None
+    assert fit.standardized is not None
+    lines = [
+        f"{indent}{'term':<30}{'coef':>13}{'SE':>12}{'95% CI':>28}{'p':>10}{'std. coef':>11}",
+    ]
+    for i, term in enumerate(fit.terms):
+        lo, hi = fit.ci95[i]
+        ci = f"[{_num(lo, '.4g')}, {_num(hi, '.4g')}]"
+        lines.append(
+            f"{indent}{f'β{i} {term}':<30}{fit.params[i]:>13.6f}{_num(fit.se[i], '.4g'):>12}{ci:>28}"
+            f"{_p(fit.p[i]):>10}{_num(fit.standardized[i], '.3f'):>11}"
+        )
+    lines.append(f"{indent}R² = {_num(fit.r2, '.4f')}, adjusted R² = {_num(fit.r2_adj, '.4f')}, N = {fit.n}")
+    lines += [f"{indent}warning: {w}" for w in fit.warnings]
+    return lines
+
+
+def format_text(analysis: Analysis) -> str:
+    """What ``morphcomp analyze`` prints: the table beside the paper's, then the details."""
+    dataset = analysis.dataset
+    lines = [
+        f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)",
+        *(f"note: {note}" for note in dataset.notes),
+        "",
+        f"Regression per task (OLS): {model_formula(analysis.x2, analysis.interaction)}",
+        *format_table(analysis),
+    ]
+    for task, fit in analysis.regression.items():
+        lines += ["", f"{task}:", *format_fit(fit)]
+    if not analysis.sensitivity:
+        lines += ["", "Sensitivity: not available (the dataset has no *_norm metric columns)"]
+        return "\n".join(lines)
+    lines += ["", "Sensitivity: median fitness [runs] per metric level; Kruskal-Wallis p of a level effect"]
+    for task, sens in analysis.sensitivity.items():
+        lines.append(
+            f"{task:<24}"
+            + "".join(f"{'level ' + str(i):>14}" for i in range(DERIVED_LEVELS))
+            + f"{'p(fitness)':>12}{'p(log2 FLOPs)':>15}"
+        )
+        for m in sens.metrics:
+            by_level = {
+                level: f"{fit.median:.4g} [{fit.n}]" for level, fit in zip(m.levels, m.fitness, strict=True)
+            }
+            columns = sorted(set(range(DERIVED_LEVELS)) | set(m.levels))
+            cells = "".join(f"{by_level.get(level, '-'):>14}" for level in columns)
+            lines.append(f"  {m.metric:<22}{cells}{_p(m.fitness_p):>12}{_p(m.log2_flops_p):>15}")
+        lines += [
+            "  per-metric regression: fitness ~ 4 normalised metrics + log2_flops",
+            *format_fit(sens.metric_regression, indent="    "),
+        ]
+    return "\n".join(lines)

@@ -1,0 +1,39 @@
+"""``morphcomp analyze STUDY_DIR|DATA.csv [--json] [--x2 ...] [--interaction]``: the paper's regression
+table per task beside the paper's, and the sensitivity analysis."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+X2_CHOICES = ("log2_flops", "flops")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "analyze", help="regress fitness on morphological and control complexity, per task"
+    )
+    parser.add_argument(
+        "data", type=Path, metavar="STUDY_DIR|DATA.csv", help="a study directory or a dataset CSV"
+    )
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument(
+        "--x2",
+        choices=X2_CHOICES,
+        default="log2_flops",
+        help="control-complexity regressor (default: log2_flops, as in the paper)",
+    )
+    parser.add_argument("--interaction", action="store_true", help="add the composite·x2 interaction term")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from morphcomp.analysis import analyze, format_text, load_dataset
+
+    analysis = analyze(load_dataset(args.data), x2=args.x2, interaction=args.interaction)
+    if args.json:
+        print(json.dumps(analysis.to_json(), indent=2, allow_nan=False))
+    else:
+        print(format_text(analysis))
+    return 0
