@@ -158,7 +158,9 @@ class MapElitesConfig:
                 raise _config_error("edges", "bins 'fixed' needs edges for all four metrics")
             set_field(self, "edges", _parse_edges(self.edges, self.levels))
         elif self.edges is not None:
-            raise _config_error("edges", f"edges are only used with bins 'fixed', not {self.bins!r}")
+            raise _config_error(
+                "edges", f"edges are given but bins is {self.bins!r}: set bins to 'fixed' to use them"
+            )
         set_field(self, "population", _positive_int("population", self.population))
         set_field(self, "generations", _positive_int("generations", self.generations, minimum=0))
         rate = self.mutation_rate
