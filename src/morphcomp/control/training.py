@@ -316,7 +316,7 @@ def _learning_curve(path: Path, record: _Record, title: str) -> None:
             [e[1] for e in record.episodes],
             ".",
             color="0.7",
-            markersize=3,
+            markersize=5,
             label="training episode return",
         )
     if record.evals:

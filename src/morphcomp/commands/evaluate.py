@@ -1,0 +1,42 @@
+"""``morphcomp evaluate RUN_DIR [--episodes K]``: re-evaluate a trained policy deterministically."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "evaluate", help="re-run a trained policy deterministically (full episodes, every reward)"
+    )
+    parser.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by morphcomp train")
+    parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    parser.add_argument(
+        "--which", choices=("best", "final"), default="best", help="policy at the best evaluation or the end"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from morphcomp.control.evaluation import evaluate_run, load_run
+
+    returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which)
+    mean = sum(returns) / len(returns)
+    recorded_key = "fitness" if args.which == "best" else "final_return"
+    recorded = load_run(Path(args.run_dir)).get(recorded_key)
+    if args.json:
+        data = {"run_dir": args.run_dir, "which": args.which, "returns": returns, "mean_return": mean}
+        data[recorded_key] = recorded
+        print(json.dumps(data, indent=2))
+        return 0
+    for k, value in enumerate(returns, start=1):
+        print(f"episode {k}: return {value:.6g}")
+    print(
+        f"mean return {mean:.6g} over {len(returns)} episode(s) of the {args.which} policy; "
+        f"run.json {recorded_key} {'none' if recorded is None else f'{recorded:.6g}'}"
+    )
+    return 0

@@ -1,0 +1,84 @@
+"""``morphcomp train --task T --body B --out RUN_DIR ...``: train one controller and write its run folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="train a controller (PPO, SAC or TD3) for a body in a task")
+    parser.add_argument("--task", required=True, help="EvoGym task id, e.g. Walker-v0")
+    parser.add_argument("--body", required=True, help="body file (.json, .npz) or text such as 33333/30303")
+    parser.add_argument("--out", required=True, help="run folder to create (must not exist, or be empty)")
+    parser.add_argument("--algo", default="ppo", help="ppo, sac or td3 (default ppo)")
+    parser.add_argument("--preset", default="paper", help="paper (the paper's table) or sane (default paper)")
+    parser.add_argument("--hidden", default="256,256", help="hidden sizes, comma-separated (default 256,256)")
+    parser.add_argument(
+        "--timesteps", type=float, default=None, help="training budget (default: the preset's 1e6)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a hyperparameter or run setting, e.g. --set batch_size=32 (repeatable)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run)
+
+
+def parse_overrides(items: list[str]) -> dict[str, object]:
+    """``["key=value", ...]`` as a dict of strings; the values are parsed by the preset."""
+    from morphcomp.errors import MorphcompError
+
+    overrides: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise MorphcompError(f"--set {item!r}: write KEY=VALUE, e.g. --set batch_size=32")
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from morphcomp.body import Body
+    from morphcomp.control import train
+    from morphcomp.control.spec import parse_hidden
+    from morphcomp.errors import MorphcompError
+
+    timesteps = None
+    if args.timesteps is not None:
+        if not float(args.timesteps).is_integer() or args.timesteps < 1:
+            raise MorphcompError(f"--timesteps needs a positive whole number, got {args.timesteps:g}")
+        timesteps = int(args.timesteps)
+    result = train(
+        body=Body.parse(args.body),
+        task=args.task,
+        out_dir=Path(args.out),
+        algo=args.algo,
+        preset=args.preset,
+        hidden=parse_hidden(args.hidden),
+        timesteps=timesteps,
+        seed=args.seed,
+        overrides=parse_overrides(args.overrides),
+        progress=not args.no_progress,
+    )
+    head = f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed}"
+    fitness = "none" if result.fitness is None else f"{result.fitness:.6g} (at step {result.best_timestep})"
+    final = "none" if result.final_return is None else f"{result.final_return:.6g}"
+    print(f"{result.status}  {head}: fitness {fitness}, final return {final}")
+    print(
+        f"  obs {result.obs_dim}, act {result.act_dim}: {result.flops:,} FLOPs (log2 {result.log2_flops:.3f}); "
+        f"{result.timesteps:,} steps in {result.wall_time_s:.1f} s ({result.env_steps_per_s:.0f} steps/s); "
+        f"{result.unstable_count} unstable training episodes"
+    )
+    print(f"  wrote {result.run_dir}")
+    if result.status != "done":
+        print(f"morphcomp train: run failed: {result.error}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,164 @@
+"""A GIF of one episode of a trained policy, drawn by EvoGym's own renderer.
+
+EvoGym renders with OpenGL through GLFW, which needs an X display even for off-screen images
+(``render_mode="rgb_array"``); without one it segfaults. When ``$DISPLAY`` is unset,
+:func:`virtual_display` starts an Xvfb server for the duration of the rendering. EvoGym's viewer
+also sleeps to hold 50 renders per second; the throttle is switched off here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import subprocess
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from morphcomp.errors import MorphcompError
+
+_XVFB_START_TIMEOUT_S = 30
+
+
+@contextlib.contextmanager
+def virtual_display() -> Iterator[str]:
+    """Yields the X display to render on, starting Xvfb when ``$DISPLAY`` is unset.
+
+    Xvfb picks a free display number itself (``-displayfd``) and accepts local connections only.
+    """
+    if os.environ.get("DISPLAY"):
+        yield os.environ["DISPLAY"]
+        return
+    xvfb = shutil.which("Xvfb")
+    if xvfb is None:
+        raise MorphcompError(
+            "no X display ($DISPLAY is unset) and Xvfb is not installed: run scripts/setup.sh "
+            "(or apt-get install xvfb), or set DISPLAY"
+        )
+    read_fd, write_fd = os.pipe()
+    server = subprocess.Popen(
+        [xvfb, "-displayfd", str(write_fd), "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
+        pass_fds=(write_fd,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    os.close(write_fd)
+    try:
+        number = _read_display_number(read_fd, server)
+        os.environ["DISPLAY"] = f":{number}"
+        yield os.environ["DISPLAY"]
+    finally:
+        os.close(read_fd)
+        os.environ.pop("DISPLAY", None)
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+
+
+def _read_display_number(read_fd: int, server: subprocess.Popen) -> str:
+    """Reads the display number Xvfb writes once it accepts connections."""
+    import select
+
+    data = b""
+    while not data.endswith(b"\n"):
+        ready, _, _ = select.select([read_fd], [], [], _XVFB_START_TIMEOUT_S)
+        chunk = os.read(read_fd, 64) if ready else b""
+        if not chunk:
+            raise MorphcompError(
+                f"Xvfb did not start (exit status {server.poll()}): check that it runs, e.g. Xvfb :99"
+            )
+        data += chunk
+    return data.decode().strip()
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What :func:`render_gif` wrote: the file, its frame count, and the episode it shows."""
+
+    path: Path
+    frames: int
+    steps: int
+    total_return: float
+
+
+def render_gif(
+    run_dir: Path,
+    out_path: Path,
+    *,
+    which: str = "best",
+    every: int = 5,
+    fps: float = 30.0,
+    width: int = 600,
+    height: int = 300,
+) -> Rendered:
+    """Renders one deterministic episode of a run's policy to a GIF, through EvoGym's renderer.
+
+    The episode is the first evaluation episode (same reset seed), so its return is the first
+    return of that policy's evaluation.
+
+    Args:
+        run_dir: a folder written by :func:`morphcomp.control.train`.
+        out_path: the GIF to write (atomically).
+        which: ``best`` or ``final`` policy.
+        every: keep one frame every this many env steps (one step is 3 ms of simulated time).
+        fps: frames per second of the GIF.
+        width: image width in pixels.
+        height: image height in pixels.
+    """
+    import imageio.v3 as iio
+    import torch
+
+    from morphcomp.body import Body
+    from morphcomp.control.evaluation import build_env, load_policy, load_run, run_episode
+    from morphcomp.fileio import atomic_write_bytes
+    from morphcomp.tasks import native_stdout_to_stderr
+
+    if every < 1 or fps <= 0 or width < 16 or height < 16:
+        raise MorphcompError(
+            f"need every >= 1, fps > 0 and a size of at least 16x16 pixels, got {every}, {fps}, {width}x{height}"
+        )
+    run_dir, out_path = Path(run_dir), Path(out_path)
+    run = load_run(run_dir)
+    model = load_policy(run_dir, run, which)
+    body = Body.from_json(run["body"])
+    frames = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with virtual_display():
+        env = build_env(
+            run["task"],
+            body,
+            seed=run["eval_seed"],
+            rescale_actions=run["settings"]["rescale_actions"],
+            render_mode="rgb_array",
+        )
+        viewer = env.unwrapped.default_viewer
+        viewer.set_target_rps(None)
+        viewer.set_resolution((width, height))
+        calls = 0
+
+        def on_frame() -> None:
+            nonlocal calls
+            if calls % every == 0:
+                # EvoGym prints its OpenGL banner on the first render; gymnasium warns that EvoGym
+                # declares no render_fps, which a GIF sets itself.
+                with native_stdout_to_stderr(), warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", message=".*render fps.*")
+                    frames.append(env.render())
+            calls += 1
+
+        try:
+            episode = run_episode(model, env, seed=run["eval_seed"], on_frame=on_frame)
+        finally:
+            env.close()
+            torch.set_num_threads(threads)
+    data = iio.imwrite("<bytes>", frames, extension=".gif", duration=1000.0 / fps, loop=0)
+    atomic_write_bytes(out_path, data)
+    return Rendered(
+        path=out_path, frames=len(frames), steps=episode.length, total_return=episode.total_return
+    )
