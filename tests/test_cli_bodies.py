@@ -1,0 +1,135 @@
+"""``morphcomp bodies`` as a user runs it: files, summary line, progress bar, determinism, errors."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from morphcomp.body import Body
+from morphcomp.map_elites import MapElitesConfig, run_map_elites
+from morphcomp.metrics import METRIC_NAMES
+from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.test_map_elites import FIXED, cell_by_definition
+
+SUMMARY = re.compile(
+    r"^coverage (\d+)/(\d+) cells \(([\d.]+)%\), (\d+) bodies, ([\d,]+) offspring evaluated "
+    r"\(\+(\d+) initial, ([\d,]+) failed mutations\) -> (.+)$"
+)
+
+
+def _number(text: str) -> int:
+    return int(text.replace(",", ""))
+
+
+def test_default_run_writes_the_archive_and_reports_it(tmp_path) -> None:
+    out = tmp_path / "archive"
+    result = morphcomp("bodies", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "coverage 81/81" in result.stderr  # the progress bar's postfix, on stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1
+    match = SUMMARY.match(lines[0])
+    assert match, lines[0]
+    filled, total, percent, bodies, offspring, initial, failed, where = match.groups()
+    data = json.loads((out / "archive.json").read_text())
+    cells = {tuple(e["cell"]) for e in data["elites"]}
+    assert (int(filled), int(total), float(percent)) == (len(cells), 81, 100.0) == (81, 81, 100.0)
+    assert int(bodies) == len(data["elites"]) == 81
+    assert _number(offspring) + int(initial) == data["n_evaluated"]
+    assert _number(offspring) + _number(failed) == 100 * 1000 and int(initial) == 100
+    assert where == str(out)
+    for name in ("archive.png", "gallery.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    edges = {name: np.array(data["edges"][name]) for name in METRIC_NAMES}
+    for record in data["elites"]:
+        body = Body.load(out / "bodies" / f"{'-'.join(map(str, record['cell']))}.json")
+        assert record["grid"] == body.grid.tolist()
+        assert list(cell_by_definition(body, edges)) == record["cell"]
+    # The same seed in another process gives the same bytes.
+    expected = json.dumps(run_map_elites(MapElitesConfig(), progress=False).to_json(), indent=1) + "\n"
+    assert (out / "archive.json").read_text() == expected
+
+
+def test_options_reach_the_archive_and_fixed_edges_can_come_from_a_file(tmp_path) -> None:
+    first = tmp_path / "first"
+    args = ["--grid", "4x6", "--levels", "2", "--population", "30", "--generations", "15"]
+    args += [
+        "--mutation-rate",
+        "0.2",
+        "--per-cell",
+        "2",
+        "--reference",
+        "500",
+        "--seed",
+        "4",
+        "--no-progress",
+    ]
+    result = morphcomp("bodies", "--out", str(first), *args)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == ""
+    data = json.loads((first / "archive.json").read_text())
+    assert data["config"] == {
+        "grid": [4, 6],
+        "levels": 2,
+        "bins": "quantile",
+        "edges": None,
+        "population": 30,
+        "generations": 15,
+        "mutation_rate": 0.2,
+        "per_cell": 2,
+        "reference": 500,
+        "seed": 4,
+    }
+    assert all(len(v) == 1 for v in data["edges"].values())
+    assert all(len(e["grid"]) == 4 and len(e["grid"][0]) == 6 for e in data["elites"])
+
+    second = tmp_path / "second"
+    result = morphcomp(
+        "bodies", "--out", str(second), "--bins", "fixed", "--edges", str(first / "archive.json"),
+        "--levels", "2", "--grid", "4x6", "--generations", "5", "--reference", "0", "--no-progress",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert json.loads((second / "archive.json").read_text())["edges"] == data["edges"]
+
+    third = tmp_path / "third"
+    specs = [f"{name}={','.join(map(str, values))}" for name, values in FIXED.items()]
+    edge_args = [arg for spec in specs for arg in ("--edges", spec)]
+    result = morphcomp(
+        "bodies", "--out", str(third), "--bins", "fixed", *edge_args, "--generations", "5", "--no-progress"
+    )
+    assert result.returncode == 0, result.stderr
+    assert json.loads((third / "archive.json").read_text())["edges"] == FIXED
+
+
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (["--grid", "5by5"], ["grid", "'5by5'", "e.g. 5x5"]),
+        (["--grid", "0x5"], ["grid", "0"]),
+        (["--bins", "fixed"], ["edges", "all four metrics"]),
+        (["--edges", "symmetry=0.6,0.7"], ["edges", "set bins to 'fixed'"]),
+        (["--bins", "fixed", "--edges", "symmetry=0.6,x"], ["--edges 'symmetry=0.6,x'", "numbers"]),
+        (["--bins", "fixed", "--edges", "symmetry=0.6,0.7"], ["no edges for heterogeneity"]),
+        (["--bins", "fixed", "--edges", "sym=0.6,0.7"], ["unknown metric 'sym'"]),
+        (["--bins", "fixed", "--edges", "missing.json"], ["no such file"]),
+        (["--levels", "0"], ["levels", ">= 1"]),
+        (["--grid", "1x1", "--reference", "50"], ["not strictly increasing", "fewer levels"]),
+    ],
+)
+def test_bad_options_give_one_line(tmp_path, args: list[str], needles: list[str]) -> None:
+    result = morphcomp("bodies", "--out", str(tmp_path / "out"), "--no-progress", *args)
+    assert result.returncode == 2
+    assert_one_line_error(result, "morphcomp bodies: error:", *needles)
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_occupied_output_folder_is_refused(tmp_path) -> None:
+    (tmp_path / "data.csv").write_text("x\n")
+    result = morphcomp(
+        "bodies", "--out", str(tmp_path), "--generations", "1", "--reference", "100", "--no-progress"
+    )
+    assert_one_line_error(result, "not empty and holds no archive")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.csv"]
