@@ -1,0 +1,652 @@
+"""The study report: one self-contained ``report.html`` (figures embedded) and ``report.md``.
+
+The report holds the study spec, the software versions, the regression table beside the paper's
+with the full statistics, the trade-off and sensitivity figures, learning curves, the MAP-Elites
+archive figures, the best robot of each task (with a GIF where the controller renderer works), and
+the caveats a reader needs to weigh the numbers: N, R², seeds, confounding.
+
+The report folder is built in a temporary folder beside its destination and renamed into place,
+so an interrupted run leaves the previous report intact.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import importlib.metadata
+import os
+import platform
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from morphcomp import __version__
+from morphcomp.analysis import (
+    Analysis,
+    Dataset,
+    OlsFit,
+    X2Column,
+    analyze,
+    load_csv_dataset,
+    load_study_dataset,
+    model_formula,
+    paper_row,
+)
+from morphcomp.errors import MorphcompError
+from morphcomp.fileio import atomic_write_text
+
+MARKER = ".morphcomp-report"
+VERSION_PACKAGES = (
+    "numpy",
+    "pandas",
+    "statsmodels",
+    "scipy",
+    "matplotlib",
+    "torch",
+    "stable-baselines3",
+    "gymnasium",
+    "evogym",
+    "ribs",
+    "ray",
+)
+CURVE_COLUMNS = ("run_key", "task", "controller", "timestep", "mean_return")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReportInputs:
+    """What a report is made from.
+
+    Attributes:
+        dataset: the runs.
+        title: the report's title.
+        spec_text: the study spec (TOML), if known.
+        curves: learning curves (``run_key``, ``task``, ``controller``, ``timestep``,
+            ``mean_return``), if known.
+        study_dir: the study directory, for its ``bodies/`` figures and ``runs/`` (GIFs).
+    """
+
+    dataset: Dataset
+    title: str
+    spec_text: str | None = None
+    curves: pd.DataFrame | None = None
+    study_dir: Path | None = None
+
+    @classmethod
+    def from_study(cls, study_dir: Path) -> ReportInputs:
+        """Everything from a study directory (through ``morphcomp.store``)."""
+        from morphcomp.analysis import _study_store
+
+        study_dir = Path(study_dir)
+        store = _study_store()
+        return cls(
+            dataset=load_study_dataset(study_dir),
+            title=study_dir.resolve().name,
+            spec_text=store.load_spec_text(study_dir),
+            curves=store.load_eval_curves(study_dir),
+            study_dir=study_dir,
+        )
+
+    @classmethod
+    def from_csv(cls, path: Path, *, curves_csv: Path | None = None) -> ReportInputs:
+        """A dataset CSV, optionally with a learning-curves CSV."""
+        curves = None
+        if curves_csv is not None:
+            try:
+                curves = pd.read_csv(curves_csv)
+            except FileNotFoundError:
+                raise MorphcompError(f"no such learning-curves file: {curves_csv}") from None
+            except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+                raise MorphcompError(f"{curves_csv}: not a readable CSV ({err})") from None
+            missing = [c for c in CURVE_COLUMNS if c not in curves]
+            if missing:
+                raise MorphcompError(
+                    f"{curves_csv}: missing column(s) {', '.join(missing)}; learning curves need "
+                    f"{', '.join(CURVE_COLUMNS)}"
+                )
+        return cls(dataset=load_csv_dataset(path), title=Path(path).stem, curves=curves)
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    """What :func:`write_report` wrote.
+
+    Attributes:
+        directory: the report folder.
+        html: the self-contained HTML page.
+        markdown: the Markdown page (its images are files in ``figures/`` and ``best/``).
+        figures: every figure file written.
+        notes: what the report could not include, and why.
+    """
+
+    directory: Path
+    html: Path
+    markdown: Path
+    figures: tuple[Path, ...]
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def default_out_dir(path: Path) -> Path:
+    """``STUDY_DIR/report`` for a study, ``DATA-report`` beside a CSV."""
+    path = Path(path)
+    return path / "report" if path.is_dir() else path.with_name(f"{path.stem}-report")
+
+
+# --------------------------------------------------------------------------------------------------
+# A page written as Markdown and HTML at once
+
+
+class _Page:
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = out_dir
+        self.md: list[str] = []
+        self.html: list[str] = []
+
+    def heading(self, level: int, text: str, anchor: str = "") -> None:
+        self.md += [f"{'#' * level} {text}", ""]
+        ident = f' id="{anchor}"' if anchor else ""
+        self.html.append(f"<h{level}{ident}>{html.escape(text)}</h{level}>")
+
+    def paragraph(self, text: str) -> None:
+        self.md += [text, ""]
+        self.html.append(f"<p>{html.escape(text)}</p>")
+
+    def bullets(self, items: list[str]) -> None:
+        self.md += [*(f"- {item}" for item in items), ""]
+        self.html.append("<ul>" + "".join(f"<li>{html.escape(i)}</li>" for i in items) + "</ul>")
+
+    def pre(self, text: str) -> None:
+        self.md += ["```", text.rstrip(), "```", ""]
+        self.html.append(f"<pre>{html.escape(text.rstrip())}</pre>")
+
+    def table(self, header: list[str], rows: list[list[str]], row_classes: list[str] | None = None) -> None:
+        self.md.append("| " + " | ".join(header) + " |")
+        self.md.append("|" + "|".join("---" for _ in header) + "|")
+        self.md += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
+        self.md.append("")
+        classes = row_classes or [""] * len(rows)
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+        body = "".join(
+            (f'<tr class="{cls}">' if cls else "<tr>")
+            + "".join(f"<td{_NUM if _is_number(c) else ''}>{html.escape(c)}</td>" for c in row)
+            + "</tr>"
+            for row, cls in zip(rows, classes, strict=True)
+        )
+        self.html.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
+
+    def image(self, path: Path, caption: str, *, width: str = "100%") -> None:
+        """An image file inside the report folder: linked from Markdown, embedded in HTML."""
+        relative = path.relative_to(self.out_dir).as_posix()
+        self.md += [f"![{caption}]({relative})", "", f"*{caption}*", ""]
+        mime = {".png": "image/png", ".gif": "image/gif", ".svg": "image/svg+xml"}[path.suffix]
+        data = base64.b64encode(path.read_bytes()).decode("ascii")
+        self.html.append(
+            f'<figure><img style="max-width:{width}" alt="{html.escape(caption)}" '
+            f'src="data:{mime};base64,{data}"><figcaption>{html.escape(caption)}</figcaption></figure>'
+        )
+
+
+_NUM = ' class="num"'
+_NUMBER = re.compile(r"^(-|[-+<]?[\d.]+(e[-+]?\d+)?|\[[-\d.e+, ]+\]|[-+]?[\d.]+(e[-+]?\d+)? \[\d+\])$")
+
+
+def _is_number(cell: str) -> bool:
+    """Whether a table cell is a number (or a CI, or "x [n]"), to be right-aligned."""
+    return bool(_NUMBER.match(cell))
+
+
+_CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; max-width: 1180px;
+       margin: 2em auto; padding: 0 1em; color: #1a1a1a; line-height: 1.45; }
+h1 { border-bottom: 2px solid #333; padding-bottom: .2em; }
+h2 { border-bottom: 1px solid #bbb; padding-bottom: .15em; margin-top: 2em; }
+table { border-collapse: collapse; margin: .8em 0; font-size: .92em; }
+th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+thead { background: #f0f0f0; }
+tr.paper td { color: #666; font-style: italic; background: #fafafa; }
+pre { background: #f6f6f6; padding: .8em; overflow-x: auto; font-size: .85em; }
+figure { margin: 1em 0; }
+figure img { height: auto; border: 1px solid #eee; }
+figcaption { color: #555; font-size: .9em; }
+.warn { color: #8a4b00; }
+"""
+
+
+# --------------------------------------------------------------------------------------------------
+# Sections
+
+
+def _fmt(value: float | None, spec: str = ".6f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _fmt_p(value: float | None) -> str:
+    if value is None:
+        return "-"
+    return "<1e-16" if value < 1e-16 else f"{value:.3g}"
+
+
+def _versions() -> list[list[str]]:
+    rows = [["python", platform.python_version()], ["morphcomp", __version__]]
+    for name in VERSION_PACKAGES:
+        try:
+            rows.append([name, importlib.metadata.version(name)])
+        except importlib.metadata.PackageNotFoundError:
+            rows.append([name, "not installed"])
+    rows.append(["platform", platform.platform()])
+    return rows
+
+
+def _regression_section(page: _Page, analysis: Analysis) -> None:
+    page.heading(2, "Regression: fitness on morphological and control complexity", "regression")
+    page.paragraph(
+        f"Ordinary least squares per task, {model_formula(analysis.x2, analysis.interaction)} "
+        "(x1 = composite morphological complexity, x2 = control complexity). Each task's row is "
+        "followed by the paper's (Table 2; the paper gives no standard errors or N)."
+    )
+    betas = [f"β{i}" for i in range(4 if analysis.interaction else 3)]
+    header = ["Task", "source", *betas, "R²", "adj. R²", "N"]
+    rows, classes = [], []
+    for task, fit in analysis.regression.items():
+        values = [_fmt(v) for v in (fit.params or [None] * len(betas))]
+        rows.append([task, "this study", *values, _fmt(fit.r2), _fmt(fit.r2_adj), str(fit.n)])
+        classes.append("")
+        row = paper_row(task)
+        if row is not None:
+            paper = [f"{row.beta0:.6f}", f"{row.beta1:.6f}", f"{row.beta2:.6f}"]
+            rows.append([task, "paper", *paper, *["-"] * (len(betas) - 3), f"{row.r2:.6f}", "-", "-"])
+            classes.append("paper")
+    page.table(header, rows, classes)
+    for task, fit in analysis.regression.items():
+        page.heading(3, f"{task}: coefficients")
+        _fit_table(page, fit)
+
+
+def _fit_table(page: _Page, fit: OlsFit) -> None:
+    if fit.ok:
+        assert fit.params is not None and fit.se is not None and fit.ci95 is not None
+        assert fit.p is not None and fit.standardized is not None
+        rows = [
+            [
+                f"β{i} {term}",
+                f"{fit.params[i]:.6f}",
+                _fmt(fit.se[i], ".4g"),
+                f"[{_fmt(fit.ci95[i][0], '.4g')}, {_fmt(fit.ci95[i][1], '.4g')}]",
+                _fmt_p(fit.p[i]),
+                _fmt(fit.standardized[i], ".3f"),
+            ]
+            for i, term in enumerate(fit.terms)
+        ]
+        page.table(["term", "coefficient", "SE", "95% CI", "p", "standardised"], rows)
+        page.paragraph(f"R² = {_fmt(fit.r2, '.4f')}, adjusted R² = {_fmt(fit.r2_adj, '.4f')}, N = {fit.n}.")
+    if fit.warnings:
+        page.bullets([("Warning: " if fit.ok else "Not estimated: ") + w for w in fit.warnings])
+
+
+def _sensitivity_section(page: _Page, analysis: Analysis, figures: dict[str, Path]) -> None:
+    page.heading(2, "Sensitivity to each morphology metric", "sensitivity")
+    if not analysis.sensitivity:
+        page.paragraph(
+            "Not available: the dataset has no normalised metric columns (*_norm), so runs cannot be "
+            "grouped by metric level."
+        )
+        return
+    page.paragraph(
+        "Per task: log2 FLOPs (left) and fitness (right) at each level of each metric (the MAP-Elites "
+        "bin of the body). The table gives the median fitness [runs] per level and the Kruskal-Wallis "
+        "p-value for any difference between levels. The per-metric regression fits fitness on the four "
+        "normalised metrics plus log2 FLOPs; its standardised coefficients put each metric's "
+        "contribution on one scale."
+    )
+    for task, sens in analysis.sensitivity.items():
+        page.heading(3, task)
+        if task in figures:
+            page.image(figures[task], f"{task}: log2 FLOPs and fitness by metric level")
+        levels = sorted({level for m in sens.metrics for level in m.levels})
+        rows = []
+        for m in sens.metrics:
+            by_level = {lv: f"{s.median:.4g} [{s.n}]" for lv, s in zip(m.levels, m.fitness, strict=True)}
+            rows.append(
+                [
+                    m.metric,
+                    *(by_level.get(lv, "-") for lv in levels),
+                    _fmt_p(m.fitness_p),
+                    _fmt_p(m.log2_flops_p),
+                ]
+            )
+        page.table(
+            [
+                "metric",
+                *(f"level {lv}: median fitness [runs]" for lv in levels),
+                "p (fitness)",
+                "p (log2 FLOPs)",
+            ],
+            rows,
+        )
+        page.paragraph("Per-metric regression: fitness ~ the four normalised metrics + log2_flops.")
+        _fit_table(page, sens.metric_regression)
+
+
+def _best_runs(dataset: Dataset) -> dict[str, pd.Series]:
+    frame = dataset.frame
+    return {task: frame.loc[frame[frame["task"] == task]["fitness"].idxmax()] for task in dataset.tasks}
+
+
+def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> str | None:
+    """Renders the run's GIF; returns None on success, or why there is none."""
+    if study_dir is None:
+        return "no GIF: the report was made from a CSV dataset, without the study's runs"
+    if run_key is None:
+        return "no GIF: the dataset has no run_key column"
+    run_dir = study_dir / "runs" / run_key
+    if not run_dir.is_dir():
+        return f"no GIF: the run folder {run_dir} is missing"
+    try:
+        from morphcomp.control.render import render_gif
+    except ImportError as err:
+        return f"no GIF: the renderer morphcomp.control.render is not available ({err})"
+    try:
+        render_gif(run_dir, out_path)
+    except Exception as err:  # a renderer failure must not cost the whole report; it is reported instead
+        return f"no GIF: rendering failed ({type(err).__name__}: {err})"
+    if not out_path.is_file() or out_path.stat().st_size == 0:
+        return "no GIF: the renderer wrote no file"
+    return None
+
+
+def _best_section(
+    page: _Page, inputs: ReportInputs, out_dir: Path, render_gifs: bool
+) -> tuple[list[Path], list[str]]:
+    from morphcomp.body import Body, InvalidBodyError
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import body_figure
+
+    page.heading(2, "Best robot per task", "best")
+    best = _best_runs(inputs.dataset)
+    columns = [
+        c
+        for c in ("controller", "seed", "composite", "log2_flops", "body", "run_key")
+        if c in inputs.dataset.frame
+    ]
+    page.table(
+        ["task", "fitness", *columns],
+        [[task, f"{row['fitness']:.6g}", *(_cell(row[c]) for c in columns)] for task, row in best.items()],
+    )
+    page.paragraph(
+        "Bodies are drawn in EvoGym's colours: white empty, black rigid, grey soft, orange horizontal "
+        "actuator, blue vertical actuator."
+    )
+    written, notes = [], []
+    for task, row in tqdm(best.items(), desc="best robots", unit="task", disable=None):
+        slug = _slug(task)
+        if "body" in row and isinstance(row["body"], str):
+            try:
+                grid = Body.from_text(row["body"]).grid
+            except InvalidBodyError as err:
+                notes.append(f"{task}: the best run's body text is not a valid body ({err})")
+            else:
+                written += save_figure(
+                    body_figure(grid, title=f"{task}: best body"), out_dir / "best" / f"{slug}-body.png"
+                )
+                page.image(written[-1], f"{task}: best body (fitness {row['fitness']:.4g})", width="260px")
+        gif = out_dir / "best" / f"{slug}.gif"
+        reason = (
+            _render_gif(inputs.study_dir, row.get("run_key"), gif)
+            if render_gifs
+            else "no GIF: rendering was turned off"
+        )
+        if reason is None:
+            written.append(gif)
+            page.image(gif, f"{task}: the best robot's controller in action")
+        else:
+            notes.append(f"{task}: {reason}")
+            page.paragraph(f"{task}: {reason}.")
+    return written, notes
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float | np.floating):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _slug(task: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in task)
+
+
+def _caveats(analysis: Analysis) -> list[str]:
+    items = [
+        "Fitness is the best evaluation mean return seen during training: the maximum of several noisy "
+        "evaluations, so it is biased upward, more so for runs evaluated more often.",
+        "Standard errors, confidence intervals and p-values assume independent errors of equal variance. "
+        "Runs that share a body or a controller are not independent, so the intervals are likely too narrow.",
+    ]
+    for task, fit in analysis.regression.items():
+        task_frame = analysis.dataset.task_frame(task)
+        parts = [f"{task}: N = {fit.n} runs"]
+        if "body_key" in task_frame:
+            parts.append(f"{task_frame['body_key'].nunique()} bodies")
+        if "controller" in task_frame:
+            parts.append(f"{task_frame['controller'].nunique()} controller sizes")
+        if {"body_key", "controller", "seed"} <= set(task_frame):
+            per_pair = task_frame.groupby(["body_key", "controller"])["seed"].nunique()
+            seeds = (
+                f"{per_pair.min()}"
+                if per_pair.min() == per_pair.max()
+                else f"{per_pair.min()}-{per_pair.max()}"
+            )
+            parts.append(f"{seeds} seed(s) per body and controller")
+        text = ", ".join(parts) + "."
+        if fit.ok and fit.r2 is not None:
+            text += f" The plane explains {100 * fit.r2:.1f}% of the variance in fitness (R² = {fit.r2:.3f})"
+            text += "; most of it is left unexplained." if fit.r2 < 0.5 else "."
+        elif not fit.ok:
+            text += " No regression was fitted: " + "; ".join(fit.warnings) + "."
+        if {"body_key", "controller", "seed"} <= set(task_frame) and per_pair.max() == 1:
+            text += (
+                " Each body-controller pair was trained once, so the run-to-run variance of RL is part of the "
+                "residual and cannot be separated from the effects."
+            )
+        x2 = task_frame[analysis.x2].to_numpy(float)
+        x1 = task_frame["composite"].to_numpy(float)
+        if len(x1) > 2 and np.ptp(x1) > 0 and np.ptp(x2) > 0:
+            r = float(np.corrcoef(x1, x2)[0, 1])
+            if abs(r) >= 0.3:
+                text += (
+                    f" Composite and {analysis.x2} are correlated (r = {r:.2f}): the controller's FLOPs grow with "
+                    "the body's observation and action sizes, so β1 and β2 are partly confounded."
+                )
+        items.append(text)
+    items.append(
+        "The paper's table has no N, seeds or standard errors, and its text quotes composite values of 1.0-1.5 "
+        "although it defines the composite as a mean of normalised metrics (0-1 here); its β1 may be on "
+        "another scale, so compare signs and R² before magnitudes."
+    )
+    items += [f"Data: {note}." for note in analysis.dataset.notes]
+    return items
+
+
+# --------------------------------------------------------------------------------------------------
+# The report
+
+
+def _prepare_out_dir(out_dir: Path) -> None:
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise MorphcompError(f"{out_dir} exists and is not a folder; choose another --out")
+        if any(out_dir.iterdir()) and not (out_dir / MARKER).is_file():
+            raise MorphcompError(
+                f"{out_dir} exists and is not a morphcomp report folder; choose another --out or remove it"
+            )
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+
+
+def _swap_into_place(tmp: Path, out_dir: Path) -> None:
+    old = None
+    if out_dir.exists():
+        old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old."))
+        os.replace(out_dir, old / "report")
+    os.replace(tmp, out_dir)
+    if old is not None:
+        shutil.rmtree(old)
+
+
+def write_report(
+    inputs: ReportInputs,
+    out_dir: Path,
+    *,
+    x2: X2Column = "log2_flops",
+    interaction: bool = False,
+    render_gifs: bool = True,
+) -> ReportFiles:
+    """Analyses ``inputs`` and writes ``report.html``, ``report.md`` and their figures to ``out_dir``.
+
+    Args:
+        inputs: the dataset and whatever else is known about the study.
+        out_dir: the report folder; an existing one is replaced only if it is a previous report.
+        x2: the control-complexity regressor.
+        interaction: whether to add the composite·x2 term.
+        render_gifs: whether to try to render the best robots' GIFs.
+
+    Raises:
+        MorphcompError: ``out_dir`` exists and is not a report folder.
+    """
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import learning_curves_figure, sensitivity_figure, tradeoff_figure
+
+    out_dir = Path(out_dir)
+    _prepare_out_dir(out_dir)
+    analysis = analyze(inputs.dataset, x2=x2, interaction=interaction)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp."))
+    # mkdtemp makes the folder private; a report is meant to be shared like any folder the user makes.
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
+    try:
+        page = _Page(tmp)
+        written: list[Path] = []
+        notes: list[str] = []
+        dataset = inputs.dataset
+        figures = tmp / "figures"
+
+        page.heading(1, f"morphcomp report: {inputs.title}")
+        page.paragraph(
+            f"Generated {datetime.now(UTC):%Y-%m-%d %H:%M UTC} by morphcomp {__version__} from "
+            f"{dataset.source}: {len(dataset.frame)} runs in {len(dataset.tasks)} task(s) "
+            f"({', '.join(dataset.tasks)})."
+        )
+        for note in dataset.notes:
+            page.paragraph(f"Note: {note}.")
+
+        page.heading(2, "Study spec", "spec")
+        if inputs.spec_text:
+            page.pre(inputs.spec_text)
+        else:
+            page.paragraph("No study spec: the report was made from a CSV dataset.")
+
+        _regression_section(page, analysis)
+
+        page.heading(2, "Trade-off between morphological and control complexity", "tradeoff")
+        page.paragraph(
+            "Each point is a run: composite morphological complexity (x) against control complexity (y), "
+            "coloured by fitness. The filled contour is the fitted plane on the same colour scale; white "
+            "lines are lines of equal predicted fitness."
+        )
+        for task in tqdm(dataset.tasks, desc="trade-off figures", unit="task", disable=None):
+            paths = save_figure(
+                tradeoff_figure(dataset.task_frame(task), analysis.regression[task], task=task, x2=x2),
+                figures / f"tradeoff-{_slug(task)}.png",
+                formats=("png", "svg"),
+            )
+            written += paths
+            page.image(paths[0], f"{task}: trade-off scatter over the fitted plane", width="780px")
+
+        sensitivity_figures = {}
+        if analysis.sensitivity:
+            for task in tqdm(dataset.tasks, desc="sensitivity figures", unit="task", disable=None):
+                paths = save_figure(
+                    sensitivity_figure(dataset.task_frame(task), task=task),
+                    figures / f"sensitivity-{_slug(task)}.png",
+                    formats=("png", "svg"),
+                )
+                written += paths
+                sensitivity_figures[task] = paths[0]
+        _sensitivity_section(page, analysis, sensitivity_figures)
+
+        page.heading(2, "Learning curves", "curves")
+        if inputs.curves is not None and len(inputs.curves):
+            paths = save_figure(
+                learning_curves_figure(
+                    inputs.curves, tasks=[t for t in dataset.tasks if t in set(inputs.curves["task"])]
+                ),
+                figures / "learning-curves.png",
+                formats=("png", "svg"),
+            )
+            written += paths
+            page.image(
+                paths[0],
+                "Evaluation return during training, every run (thin) and per-controller median (bold)",
+            )
+        else:
+            page.paragraph("No learning curves: none were given with the dataset.")
+            notes.append("no learning curves were given")
+
+        page.heading(2, "MAP-Elites archive", "archive")
+        bodies = inputs.study_dir / "bodies" if inputs.study_dir is not None else None
+        shown = False
+        for name, caption in (("archive.png", "MAP-Elites archive"), ("gallery.png", "Body gallery")):
+            if bodies is not None and (bodies / name).is_file():
+                target = figures / f"map-elites-{name}"
+                shutil.copyfile(bodies / name, target)
+                written.append(target)
+                page.image(target, caption)
+                shown = True
+        if not shown:
+            where = (
+                "the study has no bodies/archive.png or gallery.png"
+                if bodies
+                else "the report was made from a CSV"
+            )
+            page.paragraph(f"No archive figures: {where}.")
+
+        best_files, best_notes = _best_section(page, inputs, tmp, render_gifs)
+        written += best_files
+        notes += best_notes
+
+        page.heading(2, "Caveats", "caveats")
+        page.bullets(_caveats(analysis))
+
+        page.heading(2, "Software versions", "versions")
+        page.table(["package", "version"], _versions())
+
+        markdown = "\n".join(page.md).rstrip() + "\n"
+        document = (
+            '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+            f"<title>{html.escape('morphcomp report: ' + inputs.title)}</title><style>{_CSS}</style></head>"
+            "<body>\n" + "\n".join(page.html) + "\n</body></html>\n"
+        )
+        atomic_write_text(tmp / "report.md", markdown)
+        atomic_write_text(tmp / "report.html", document)
+        atomic_write_text(
+            tmp / MARKER, "This folder is a morphcomp report; `morphcomp report` replaces it.\n"
+        )
+        _swap_into_place(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    moved = [out_dir / p.relative_to(tmp) for p in written]
+    return ReportFiles(
+        directory=out_dir,
+        html=out_dir / "report.html",
+        markdown=out_dir / "report.md",
+        figures=tuple(moved),
+        notes=tuple(notes),
+    )
