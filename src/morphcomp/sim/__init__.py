@@ -1,0 +1,11 @@
+"""A batched re-implementation of EvoGym 2.0.0's physics and three of its tasks.
+
+Layers, each checked against real EvoGym in ``tests/test_sim_*.py`` (see ``docs/simulator.md``):
+
+- :mod:`morphcomp.sim.model`: voxel bodies and terrains to point masses and springs, placed as
+  EvoGym places them.
+- :mod:`morphcomp.sim.tasks`: the worlds and constants of Walker-v0, BidirectionalWalker-v0 and
+  ObstacleTraverser-v1.
+- :mod:`morphcomp.sim.reference`: a plain NumPy reference of one substep, one env step and the
+  three tasks' observations and rewards, for one robot: the oracle for the batched code.
+"""

@@ -1,0 +1,103 @@
+"""morphcomp.sim.reference: the NumPy reference physics and tasks, stepped against EvoGym 2.0.0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from morphcomp.sim.reference import ReferenceEnv, ReferenceSim, rigid_waves
+from morphcomp.sim.tasks import task_world
+from tests.sim_helpers import (
+    action_sequence,
+    evogym_goals,
+    evogym_robot_pos,
+    grid_of,
+    make_evogym,
+    random_bodies,
+)
+
+WALKER_BODIES = {
+    "full 5x5": grid_of("33333/33333/33333/33333/33333"),
+    "ring with a pinch": grid_of("333/303/330"),
+    "hollow rigid": grid_of("11111/13331/12221/14441/11111"),
+    "row": grid_of("34121"),
+    **{f"random {i}": grid for i, grid in enumerate(random_bodies(3, seed=11))},
+}
+
+
+def _run_both(task: str, grid: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """Steps EvoGym and the reference side by side; returns per-step position errors (m), rewards, obs errors."""
+    env, _ = make_evogym(task, grid)
+    try:
+        ours = ReferenceEnv(task, grid, goals=evogym_goals(env))
+        ours.reset()
+        n = ours.sim.n
+        pos_err, obs_err, rewards, ours_rewards = [], [], [], []
+        for action in actions:
+            obs, reward, terminated, _, _ = env.step(action.copy())
+            our_obs, our_reward, our_done = ours.step(action)
+            assert our_done == terminated
+            pos_err.append(np.abs(evogym_robot_pos(env, n) - ours.state.pos).max())
+            obs_err.append(np.abs(obs - our_obs).max())
+            rewards.append(reward)
+            ours_rewards.append(our_reward)
+    finally:
+        env.close()
+    return {
+        "pos": np.array(pos_err),
+        "obs": np.array(obs_err),
+        "reward": np.abs(np.array(rewards) - np.array(ours_rewards)),
+    }
+
+
+@pytest.mark.parametrize("kind", ["random", "sinusoid"])
+@pytest.mark.parametrize("name", list(WALKER_BODIES))
+def test_walker_parity(name: str, kind: str) -> None:
+    # Acceptance: positions within 1e-8 m after 1 env step and 1e-4 m after 100; rewards of the
+    # first 10 steps to 1e-8.
+    grid = WALKER_BODIES[name]
+    n_act = ReferenceSim(task_world("Walker-v0", grid)).n_actuators
+    errors = _run_both("Walker-v0", grid, action_sequence(kind, n_act, 100, seed=3))
+    assert errors["pos"][0] <= 1e-8
+    assert errors["pos"][99] <= 1e-4
+    assert errors["reward"][:10].max() <= 1e-8
+    # Observed: at most ~1e-12 m after 100 steps (rounding order only); keep a margin below 1e-8.
+    assert errors["pos"].max() <= 1e-8
+    assert errors["obs"].max() <= 1e-8
+
+
+@pytest.mark.parametrize("task", ["BidirectionalWalker-v0", "ObstacleTraverser-v1"])
+@pytest.mark.parametrize("name", ["full 5x5", "ring with a pinch", "random 0"])
+def test_other_tasks_parity(task: str, name: str) -> None:
+    grid = WALKER_BODIES[name]
+    n_act = ReferenceSim(task_world(task, grid)).n_actuators
+    errors = _run_both(task, grid, action_sequence("sinusoid", n_act, 100, seed=5))
+    assert errors["pos"][0] <= 1e-8
+    assert errors["pos"][99] <= 1e-4
+    assert errors["reward"][:10].max() <= 1e-8
+    assert errors["obs"].max() <= 1e-8
+
+
+def test_rigid_waves_keep_evogym_order() -> None:
+    world = task_world("Walker-v0", grid_of("11111/13331/12221/14441/11111"))
+    waves = rigid_waves(world)
+    robot = world.robot
+    sides = robot.voxel_edges[robot.voxel_type == 1].reshape(-1)
+    assert sum(w.size for w in waves) == sides.size
+    for wave in waves:  # no two entries of a wave share a point
+        ends = np.concatenate([robot.edge_a[wave], robot.edge_b[wave]])
+        assert np.unique(ends).size == ends.size
+    # Every point sees its updates in the sequential order.
+    order = {int(p): [] for p in range(robot.n_points)}
+    for w, wave in enumerate(waves):
+        for e in wave:
+            order[int(robot.edge_a[e])].append(w)
+            order[int(robot.edge_b[e])].append(w)
+    assert all(seq == sorted(seq) for seq in order.values())
+
+
+def test_goals_are_required_for_bidirectional_walker_only() -> None:
+    with pytest.raises(ValueError, match="goals"):
+        ReferenceEnv("BidirectionalWalker-v0", grid_of("3"))
+    with pytest.raises(ValueError, match="goals"):
+        ReferenceEnv("Walker-v0", grid_of("3"), goals=[30])
