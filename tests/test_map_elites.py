@@ -131,10 +131,12 @@ def test_sampling_matches_evogym_sample_robot() -> None:
     assert ks_2samp(theirs["voxels"], mine["voxels"]).pvalue > 1e-4
 
 
-def test_sampling_gives_up_with_a_clear_error_when_valid_bodies_are_too_rare(monkeypatch) -> None:
-    monkeypatch.setattr("morphcomp.map_elites.MAX_DRAWS_PER_BODY", 1)
-    with pytest.raises(MorphcompError, match="cannot sample valid 9x9 bodies"):
-        sample_bodies(np.random.default_rng(0), 1000, (9, 9))
+def test_sampling_gives_up_with_a_clear_error_when_valid_bodies_are_too_rare() -> None:
+    # 1 in ~1400 random 12x12 grids is valid: a million bodies would need ~2e11 voxel draws.
+    with pytest.raises(MorphcompError, match="cannot sample 1,000,000 valid 12x12 bodies"):
+        sample_bodies(np.random.default_rng(0), 1_000_000, (12, 12))
+    with pytest.raises(MorphcompError, match="only 0 of"):
+        sample_bodies(np.random.default_rng(0), 10, (20, 20))
 
 
 def test_mutation_gives_valid_children_that_differ_from_their_parents() -> None:

@@ -43,8 +43,10 @@ SAMPLE_PD = np.array([0.6, 0.2, 0.2, 0.2, 0.2]) / 1.4
 # GA gives up after 50 tries too. A child that never succeeds is dropped (counted in n_failed).
 MUTATION_TRIES = 50
 
-# sample_bodies gives up (rather than loop forever, as EvoGym does) after this many draws per body.
-MAX_DRAWS_PER_BODY = 100_000
+# sample_bodies gives up, rather than loop for hours as EvoGym's sample_robot would, when the acceptance
+# rate seen after SAMPLING_PROBE draws says that more than this many voxels would have to be drawn.
+SAMPLING_PROBE = 20_000
+MAX_SAMPLED_VOXELS = 5_000_000_000
 
 # ndimage.label over a (B, H, W) stack with 4-connectivity inside each grid and none across grids.
 _PLANE_FOUR_NEIGHBOURS = np.zeros((3, 3, 3), dtype=bool)
@@ -246,22 +248,25 @@ def sample_bodies(rng: np.random.Generator, n: int, shape: tuple[int, int]) -> n
         MorphcompError: when valid bodies of this shape are too rare to sample (large grids).
     """
     height, width = parse_grid(shape)
+    voxels = height * width
     kept: list[np.ndarray] = []
     n_kept = n_drawn = 0
     while n_kept < n:
         # Draw enough for the rest at the acceptance rate seen so far, within ~4M voxels a batch.
         rate = max(n_kept / n_drawn, 1e-4) if n_drawn else 0.1
-        batch = int(min(max((n - n_kept) / rate * 1.1, 256), max(4_000_000 // (height * width), 256)))
+        batch = int(min(max((n - n_kept) / rate * 1.1, 256), max(4_000_000 // voxels, 256)))
         grids = _draw_codes(rng, (batch, height, width))
         valid = grids[is_valid(grids)]
         kept.append(valid)
         n_kept += len(valid)
         n_drawn += batch
-        if n_drawn > MAX_DRAWS_PER_BODY * max(n, 1) and n_kept < n:
-            raise MorphcompError(
-                f"cannot sample valid {height}x{width} bodies: {n_kept} of {n_drawn:,} random grids were "
-                "connected with an actuator; use a smaller grid"
-            )
+        if n_kept < n and n_drawn >= SAMPLING_PROBE:
+            rate = n_kept / n_drawn
+            if rate == 0 or (n - n_kept) / rate * voxels > MAX_SAMPLED_VOXELS:
+                raise MorphcompError(
+                    f"cannot sample {n:,} valid {height}x{width} bodies: only {n_kept} of {n_drawn:,} random "
+                    "grids were connected with an actuator; use a smaller grid or fewer bodies"
+                )
     return np.concatenate(kept)[:n] if kept else np.zeros((0, height, width), dtype=np.int8)
 
 
@@ -482,8 +487,14 @@ class Archive:
             if target.exists():
                 retired = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
                 os.replace(target, retired / "archive")
-                os.replace(staging, target)
-                shutil.rmtree(retired, ignore_errors=True)
+                try:
+                    os.replace(staging, target)
+                except OSError:
+                    os.replace(retired / "archive", target)  # put the previous archive back
+                    raise
+                finally:
+                    if target.exists():
+                        shutil.rmtree(retired, ignore_errors=True)
             else:
                 os.replace(staging, target)
         finally:
@@ -507,6 +518,8 @@ class Archive:
             edges = {name: np.array(data["edges"][name], dtype=float) for name in METRIC_NAMES}
             records = data["elites"]
             n_evaluated, n_failed = int(data["n_evaluated"]), int(data.get("n_failed", 0))
+        except MorphcompError as err:
+            raise MorphcompError(f"{path}: {err}") from None
         except OSError as err:
             raise MorphcompError(f"{path}: cannot read the archive ({err.strerror or err})") from None
         except (ValueError, KeyError, TypeError) as err:
@@ -579,7 +592,8 @@ def run_map_elites(config: MapElitesConfig, *, progress: bool = True) -> Archive
     """
     reference_rng, rng = _streams(config.seed)
     edges = compute_edges(config, reference_rng)
-    store = _Store(config.per_cell, config.n_cells * config.per_cell, config.grid)
+    capacity = min(config.n_cells * config.per_cell, config.population * (config.generations + 1))
+    store = _Store(config.per_cell, capacity, config.grid)
 
     def offer(grids: np.ndarray) -> None:
         store.offer(grids, cells_of(normalized_matrix(grids), edges))

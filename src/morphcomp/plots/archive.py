@@ -108,7 +108,11 @@ def plot_archive(archive: Archive, path: Path, formats: tuple[str, ...] = ("png"
     with np.errstate(invalid="ignore"):
         composite = np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
-    figure, ax = plt.subplots(figsize=(1.0 + 0.62 * side, 0.8 + 0.55 * side), layout="constrained")
+    # About 0.6 inch a cell, widened for few levels so the labels fit (at least 6 inches) and shrunk
+    # for many so the figure stays printable (at most ~16 inches).
+    inches = max(min(0.62, 16 / side), 6 / side)
+    annotate = side <= 16
+    figure, ax = plt.subplots(figsize=(1.0 + inches * side, 0.8 + 0.9 * inches * side), layout="constrained")
     ax.add_patch(
         Rectangle(
             (0, 0), side, side, facecolor="white", edgecolor=_EMPTY_HATCH, hatch="///", linewidth=0, zorder=0
@@ -127,18 +131,16 @@ def plot_archive(archive: Archive, path: Path, formats: tuple[str, ...] = ("png"
         zorder=1,
     )
     norm = image.norm
-    for row in range(side):
-        for col in range(side):
-            if count[row, col] == 0:
-                ax.text(
-                    col + 0.5, row + 0.5, "empty", ha="center", va="center", fontsize=5.5, color="#888888"
-                )
-                continue
-            text = f"{composite[row, col]:.3f}"
-            if archive.config.per_cell > 1:
-                text += f"\n×{count[row, col]}"
-            shade = "black" if norm(composite[row, col]) > 0.55 else "white"
-            ax.text(col + 0.5, row + 0.5, text, ha="center", va="center", fontsize=6.5, color=shade)
+    cells = [(row, col) for row in range(side) for col in range(side)] if annotate else []
+    for row, col in cells:
+        if count[row, col] == 0:
+            ax.text(col + 0.5, row + 0.5, "empty", ha="center", va="center", fontsize=5.5, color="#888888")
+            continue
+        text = f"{composite[row, col]:.3f}"
+        if archive.config.per_cell > 1:
+            text += f"\n×{count[row, col]}"
+        shade = "black" if norm(composite[row, col]) > 0.55 else "white"
+        ax.text(col + 0.5, row + 0.5, text, ha="center", va="center", fontsize=6.5, color=shade)
     for k in range(side + 1):
         ax.axhline(k, color="white", linewidth=0.5)
         ax.axvline(k, color="white", linewidth=0.5)
@@ -186,8 +188,8 @@ def plot_gallery(archive: Archive, path: Path, formats: tuple[str, ...] = ("png"
 
     levels = archive.config.levels
     height, width = archive.config.grid
-    # Each body gets a slot of (height + 2) x (width + 1) voxels: a gap to its left and its label above.
-    slot_w, slot_h = width + 1, height + 2
+    # Each body gets a slot of (height + 3) x (width + 1) voxels: its label above, a gap left and below.
+    slot_w, slot_h = width + 1, height + 3
     nested = archive.config.per_cell == 1
     if nested:
         columns = rows = levels * levels
@@ -203,7 +205,7 @@ def plot_gallery(archive: Archive, path: Path, formats: tuple[str, ...] = ("png"
     origins = [(col * slot_w + 1, row * slot_h + 2) for col, row in places]
     grids = [np.asarray(e.body.grid) for e in archive.elites]
 
-    scale = 0.16 * max(1.0, 5.0 / max(height, width))
+    scale = min(0.16 * max(1.0, 5.0 / max(height, width)), 30 / max(canvas_w, canvas_h))
     figure, ax = plt.subplots(figsize=(1.2 + canvas_w * scale, 1.4 + canvas_h * scale), layout="constrained")
     ax.imshow(
         _material_image(grids, origins, canvas_w, canvas_h),
