@@ -188,29 +188,43 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
         if len(frame) == 0:
             raise MorphcompError(f"{source}: no row has fitness, composite and FLOPs all filled in")
 
+    present_levels = [c for c in LEVEL_COLUMNS if c in frame]
+    for level in present_levels:
+        values = frame[level].dropna()
+        if (values < 0).any() or (values != values.round()).any():
+            raise MorphcompError(
+                f"{source}: column {level!r} must hold whole numbers >= 0 (the MAP-Elites bin)"
+            )
+    unbinned = frame[present_levels].isna().any(axis=1) if present_levels else None
     if all(column in frame for column in NORM_COLUMNS):
         if frame[list(NORM_COLUMNS)].isna().any().any():
             raise MorphcompError(
                 f"{source}: some *_norm metric values are missing; fill them in or drop the columns"
             )
-        derived_levels = []
-        for name, norm, level in zip(METRIC_NAMES, NORM_COLUMNS, LEVEL_COLUMNS, strict=True):
+        if unbinned is not None and unbinned.any():
+            # Mixing archive bins with derived levels would compare unlike groups, so all are derived.
+            notes.append(
+                f"{int(unbinned.sum())} of {len(frame)} rows have no MAP-Elites level (their bodies are not "
+                "from the archive): levels 0-2 of every metric derived at the tertiles of the normalised "
+                "metric over the bodies in this dataset, for all rows"
+            )
+            frame = frame.drop(columns=present_levels)
+        derived_levels = [
+            name for name, level in zip(METRIC_NAMES, LEVEL_COLUMNS, strict=True) if level not in frame
+        ]
+        for norm, level in zip(NORM_COLUMNS, LEVEL_COLUMNS, strict=True):
             if level not in frame:
                 frame[level] = _tertile_levels(frame, norm)
-                derived_levels.append(name)
-        if derived_levels:
+        if derived_levels and not (unbinned is not None and unbinned.any()):
             notes.append(
                 f"no level column for {', '.join(derived_levels)}: levels 0-2 derived at the tertiles of "
                 "the normalised metric over the bodies in this dataset, not the MAP-Elites bins"
             )
+    elif unbinned is not None and unbinned.any():
+        frame = frame.drop(columns=present_levels)
     for level in LEVEL_COLUMNS:
         if level in frame:
-            values = frame[level]
-            if values.isna().any() or (values < 0).any() or (values != values.round()).any():
-                raise MorphcompError(
-                    f"{source}: column {level!r} must hold whole numbers >= 0 (the MAP-Elites bin)"
-                )
-            frame[level] = values.astype(int)
+            frame[level] = frame[level].astype(int)
     return Dataset(frame=frame, source=source, notes=tuple(notes))
 
 
