@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from morphcomp.body import Body
+from morphcomp.commands.bodies import parse_edges
+from morphcomp.errors import MorphcompError
 from morphcomp.map_elites import MapElitesConfig, run_map_elites
 from morphcomp.metrics import METRIC_NAMES
 from tests.cli_helpers import assert_one_line_error, morphcomp
@@ -94,14 +96,15 @@ def test_options_reach_the_archive_and_fixed_edges_can_come_from_a_file(tmp_path
     assert result.returncode == 0, result.stderr
     assert json.loads((second / "archive.json").read_text())["edges"] == data["edges"]
 
-    third = tmp_path / "third"
+
+def test_edges_written_name_by_name() -> None:
     specs = [f"{name}={','.join(map(str, values))}" for name, values in FIXED.items()]
-    edge_args = [arg for spec in specs for arg in ("--edges", spec)]
-    result = morphcomp(
-        "bodies", "--out", str(third), "--bins", "fixed", *edge_args, "--generations", "5", "--no-progress"
-    )
-    assert result.returncode == 0, result.stderr
-    assert json.loads((third / "archive.json").read_text())["edges"] == FIXED
+    assert parse_edges(specs) == FIXED
+    assert parse_edges(["actuator-distribution=0.5, 0.7"]) == {"actuator_distribution": [0.5, 0.7]}
+    with pytest.raises(MorphcompError, match="symmetry is given twice"):
+        parse_edges(["symmetry=0.1,0.2", "symmetry=0.3,0.4"])
+    with pytest.raises(MorphcompError, match="expected NAME=E1,E2"):
+        parse_edges(["symmetry=", "connectivity=0.5,0.6"])
 
 
 @pytest.mark.parametrize(

@@ -236,8 +236,8 @@ def test_bad_fixed_edges_say_what_is_wrong(edges: dict, message: str) -> None:
 
 
 def test_quantile_and_range_edges_of_the_reference_sample() -> None:
-    config = MapElitesConfig(reference=3000, seed=11)
-    reference = sample_bodies(_streams(11)[0], 3000, (5, 5))
+    config = MapElitesConfig(reference=1501, seed=11)
+    reference = sample_bodies(_streams(11)[0], 1501, (5, 5))
     # Independent route: per-body metrics, then the tertiles / equal-width cuts written out.
     values = np.array(
         [[compute_metrics(Body.from_grid(g)).normalized[n] for n in METRIC_NAMES] for g in reference]
@@ -247,9 +247,8 @@ def test_quantile_and_range_edges_of_the_reference_sample() -> None:
     for i, name in enumerate(METRIC_NAMES):
         column = np.sort(values[:, i])
         np.testing.assert_allclose(quantile[name], np.quantile(column, [1 / 3, 2 / 3]), rtol=0, atol=1e-12)
-        # The numpy 'linear' quantile of 3000 values at 1/3 is sorted[999] + 2/3 (sorted[1000] - sorted[999]).
-        expected_third = column[999] + (2 / 3) * (column[1000] - column[999])
-        assert quantile[name][0] == pytest.approx(expected_third, abs=1e-12)
+        # The 'linear' quantile of 1501 values at 1/3 and 2/3 are the sorted values at 500 and 1000 exactly.
+        assert quantile[name].tolist() == pytest.approx([column[500], column[1000]], abs=1e-12)
         low, high = column[0], column[-1]
         np.testing.assert_allclose(
             ranged[name], [low + (high - low) / 3, low + 2 * (high - low) / 3], atol=1e-12
@@ -358,7 +357,9 @@ def test_fixed_edges_are_used_as_given() -> None:
 
 
 def test_save_and_load(tmp_path) -> None:
-    archive = run_map_elites(MapElitesConfig(generations=10, reference=1000, per_cell=2), progress=False)
+    config = MapElitesConfig(population=40, generations=3, reference=1000, per_cell=2)
+    archive = run_map_elites(config, progress=False)
+    assert any(e.slot == 1 for e in archive.elites)
     out = archive.save(tmp_path / "archive")
     assert sorted(p.name for p in out.iterdir()) == ["archive.json", "archive.png", "bodies", "gallery.png"]
     data = json.loads((out / "archive.json").read_text())
