@@ -14,7 +14,7 @@ from morphcomp.errors import MorphcompError
 from morphcomp.map_elites import MapElitesConfig, run_map_elites
 from morphcomp.metrics import METRIC_NAMES
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.test_map_elites import FIXED, cell_by_definition
+from tests.test_map_elites import FIXED, cell_by_definition, count_edges_below
 
 SUMMARY = re.compile(
     r"^coverage (\d+)/(\d+) cells \(([\d.]+)%\), (\d+) bodies, ([\d,]+) offspring evaluated "
@@ -50,6 +50,9 @@ def test_default_run_writes_the_archive_and_reports_it(tmp_path) -> None:
         body = Body.load(out / "bodies" / f"{'-'.join(map(str, record['cell']))}.json")
         assert record["grid"] == body.grid.tolist()
         assert list(cell_by_definition(body, edges)) == record["cell"]
+        # The acceptance criterion read off the file alone: stored metrics + stored edges -> cell.
+        stored = record["metrics"]["normalized"]
+        assert [count_edges_below(stored[n], data["edges"][n]) for n in METRIC_NAMES] == record["cell"]
     # The same seed in another process gives the same bytes.
     expected = json.dumps(run_map_elites(MapElitesConfig(), progress=False).to_json(), indent=1) + "\n"
     assert (out / "archive.json").read_text() == expected
@@ -119,7 +122,7 @@ def test_edges_written_name_by_name() -> None:
         (["--bins", "fixed", "--edges", "sym=0.6,0.7"], ["unknown metric 'sym'"]),
         (["--bins", "fixed", "--edges", "missing.json"], ["no such file"]),
         (["--levels", "0"], ["levels", ">= 1"]),
-        (["--grid", "1x1", "--reference", "50"], ["not strictly increasing", "fewer levels"]),
+        (["--grid", "1x1", "--reference", "50"], ["empty or coinciding bins", "fewer levels"]),
     ],
 )
 def test_bad_options_give_one_line(tmp_path, args: list[str], needles: list[str]) -> None:

@@ -255,9 +255,14 @@ def test_quantile_and_range_edges_of_the_reference_sample() -> None:
         )
 
 
-def test_edges_that_coincide_are_an_error() -> None:
-    with pytest.raises(MorphcompError, match="not strictly increasing"):
-        compute_edges(MapElitesConfig(grid=(1, 1), reference=100))
+@pytest.mark.parametrize("levels", [2, 3])
+@pytest.mark.parametrize("bins", ["quantile", "range"])
+def test_edges_that_leave_a_bin_empty_are_an_error(levels: int, bins: str) -> None:
+    # Every valid 1x1 body is one actuator: heterogeneity is 0 for all of them. Three levels give two
+    # equal edges; two give one edge at 0, below which no body can ever fall.
+    with pytest.raises(MorphcompError, match="heterogeneity give empty or coinciding bins"):
+        compute_edges(MapElitesConfig(grid=(1, 1), levels=levels, bins=bins, reference=100))  # type: ignore[arg-type]
+    assert compute_edges(MapElitesConfig(grid=(1, 1), levels=1, reference=100))["symmetry"].size == 0
 
 
 # --- the run ----------------------------------------------------------------------------------------

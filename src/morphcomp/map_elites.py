@@ -334,12 +334,17 @@ def compute_edges(config: MapElitesConfig, rng: np.random.Generator | None = Non
         column = features[:, i]
         if config.bins == "quantile":
             cut = np.quantile(column, fractions)
+            # Each quantile bin must hold part of the sample; it does not when one value covers more
+            # than a level's share of it (the edges then coincide, or one sits at the minimum).
+            counts = np.bincount(bin_index(column, cut), minlength=config.levels)
+            degenerate = bool(np.any(np.diff(cut) <= 0) or not counts.all())
         else:
             low, high = column.min(), column.max()
             cut = low + (high - low) * fractions
-        if np.any(np.diff(cut) <= 0) or (config.bins == "range" and config.levels > 1 and high <= low):
+            degenerate = high <= low
+        if config.levels > 1 and degenerate:
             raise MorphcompError(
-                f"{config.bins} edges of {name} are not strictly increasing ({cut.tolist()}): "
+                f"{config.bins} edges of {name} give empty or coinciding bins ({cut.tolist()}): "
                 f"{len(np.unique(column))} distinct values in {config.reference} reference bodies of "
                 f"{config.grid[0]}x{config.grid[1]}; use fewer levels, another --bins or fixed --edges"
             )
