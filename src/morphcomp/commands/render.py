@@ -15,7 +15,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--which", choices=("best", "final"), default="best", help="policy at the best evaluation or the end"
     )
     parser.add_argument("--every", type=int, default=5, help="one frame every N env steps (default 5)")
-    parser.add_argument("--fps", type=float, default=30.0, help="GIF frames per second (default 30)")
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=25.0,
+        help="GIF frames per second (default 25; GIF stores whole centiseconds)",
+    )
     parser.add_argument("--width", type=int, default=600, help="image width in pixels (default 600)")
     parser.add_argument("--height", type=int, default=300, help="image height in pixels (default 300)")
     parser.set_defaults(run=run)

@@ -92,7 +92,7 @@ def render_gif(
     *,
     which: str = "best",
     every: int = 5,
-    fps: float = 30.0,
+    fps: float = 25.0,
     width: int = 600,
     height: int = 300,
 ) -> Rendered:

@@ -238,7 +238,9 @@ def _make_callback(
             if self.model.num_timesteps - self.shown >= 100:
                 self.bar.update(self.model.num_timesteps - self.shown)
                 self.shown = self.model.num_timesteps
-            if self.model.num_timesteps >= self.next_eval:
+            # The evaluation at the end of training is made after learn() returns, on the final
+            # policy: here the last rollout's update is still to come.
+            if self.next_eval <= self.model.num_timesteps < settings.timesteps:
                 self.evaluate()
                 while self.next_eval <= self.model.num_timesteps:
                     self.next_eval += settings.eval_interval
@@ -334,7 +336,8 @@ def _learning_curve(path: Path, record: _Record, title: str) -> None:
     axes.set_ylabel("episode return")
     axes.set_title(title, fontsize=9)
     axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
+    if record.episodes or record.evals:
+        axes.legend(fontsize=8)
     save_figure(figure, path, formats=("png",))
     plt.close(figure)
 
@@ -398,13 +401,6 @@ def train(
     Raises:
         MorphcompError: bad input, before anything is trained.
     """
-    import numpy as np
-    import torch
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
     from morphcomp.tasks import resolve_task
 
     started, started_at = time.perf_counter(), _now()
@@ -418,6 +414,13 @@ def train(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise MorphcompError(f"seed must be a non-negative integer, got {seed!r}")
     eval_seed = seed + EVAL_SEED_OFFSET
+
+    import numpy as np
+    import torch
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -457,9 +460,8 @@ def train(
                 callback=callback,
                 log_interval=config.settings.log_interval,
             )
-            if not record.evals or record.evals[-1]["timestep"] != model.num_timesteps:
-                # Runs shorter than eval_interval, or ending between two, still get evaluated at the end.
-                callback.evaluate()
+            # Every run, however short, is evaluated at the end, so fitness and final_return exist.
+            callback.evaluate()
         except NonFiniteObservation as err:
             status = "failed"
             error = f"{err} (at timestep {model.num_timesteps})"

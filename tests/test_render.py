@@ -1,0 +1,86 @@
+"""``morphcomp render``: a GIF through EvoGym's own renderer, on a self-started Xvfb display."""
+
+from __future__ import annotations
+
+import os
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from PIL import Image, ImageSequence
+
+from morphcomp.body import Body
+from morphcomp.control import train
+from tests.cli_helpers import MORPHCOMP, assert_one_line_error, morphcomp
+
+# EvoGym's renderer colours: horizontal actuator orange, vertical actuator blue (plots.MATERIAL_COLORS).
+H_ACT_RGB = np.array([0xFC, 0x8A, 0x32])
+V_ACT_RGB = np.array([0x6B, 0xAB, 0xDB])
+
+
+def _near(frame: np.ndarray, rgb: np.ndarray) -> int:
+    """Pixels within a small distance of ``rgb`` (the renderer shades voxels slightly)."""
+    return int((np.abs(frame.astype(int) - rgb).max(axis=-1) < 40).sum())
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("render") / "run"
+    train(
+        body=Body.from_text("33333/30303/40404"),
+        task="Walker-v0",
+        out_dir=out,
+        preset="sane",
+        timesteps=128,
+        progress=False,
+    )
+    return out
+
+
+def test_render_writes_a_gif_that_shows_the_robot(run_dir, tmp_path) -> None:
+    import subprocess
+
+    env = {key: value for key, value in os.environ.items() if key != "DISPLAY"}
+    gif = tmp_path / "robot.gif"
+    result = subprocess.run(
+        [
+            MORPHCOMP,
+            "render",
+            str(run_dir),
+            "--out",
+            str(gif),
+            "--every",
+            "10",
+            "--width",
+            "400",
+            "--height",
+            "200",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    # Walker-v0 runs 500 steps; a frame after the reset and after every 10th step: 51 frames.
+    assert result.stdout.strip().startswith(f"wrote {gif}: 51 frames of a 500-step episode (return ")
+    frames = iio.imread(gif, index=None)
+    assert frames.shape[1:] == (200, 400, 3)
+    # The GIF encoder merges identical consecutive frames (the robot at rest) into one longer frame,
+    # so the total duration, 40 ms per frame at the default 25 fps, is what is kept.
+    with Image.open(gif) as image:
+        durations = [frame.info["duration"] for frame in ImageSequence.Iterator(image)]
+    assert len(durations) == len(frames) <= 51
+    assert sum(durations) == 51 * 40
+    for frame in (frames[0], frames[-1]):
+        # Both actuator colours of the body are on screen, each over a sizeable area.
+        assert _near(frame, H_ACT_RGB) > 200 and _near(frame, V_ACT_RGB) > 50
+    # The robot moves: the frames differ.
+    assert not np.array_equal(frames[0], frames[-1])
+
+
+def test_render_of_a_folder_that_is_no_run_is_one_line(tmp_path) -> None:
+    assert_one_line_error(
+        morphcomp("render", str(tmp_path), "--out", str(tmp_path / "x.gif")), "not a run directory"
+    )

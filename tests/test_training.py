@@ -1,0 +1,300 @@
+"""Training on real EvoGym with real SB3: the paper preset on each task, best-checkpoint bookkeeping,
+determinism, failures and bad input, SAC/TD3, and the train/evaluate commands."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import evogym.envs  # noqa: F401  (registers the EvoGym ids)
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from morphcomp.body import Body
+from morphcomp.control import RunResult, evaluate_run, flops, train
+from morphcomp.control.evaluation import load_policy
+from morphcomp.control.spec import actor_network
+from morphcomp.errors import MorphcompError
+from morphcomp.tasks import EvoGymTaskWrapper
+from tests.cli_helpers import assert_one_line_error, morphcomp
+
+# The paper's table (EvoGym's v2 PPO defaults), gae_lambda being EvoGym's and SB3's default.
+PAPER_PPO = {
+    "learning_rate": 2.5e-4,
+    "n_steps": 128,
+    "batch_size": 4,
+    "n_epochs": 4,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "ent_coef": 0.01,
+    "vf_coef": 0.5,
+    "clip_range": 0.1,
+    "max_grad_norm": 0.5,
+}
+# One body per task, so the acceptance runs also cover several bodies.
+ACCEPTANCE = {
+    "Walker-v0": "33333/30303/30303",
+    "BidirectionalWalker-v0": "3434/1243",
+    "ObstacleTraverser-v1": "444/303",
+}
+OUTPUTS = {
+    "run.json",
+    "body.json",
+    "evals.csv",
+    "train_episodes.csv",
+    "learning_curve.png",
+    "policy_best.zip",
+    "policy_final.zip",
+    "progress.csv",
+}
+
+
+@pytest.fixture(scope="module")
+def paper_runs(tmp_path_factory) -> dict[str, tuple[Path, RunResult]]:
+    """A 5,000-step paper-preset PPO run on each task (the acceptance criterion)."""
+    root = tmp_path_factory.mktemp("paper")
+    runs = {}
+    for task, text in ACCEPTANCE.items():
+        out = root / task
+        runs[task] = (
+            out,
+            train(body=Body.from_text(text), task=task, out_dir=out, timesteps=5000, progress=False),
+        )
+    return runs
+
+
+def _raw_dims(task: str, text: str) -> tuple[int, int]:
+    env = gym.make(task, body=Body.from_text(text).grid.astype(float))
+    dims = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    return dims
+
+
+@pytest.mark.parametrize("task", ACCEPTANCE)
+def test_paper_run_completes_and_writes_every_output(paper_runs, task) -> None:
+    out, result = paper_runs[task]
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    assert not list(out.parent.glob(f".{task}.*")), "temporary folder left behind"
+    run = json.loads((out / "run.json").read_text())
+    assert run == json.loads(json.dumps(result.to_json()))
+    assert RunResult.from_json(run) == result
+    assert (run["status"], run["error"], run["task"], run["algo"], run["preset"]) == (
+        "done",
+        None,
+        task,
+        "ppo",
+        "paper",
+    )
+    assert run["hyperparameters"] == PAPER_PPO
+    assert run["settings"]["eval_interval"] == 100_000 and run["settings"]["eval_episodes"] == 1
+    assert run["settings"]["rescale_actions"] is False
+    # PPO collects whole rollouts of 128 steps: ceil(5000 / 128) = 40 rollouts.
+    assert (run["timesteps_requested"], run["timesteps"]) == (5000, 5120)
+    # Shorter than the evaluation interval, so the one evaluation is made at the end.
+    assert len(run["evals"]) == 1 and run["evals"][0][0] == 5120
+    assert run["fitness"] == run["final_return"] == run["evals"][0][1]
+    assert run["best_timestep"] == 5120
+    obs_dim, act_dim = _raw_dims(task, ACCEPTANCE[task])
+    assert (run["obs_dim"], run["act_dim"]) == (obs_dim, act_dim)
+    assert run["flops"] == 2 * (obs_dim * 256 + 256 * 256 + 256 * act_dim)
+    assert run["log2_flops"] == math.log2(run["flops"])
+    assert run["body"] == Body.from_text(ACCEPTANCE[task]).to_json() and run["body_text"] == ACCEPTANCE[task]
+    assert run["controller"] == "256x256" and run["seed"] == 0
+    assert set(run["versions"]) >= {"python", "evogym", "stable-baselines3", "torch", "gymnasium", "numpy"}
+    assert 0 < run["train_time_s"] < run["wall_time_s"]
+    assert run["env_steps_per_s"] == pytest.approx(run["timesteps"] / run["train_time_s"])
+    assert run["unstable_count"] == 0 and run["eval_unstable_count"] == 0
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(out / "evals.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [(int(r["timestep"]), float(r["mean_return"])) for r in rows] == [tuple(e) for e in run["evals"]]
+    with open(out / "train_episodes.csv") as handle:
+        episodes = list(csv.DictReader(handle))
+    assert len(episodes) == run["train_episodes"] >= 5000 // 1000
+    assert sum(int(e["length"]) for e in episodes) <= run["timesteps"]
+    assert all(int(e["length"]) == gym.spec(task).max_episode_steps for e in episodes)
+
+
+@pytest.mark.parametrize("task", ACCEPTANCE)
+def test_paper_run_fitness_equals_a_reevaluation_of_the_best_policy(paper_runs, task) -> None:
+    out, result = paper_runs[task]
+    assert evaluate_run(out, episodes=1, which="best") == [result.fitness]
+    assert evaluate_run(out, episodes=1, which="final") == [result.final_return]
+
+
+@pytest.mark.parametrize("task", ACCEPTANCE)
+def test_flops_match_flop_counter_mode_on_the_trained_actor(paper_runs, task) -> None:
+    out, result = paper_runs[task]
+    run = json.loads((out / "run.json").read_text())
+    model = load_policy(out, run, "best")
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        model.policy._predict(torch.zeros(1, result.obs_dim), deterministic=True)
+    assert counter.get_total_flops() == result.flops == flops(result.obs_dim, result.act_dim, (256, 256))
+    # The saved actor has exactly the hidden sizes of the run.
+    linears = [m for m in actor_network(model).modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [
+        (result.obs_dim, 256),
+        (256, 256),
+        (256, result.act_dim),
+    ]
+
+
+def _params(run_dir: Path, which: str = "final") -> list[np.ndarray]:
+    model = load_policy(run_dir, json.loads((run_dir / "run.json").read_text()), which)
+    return [p.detach().numpy().copy() for p in model.policy.parameters()]
+
+
+def _short(tmp_path: Path, name: str, **kwargs) -> RunResult:
+    kwargs.setdefault("body", Body.from_text("333/343"))
+    kwargs.setdefault("task", "Walker-v0")
+    kwargs.setdefault("preset", "sane")
+    return train(out_dir=tmp_path / name, progress=False, **kwargs)
+
+
+def test_best_policy_is_saved_at_the_best_of_several_evaluations(tmp_path) -> None:
+    result = _short(tmp_path, "run", timesteps=512, overrides={"eval_interval": "128"})
+    steps = [t for t, _ in result.evals]
+    returns = [r for _, r in result.evals]
+    # Every 128 steps, the last one on the final policy after learn() returns.
+    assert steps == [128, 256, 384, 512]
+    assert result.fitness == max(returns)
+    assert result.best_timestep == steps[returns.index(max(returns))]
+    assert result.final_return == returns[-1]
+    out = tmp_path / "run"
+    assert evaluate_run(out) == [result.fitness]
+    assert evaluate_run(out, which="final") == [result.final_return]
+    # Walker's physics does not depend on the reset seed: more episodes repeat the same return.
+    assert evaluate_run(out, episodes=2) == [result.fitness] * 2
+
+
+def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
+    # BidirectionalWalker: its goals come from Python's random in EvoGym, seeded here.
+    common = {
+        "task": "BidirectionalWalker-v0",
+        "body": Body.from_text("3434/1243"),
+        "timesteps": 256,
+    }
+    first, again = _short(tmp_path, "a", seed=5, **common), _short(tmp_path, "b", seed=5, **common)
+    other = _short(tmp_path, "c", seed=6, **common)
+    assert first.evals == again.evals and len(first.evals) == 1
+    for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "b"), strict=True):
+        np.testing.assert_array_equal(x, y)
+    for name in ("evals.csv", "train_episodes.csv"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    assert any(
+        not np.array_equal(x, y)
+        for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "c"), strict=True)
+    )
+    assert first.evals != other.evals
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"task": "Walker-v9"}, "unknown task 'Walker-v9'"),
+        ({"algo": "a2c"}, "unknown algorithm 'a2c'"),
+        ({"preset": "fast"}, "unknown preset 'fast'"),
+        ({"overrides": {"batch_sise": "32"}}, "unknown --set key 'batch_sise'"),
+        ({"overrides": {"n_steps": "many"}}, "--set n_steps needs an integer"),
+        ({"overrides": {"eval_interval": "0"}}, "eval_interval must be at least 1"),
+        ({"overrides": {"batch_size": "1"}}, "invalid ppo hyperparameters"),
+        ({"hidden": (256, 0)}, "hidden sizes must be positive"),
+        ({"timesteps": 0}, "timesteps must be at least 1"),
+        ({"seed": -1}, "seed must be a non-negative integer"),
+        ({"body": [[3, 0, 3]]}, "train needs a morphcomp Body"),
+        ({"task": "ObstacleTraverser-v1", "body": Body.from_text("3" * 43)}, "cannot be placed"),
+    ],
+)
+def test_bad_input_raises_before_anything_is_trained(tmp_path, kwargs, needle) -> None:
+    with pytest.raises(MorphcompError) as err:
+        _short(tmp_path, "run", **{"timesteps": 256, **kwargs})
+    assert needle in str(err.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_existing_run_folder_is_never_overwritten(tmp_path) -> None:
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run.json").write_text("{}")
+    with pytest.raises(MorphcompError, match="already exists and is not empty"):
+        _short(tmp_path, "run", timesteps=128)
+    assert (tmp_path / "run" / "run.json").read_text() == "{}"
+
+
+def test_a_nan_observation_fails_the_run_with_a_reason(tmp_path, monkeypatch) -> None:
+    # EvoGym cannot be made to diverge on demand, so the real stack gets one corrupted observation
+    # at the 300th step the simulator takes.
+    real_step = EvoGymTaskWrapper.step
+    calls = {"n": 0}
+
+    def corrupting_step(self, action):
+        obs, reward, terminated, truncated, info = real_step(self, action)
+        calls["n"] += 1
+        if calls["n"] == 300:
+            obs = np.full_like(obs, np.nan)
+        return obs, reward, terminated, truncated, info
+
+    monkeypatch.setattr(EvoGymTaskWrapper, "step", corrupting_step)
+    result = _short(tmp_path, "run", timesteps=512)
+    assert result.status == "failed"
+    assert "non-finite observation" in result.error and "timestep 299" in result.error
+    assert result.fitness is None and result.final_return is None and result.evals == []
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["status"] == "failed" and run["error"] == result.error
+    assert (tmp_path / "run" / "policy_final.zip").is_file()
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
+    result = _short(tmp_path, algo, algo=algo, preset="paper", timesteps=300, hidden=(64, 64))
+    assert result.status == "done" and result.timesteps == 300
+    assert result.hyperparameters["buffer_size"] == 300  # capped at the run's length
+    assert result.flops == 2 * (result.obs_dim * 64 + 64 * 64 + 64 * result.act_dim)
+    assert result.flops_detailed == result.flops + (64 + 64 + result.act_dim) + (128 + result.act_dim)
+    assert evaluate_run(tmp_path / algo) == [result.fitness]
+    model = load_policy(tmp_path / algo, json.loads((tmp_path / algo / "run.json").read_text()), "best")
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        actor_network(model)(torch.zeros(1, result.obs_dim))
+    assert counter.get_total_flops() == result.flops
+
+
+def test_train_and_evaluate_commands(tmp_path) -> None:
+    out = tmp_path / "run"
+    args = ["--task", "Walker-v0", "--body", "33/34", "--preset", "sane", "--timesteps", "256", "--seed", "3"]
+    result = morphcomp("train", *args, "--out", str(out), "--set", "n_epochs=2", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    run = json.loads((out / "run.json").read_text())
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith(f"done  Walker-v0 ppo/sane 256x256 seed 3: fitness {run['fitness']:.6g}")
+    assert f"{run['flops']:,} FLOPs" in lines[1] and lines[2] == f"  wrote {out}"
+    assert [t for t, _ in run["evals"]] == [256] and run["hyperparameters"]["n_epochs"] == 2
+    evaluated = morphcomp("evaluate", str(out), "--json")
+    assert evaluated.returncode == 0, evaluated.stderr
+    data = json.loads(evaluated.stdout)
+    assert data["returns"] == [run["fitness"]] and data["fitness"] == run["fitness"]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--set", "batch_size"], "write KEY=VALUE"),
+        (["--algo", "dqn"], "unknown algorithm 'dqn'"),
+        (["--timesteps", "1.5"], "--timesteps needs a positive whole number"),
+        (["--body", "303"], "body is disconnected"),
+    ],
+)
+def test_train_command_bad_input_is_one_line(tmp_path, args, needle) -> None:
+    base = {"--task": "Walker-v0", "--body": "33", "--out": str(tmp_path / "run"), "--timesteps": "128"}
+    for flag, value in zip(args[::2], args[1::2], strict=True):
+        base[flag] = value
+    result = morphcomp("train", *[x for pair in base.items() for x in pair])
+    assert_one_line_error(result, needle)
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluate_command_on_a_folder_that_is_no_run(tmp_path) -> None:
+    assert_one_line_error(morphcomp("evaluate", str(tmp_path)), "not a run directory")
