@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from matplotlib.collections import PathCollection
+from matplotlib.collections import LineCollection, PathCollection
 from matplotlib.contour import ContourSet
 from PIL import Image
 
@@ -108,18 +108,28 @@ def test_learning_curves_one_panel_per_task_with_medians(tmp_path, study) -> Non
     figure = learning_curves_figure(curves)
     panels = [ax for ax in figure.axes if ax.get_visible()]
     assert [ax.get_title() for ax in panels] == [
-        "Walker-v0",
-        "BidirectionalWalker-v0",
-        "ObstacleTraverser-v1",
+        "Walker-v0 (80 runs)",
+        "BidirectionalWalker-v0 (80 runs)",
+        "ObstacleTraverser-v1 (80 runs)",
     ]
     walker = curves[curves["task"] == "Walker-v0"]
-    lines = panels[0].lines
-    assert len(lines) == walker["run_key"].nunique() + 2  # every run, and one median per controller
-    medians = {line.get_label().split()[0]: line for line in lines if not line.get_label().startswith("_")}
+    runs = [c for c in panels[0].collections if isinstance(c, LineCollection)]
+    assert [len(c.get_segments()) for c in runs] == [40, 40]  # every run, per controller
+    first = walker[walker["run_key"] == walker["run_key"].iloc[0]]
+    assert any(
+        np.array_equal(seg, first[["timestep", "mean_return"]].to_numpy(float))
+        for seg in runs[0].get_segments()
+    )
+    medians = {line.get_label(): line for line in panels[0].lines}
     assert set(medians) == {"32x32", "256x256"}
     expected = walker[walker["controller"] == "256x256"].groupby("timestep")["mean_return"].median()
     np.testing.assert_allclose(medians["256x256"].get_ydata(), expected.to_numpy())
     assert panels[0].get_xlabel() == "environment steps"
+    (legend,) = figure.legends
+    assert [t.get_text() for t in legend.get_texts()] == [
+        "32x32 (thin: each run; bold: median)",
+        "256x256 (thin: each run; bold: median)",
+    ]
     assert_saved_and_not_blank(figure, tmp_path / "curves.png")
 
 

@@ -340,26 +340,28 @@ def _best_runs(dataset: Dataset) -> dict[str, pd.Series]:
     return {task: frame.loc[frame[frame["task"] == task]["fitness"].idxmax()] for task in dataset.tasks}
 
 
-def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> str | None:
-    """Renders the run's GIF; returns None on success, or why there is none."""
+def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> tuple[str | None, str]:
+    """Renders the run's GIF. Returns (why there is none, or None; a caption)."""
     if study_dir is None:
-        return "no GIF: the report was made from a CSV dataset, without the study's runs"
+        return "no GIF: the report was made from a CSV dataset, without the study's runs", ""
     if run_key is None:
-        return "no GIF: the dataset has no run_key column"
+        return "no GIF: the dataset has no run_key column", ""
     run_dir = study_dir / "runs" / run_key
     if not run_dir.is_dir():
-        return f"no GIF: the run folder {run_dir} is missing"
+        return f"no GIF: the run folder {run_dir} is missing", ""
     try:
         from morphcomp.control.render import render_gif
     except ImportError as err:
-        return f"no GIF: the renderer morphcomp.control.render is not available ({err})"
+        return f"no GIF: the renderer morphcomp.control.render is not available ({err})", ""
     try:
-        render_gif(run_dir, out_path)
+        rendered = render_gif(run_dir, out_path)
     except Exception as err:  # a renderer failure must not cost the whole report; it is reported instead
-        return f"no GIF: rendering failed ({type(err).__name__}: {err})"
+        return f"no GIF: rendering failed ({type(err).__name__}: {err})", ""
     if not out_path.is_file() or out_path.stat().st_size == 0:
-        return "no GIF: the renderer wrote no file"
-    return None
+        return "no GIF: the renderer wrote no file", ""
+    total = getattr(rendered, "total_return", None)
+    episode = f" (return {total:.4g})" if isinstance(total, float) else ""
+    return None, f"one deterministic episode of the best policy{episode}"
 
 
 def _best_section(
@@ -398,14 +400,14 @@ def _best_section(
                 )
                 page.image(written[-1], f"{task}: best body (fitness {row['fitness']:.4g})", width="260px")
         gif = out_dir / "best" / f"{slug}.gif"
-        reason = (
+        reason, caption = (
             _render_gif(inputs.study_dir, row.get("run_key"), gif)
             if render_gifs
-            else "no GIF: rendering was turned off"
+            else ("no GIF: rendering was turned off (--no-gif)", "")
         )
         if reason is None:
             written.append(gif)
-            page.image(gif, f"{task}: the best robot's controller in action")
+            page.image(gif, f"{task}: {caption}", width="600px")
         else:
             notes.append(f"{task}: {reason}")
             page.paragraph(f"{task}: {reason}.")

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 import numpy as np
 import pandas as pd
 from matplotlib import rc_context
+from matplotlib.collections import LineCollection
 from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
@@ -213,8 +214,9 @@ def _controller_order(controllers: pd.Series) -> list[str]:
 def learning_curves_figure(curves: pd.DataFrame, *, tasks: list[str] | None = None) -> Figure:
     """Evaluation return against environment steps of every run, one panel per task.
 
-    Each run is a thin line coloured by its controller; the bold line of the same colour is the
-    median over that controller's runs at each evaluation step.
+    Each run is a thin line coloured by its controller (one line collection per controller); the
+    bold line of the same colour is the median over that controller's runs at each evaluation step.
+    One legend below the panels names the controllers.
 
     Args:
         curves: ``run_key``, ``task``, ``controller``, ``timestep`` and ``mean_return`` columns, one row
@@ -227,33 +229,40 @@ def learning_curves_figure(curves: pd.DataFrame, *, tasks: list[str] | None = No
     columns = min(3, len(tasks))
     rows = -(-len(tasks) // columns)
     with _style():
-        figure = Figure(figsize=(5.2 * columns, 4.2 * rows), layout="constrained")
+        figure = Figure(figsize=(5.2 * columns, 4.0 * rows + 0.6), layout="constrained")
         axes = np.atleast_1d(figure.subplots(rows, columns, squeeze=False)).ravel()
+        handles = {}
         for ax, task in zip(axes, tasks, strict=False):
             task_curves = curves[curves["task"] == task]
             for controller in controllers:
                 runs = task_curves[task_curves["controller"].astype(str) == controller]
                 if runs.empty:
                     continue
-                for _, run in runs.groupby("run_key"):
-                    run = run.sort_values("timestep")
-                    ax.plot(run["timestep"], run["mean_return"], color=colors[controller], alpha=0.18, lw=0.7)
-                median = runs.groupby("timestep")["mean_return"].median()
-                n_runs = runs["run_key"].nunique()
-                ax.plot(
-                    median.index,
-                    median.to_numpy(),
-                    color=colors[controller],
-                    lw=2.4,
-                    label=f"{controller} (median of {n_runs})",
+                segments = [
+                    run.sort_values("timestep")[["timestep", "mean_return"]].to_numpy(float)
+                    for _, run in runs.groupby("run_key")
+                ]
+                ax.add_collection(
+                    LineCollection(segments, colors=colors[controller], alpha=0.18, linewidths=0.7)
                 )
-            ax.set_title(task)
+                median = runs.groupby("timestep")["mean_return"].median()
+                (handles[controller],) = ax.plot(
+                    median.index, median.to_numpy(), color=colors[controller], lw=2.4, label=controller
+                )
+            ax.autoscale_view()
+            ax.set_title(f"{task} ({task_curves['run_key'].nunique()} runs)")
             ax.set_xlabel("environment steps")
             ax.set_ylabel("mean evaluation return")
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
-            ax.legend(title="controller hidden sizes", loc="best")
         for ax in axes[len(tasks) :]:
             ax.set_visible(False)
+        figure.legend(
+            [handles[c] for c in controllers if c in handles],
+            [f"{c} (thin: each run; bold: median)" for c in controllers if c in handles],
+            title="controller hidden sizes",
+            loc="outside lower center",
+            ncols=min(4, len(handles)) or 1,
+        )
         figure.suptitle("Learning curves of all runs")
     return figure
 

@@ -1,0 +1,304 @@
+"""The report: a self-contained HTML page and Markdown, rendered by headless Chromium without broken
+images, with the table beside the paper's, the figures, the caveats, and a real GIF where a run exists."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import re
+import shutil
+import subprocess
+import tempfile
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from morphcomp.analysis import PAPER_REGRESSION, analyze, load_csv_dataset, prepare_dataset
+from morphcomp.body import Body
+from morphcomp.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.report import MARKER, ReportInputs, write_report
+from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.test_analysis import PAPER_COEFFICIENTS, synthetic_study
+
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+# Appended to a copy of the page: after load, counts the images and those that failed to decode.
+IMAGE_CHECK = """<script>
+window.addEventListener("load", () => {
+  const images = Array.from(document.images);
+  const broken = images.filter((img) => !(img.complete && img.naturalWidth > 0));
+  document.body.dataset.images = String(images.length);
+  document.body.dataset.broken = String(broken.length);
+});
+</script>"""
+
+
+def chromium(*args: str) -> subprocess.CompletedProcess[str]:
+    """Debian's chromium, headless, with a fresh profile; scripts/setup.sh installs it."""
+    binary = shutil.which("chromium")
+    assert binary, "chromium is not installed: run scripts/setup.sh, which installs Debian's chromium"
+    with tempfile.TemporaryDirectory() as profile:
+        return subprocess.run(
+            [binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+
+
+def image_counts(page: Path, tmp_path: Path, extra: str = "") -> tuple[int, int]:
+    """(images, broken images) of ``page`` as Chromium loads it."""
+    probe = tmp_path / f"probe-{page.stem}.html"
+    probe.write_text(page.read_text().replace("</body>", extra + IMAGE_CHECK + "</body>"))
+    result = chromium("--virtual-time-budget=15000", "--dump-dom", probe.as_uri())
+    found = re.search(r'<body data-images="(\d+)" data-broken="(\d+)"', result.stdout)
+    assert found, result.stdout[:500] + result.stderr[-2000:]
+    return int(found.group(1)), int(found.group(2))
+
+
+class _Images(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.sources: list[str] = []
+        self.external: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        values = dict(attrs)
+        if tag == "img":
+            self.sources.append(values.get("src") or "")
+        for name in ("href", "src"):
+            value = values.get(name) or ""
+            if value and not value.startswith(("data:", "#")):
+                self.external.append(value)
+
+
+@pytest.fixture(scope="module")
+def csv_report(tmp_path_factory):
+    """``morphcomp report study.csv --curves curves.csv`` on the 81-body, 3-task synthetic study."""
+    folder = tmp_path_factory.mktemp("csv-report")
+    runs, curves = synthetic_study()
+    runs.to_csv(folder / "study.csv", index=False)
+    curves.to_csv(folder / "curves.csv", index=False)
+    result = morphcomp(
+        "report",
+        str(folder / "study.csv"),
+        "--curves",
+        str(folder / "curves.csv"),
+        "--out",
+        str(folder / "out"),
+    )
+    assert result.returncode == 0, result.stderr
+    return folder, result
+
+
+def test_report_command_says_what_it_wrote(csv_report) -> None:
+    folder, result = csv_report
+    lines = result.stdout.splitlines()
+    assert lines[0] == f"wrote {folder / 'out' / 'report.html'}"
+    assert lines[1].startswith(f"wrote {folder / 'out' / 'report.md'} (17 figure files")
+    assert lines[2:] == [
+        f"note: {task}: no GIF: the report was made from a CSV dataset, without the study's runs"
+        for task in PAPER_COEFFICIENTS
+    ]
+
+
+def test_html_is_self_contained_and_every_image_decodes(csv_report) -> None:
+    folder, _ = csv_report
+    parser = _Images()
+    parser.feed((folder / "out" / "report.html").read_text())
+    assert parser.external == []
+    # 3 trade-off scatters, 3 sensitivity figures, the learning curves, 3 best bodies.
+    assert len(parser.sources) == 10
+    for src in parser.sources:
+        header, data = src.split(",", 1)
+        assert header == "data:image/png;base64"
+        image = Image.open(io.BytesIO(base64.b64decode(data, validate=True)))
+        pixels = np.asarray(image.convert("RGB"), dtype=float)
+        assert pixels.std() > 20
+
+
+def test_the_table_stands_beside_the_papers(csv_report) -> None:
+    folder, _ = csv_report
+    markdown = (folder / "out" / "report.md").read_text()
+    analysis = analyze(load_csv_dataset(folder / "study.csv"))
+    for task, fit in analysis.regression.items():
+        ours = f"| {task} | this study | " + " | ".join(f"{v:.6f}" for v in fit.params)
+        ours += f" | {fit.r2:.6f} | {fit.r2_adj:.6f} | {fit.n} |"
+        paper = PAPER_REGRESSION[task.split("-")[0]]
+        theirs = f"| {task} | paper | {paper.beta0:.6f} | {paper.beta1:.6f} | {paper.beta2:.6f} | {paper.r2:.6f} | - | - |"
+        lines = markdown.splitlines()
+        assert lines[lines.index(ours) + 1] == theirs
+    html = (folder / "out" / "report.html").read_text()
+    assert html.count('<tr class="paper">') == 3
+    assert '<td class="num">-7.169022</td>' in html
+
+
+def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
+    folder, _ = csv_report
+    out = folder / "out"
+    markdown = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
+    assert len(links) == 10 and all((out / link).is_file() for link in links)
+    assert all((out / link).with_suffix(".svg").is_file() for link in links if link.startswith("figures/"))
+    for heading in (
+        "## Study spec",
+        "## Regression: fitness on morphological and control complexity",
+        "## Trade-off between morphological and control complexity",
+        "## Sensitivity to each morphology metric",
+        "## Learning curves",
+        "## MAP-Elites archive",
+        "## Best robot per task",
+        "## Caveats",
+        "## Software versions",
+    ):
+        assert heading in markdown
+    assert (
+        "Walker-v0: N = 243 runs, 81 bodies, 3 controller sizes, 1 seed(s) per body and controller."
+        in markdown
+    )
+    assert "Each body-controller pair was trained once" in markdown
+    assert "| statsmodels |" in markdown
+    for metric in METRIC_NAMES:
+        assert f"| {metric} |" in markdown
+    assert (out / MARKER).is_file()
+
+
+def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) -> None:
+    folder, _ = csv_report
+    page = folder / "out" / "report.html"
+    assert image_counts(page, tmp_path) == (10, 0)
+    # The probe does catch a broken image.
+    assert image_counts(page, tmp_path, '<img alt="bad" src="data:image/png;base64,AAAA">') == (11, 1)
+    shot = tmp_path / "report.png"
+    result = chromium(f"--screenshot={shot}", "--window-size=1280,2400", page.as_uri())
+    assert shot.is_file(), result.stderr[-2000:]
+    pixels = np.asarray(Image.open(shot).convert("L"), dtype=float)
+    assert pixels.shape == (2400, 1280)
+    assert (pixels < 128).mean() > 0.01  # text, tables and the first figure are drawn
+    assert pixels[:120].min() < 64  # the title
+
+
+def test_an_existing_folder_that_is_not_a_report_is_never_replaced(tmp_path) -> None:
+    runs, _ = synthetic_study(n_bodies=10, tasks=("Walker-v0",))
+    runs.to_csv(tmp_path / "study.csv", index=False)
+    (tmp_path / "precious").mkdir()
+    (tmp_path / "precious" / "data.txt").write_text("keep me")
+    result = morphcomp("report", str(tmp_path / "study.csv"), "--out", str(tmp_path / "precious"))
+    assert_one_line_error(result, "is not a morphcomp report folder; choose another --out")
+    assert (tmp_path / "precious" / "data.txt").read_text() == "keep me"
+
+
+def _stand_in_png(path: Path, colour: tuple[int, int, int]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image = np.zeros((120, 200, 3), dtype=np.uint8)
+    image[20:100, 30:170] = colour
+    Image.fromarray(image).save(path)
+
+
+def test_study_folder_figures_degenerate_fits_and_replacing_a_report(tmp_path) -> None:
+    runs, curves = synthetic_study(n_bodies=12, tasks=("Walker-v0", "ObstacleTraverser-v1"), rng_seed=8)
+    obstacle = runs["task"] == "ObstacleTraverser-v1"
+    runs.loc[obstacle, "flops"] = 142_848
+    runs.loc[obstacle, "log2_flops"] = np.log2(142_848)
+    study = tmp_path / "study"
+    _stand_in_png(study / "bodies" / "archive.png", (200, 30, 30))
+    _stand_in_png(study / "bodies" / "gallery.png", (30, 30, 200))
+    (study / "runs").mkdir()
+    inputs = ReportInputs(
+        dataset=prepare_dataset(runs, source="study"),
+        title="study",
+        spec_text='[study]\nname = "demo"\n',
+        curves=curves,
+        study_dir=study,
+    )
+    out = tmp_path / "study" / "report"
+    first = write_report(inputs, out)
+    second = write_report(inputs, out)  # a previous report is replaced
+    assert second.html.is_file() and sorted(p.name for p in tmp_path.joinpath("study").iterdir()) == [
+        "bodies",
+        "report",
+        "runs",
+    ]
+    assert first.figures == second.figures
+    markdown = second.markdown.read_text()
+    assert '```\n[study]\nname = "demo"\n```' in markdown
+    assert "![MAP-Elites archive](figures/map-elites-archive.png)" in markdown
+    assert "![Body gallery](figures/map-elites-gallery.png)" in markdown
+    assert "Not estimated: log2_flops is constant (17.1241) across all 36 runs" in markdown
+    assert (
+        "ObstacleTraverser-v1: N = 36 runs, 12 bodies, 3 controller sizes, 1 seed(s) per body and controller. "
+        "No regression was fitted" in markdown
+    )
+    missing = study / "runs" / runs.loc[runs[obstacle]["fitness"].idxmax(), "run_key"]
+    assert f"ObstacleTraverser-v1: no GIF: the run folder {missing} is missing" in second.notes
+    assert "log2_flops is constant" in second.html.read_text()
+
+
+@pytest.mark.slow
+def test_a_real_run_gets_its_gif_in_the_report(tmp_path) -> None:
+    from morphcomp.control import train
+
+    study = tmp_path / "study"
+    body = Body.from_text("33333/33333")
+    run_key = f"{body.key}-Walker-v0-ppo-8x8-s0"
+    result = train(
+        body=body,
+        task="Walker-v0",
+        out_dir=study / "runs" / run_key,
+        hidden=(8, 8),
+        timesteps=256,
+        overrides={"eval_interval": 128, "n_steps": 128},
+        progress=False,
+    )
+    metrics = compute_metrics(body)
+    row = {
+        "run_key": run_key,
+        "task": result.task,
+        "controller": result.controller,
+        "seed": result.seed,
+        "body_key": result.body_key,
+        "body": result.body_text,
+        **{f"{name}_norm": metrics.normalized[name] for name in METRIC_NAMES},
+        "composite": metrics.composite,
+        "obs_dim": result.obs_dim,
+        "act_dim": result.act_dim,
+        "flops": result.flops,
+        "log2_flops": result.log2_flops,
+        "fitness": result.fitness,
+    }
+    curves = pd.DataFrame(
+        [
+            {"run_key": run_key, "task": "Walker-v0", "controller": "8x8", "timestep": t, "mean_return": r}
+            for t, r in result.evals
+        ]
+    )
+    inputs = ReportInputs(
+        dataset=prepare_dataset(pd.DataFrame([row]), source="run"),
+        title="one run",
+        curves=curves,
+        study_dir=study,
+    )
+    files = write_report(inputs, tmp_path / "report")
+    gif = tmp_path / "report" / "best" / "Walker-v0.gif"
+    assert gif in files.figures and files.notes == ()
+    frames = Image.open(gif)
+    assert frames.format == "GIF" and frames.n_frames > 10
+    markdown = files.markdown.read_text()
+    assert f"one deterministic episode of the best policy (return {result.fitness:.4g})" in markdown
+    assert "N = 1 runs is too few to fit 3 coefficients" in markdown
+    assert "data:image/gif;base64," in files.html.read_text()
+    assert json.loads((study / "runs" / run_key / "run.json").read_text())["fitness"] == result.fitness
