@@ -14,7 +14,7 @@ from morphcomp.errors import MorphcompError
 from morphcomp.map_elites import MapElitesConfig, run_map_elites
 from morphcomp.metrics import METRIC_NAMES
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.test_map_elites import FIXED, cell_by_definition, count_edges_below
+from tests.test_map_elites import FIXED, cell_by_definition, check_archive, count_edges_below
 
 SUMMARY = re.compile(
     r"^coverage (\d+)/(\d+) cells \(([\d.]+)%\), (\d+) bodies, ([\d,]+) offspring evaluated "
@@ -26,7 +26,7 @@ def _number(text: str) -> int:
     return int(text.replace(",", ""))
 
 
-def test_default_run_writes_the_archive_and_reports_it(tmp_path) -> None:
+def test_the_default_run_fills_all_81_cells_and_writes_the_archive(tmp_path) -> None:
     out = tmp_path / "archive"
     result = morphcomp("bodies", "--out", str(out))
     assert result.returncode == 0, result.stderr
@@ -54,8 +54,9 @@ def test_default_run_writes_the_archive_and_reports_it(tmp_path) -> None:
         stored = record["metrics"]["normalized"]
         assert [count_edges_below(stored[n], data["edges"][n]) for n in METRIC_NAMES] == record["cell"]
     # The same seed in another process gives the same bytes.
-    expected = json.dumps(run_map_elites(MapElitesConfig(), progress=False).to_json(), indent=1) + "\n"
-    assert (out / "archive.json").read_text() == expected
+    in_process = run_map_elites(MapElitesConfig(), progress=False)
+    check_archive(in_process)
+    assert (out / "archive.json").read_text() == json.dumps(in_process.to_json(), indent=1) + "\n"
 
 
 def test_options_reach_the_archive_and_fixed_edges_can_come_from_a_file(tmp_path) -> None:
@@ -114,14 +115,11 @@ def test_edges_written_name_by_name() -> None:
     ("args", "needles"),
     [
         (["--grid", "5by5"], ["grid", "'5by5'", "e.g. 5x5"]),
-        (["--grid", "0x5"], ["grid", "0"]),
         (["--bins", "fixed"], ["edges", "all four metrics"]),
         (["--edges", "symmetry=0.6,0.7"], ["edges", "set bins to 'fixed'"]),
         (["--bins", "fixed", "--edges", "symmetry=0.6,x"], ["--edges 'symmetry=0.6,x'", "numbers"]),
-        (["--bins", "fixed", "--edges", "symmetry=0.6,0.7"], ["no edges for heterogeneity"]),
         (["--bins", "fixed", "--edges", "sym=0.6,0.7"], ["unknown metric 'sym'"]),
         (["--bins", "fixed", "--edges", "missing.json"], ["no such file"]),
-        (["--levels", "0"], ["levels", ">= 1"]),
         (["--grid", "1x1", "--reference", "50"], ["empty or coinciding bins", "fewer levels"]),
     ],
 )

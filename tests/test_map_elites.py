@@ -296,13 +296,6 @@ def test_a_small_run_is_consistent_and_deterministic() -> None:
     assert json.dumps(other.to_json()) != json.dumps(archive.to_json())
 
 
-def test_the_default_run_fills_all_81_cells() -> None:
-    archive = run_map_elites(MapElitesConfig(), progress=False)
-    check_archive(archive)
-    assert archive.n_filled == 81 and len(archive.elites) == 81
-    assert archive.n_evaluated == 100 + 100 * 1000 - archive.n_failed
-
-
 @pytest.mark.parametrize("per_cell", [1, 3])
 def test_cells_keep_the_first_distinct_bodies_that_reach_them(per_cell: int) -> None:
     # With no generations the archive is built from the initial population alone, so the expected
