@@ -1,0 +1,101 @@
+"""``morphcomp study run|status|export``: run a whole grid of trainings from one spec file."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("study", help="run, resume, inspect and export studies")
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+
+    run = actions.add_parser("run", help="run or resume a study (re-run the same command to resume)")
+    run.add_argument("spec", type=Path, help="study spec (TOML), e.g. studies/demo.toml")
+    run.add_argument("--out", type=Path, required=True, metavar="STUDY_DIR", help="study folder")
+    run.add_argument("--executor", choices=["local", "ray"], help="override the spec's executor kind")
+    run.add_argument("--workers", type=int, help="concurrent runs (default: one per core)")
+    run.add_argument("--ray-address", help="connect to this Ray cluster (default: start a local one)")
+    run.add_argument("--max-attempts", type=int, help="starts allowed per run before it stays failed")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(run=run_study_command)
+
+    status = actions.add_parser("status", help="print counts, ETA and failures of a study")
+    status.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
+    status.set_defaults(run=status_command)
+
+    export = actions.add_parser("export", help="write one row per done run as CSV or Parquet")
+    export.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
+    export.add_argument("--out", type=Path, required=True, help="data.csv or data.parquet")
+    export.set_defaults(run=export_command)
+
+
+def run_study_command(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from morphcomp.errors import MorphcompError
+    from morphcomp.study import StudySpec, run_study
+
+    spec = StudySpec.load(args.spec)
+    for name in ("workers", "max_attempts"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            raise MorphcompError(f"--{name.replace('_', '-')} must be a positive integer, got {value}")
+    executor = replace(
+        spec.executor,
+        **{
+            key: value
+            for key, value in {
+                "kind": args.executor,
+                "workers": args.workers,
+                "ray_address": args.ray_address,
+                "max_attempts": args.max_attempts,
+            }.items()
+            if value is not None
+        },
+    )
+    if executor.ray_address and executor.kind != "ray":
+        executor = replace(executor, kind="ray")
+    spec_text = args.spec.read_text()
+    counts = run_study(spec, spec_text, args.out, executor=executor, progress=not args.no_progress)
+    print(
+        f"study {spec.name}: {counts['done']} done, {counts['failed']} failed, "
+        f"{counts['pending'] + counts['running']} not run, in {args.out}"
+    )
+    if counts["failed"]:
+        print(f"see the failures with: morphcomp study status {args.out}")
+    return 1 if counts["failed"] else 0
+
+
+def _duration(seconds: float) -> str:
+    minutes, secs = divmod(round(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}h {minutes:02d}m" if hours else f"{minutes}m {secs:02d}s"
+
+
+def status_command(args: argparse.Namespace) -> int:
+    from morphcomp.study import study_status
+
+    status = study_status(args.study_dir)
+    total = sum(status.counts.values())
+    print(f"study {status.name} in {args.study_dir}: {total} runs")
+    for name, count in status.counts.items():
+        print(f"  {name:<8} {count:>6}")
+    if status.mean_run_s is None:
+        print("ETA: unknown until the first run is done")
+    else:
+        print(
+            f"mean run {_duration(status.mean_run_s)}; ETA {_duration(status.eta_s or 0.0)} "
+            f"for the remaining runs at {status.workers} workers"
+        )
+    for run_key, attempts, error in status.failures:
+        print(f"failed  {run_key} (attempts {attempts}): {error}")
+    return 0
+
+
+def export_command(args: argparse.Namespace) -> int:
+    from morphcomp.study import export_dataset
+
+    rows = export_dataset(args.study_dir, args.out)
+    print(f"wrote {rows} rows to {args.out}")
+    return 0

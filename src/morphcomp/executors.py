@@ -1,0 +1,289 @@
+"""Executors run study runs in worker processes and hand their outcomes back to the driver.
+
+A worker trains one run into a private temporary folder and returns the result and the folder's
+files (as a tar); it writes nothing into the study. So the driver stays the only writer, and Ray
+workers on other machines need no shared file system.
+
+* :class:`LocalExecutor` starts one process per run, at most ``workers`` at a time. A process per
+  run, rather than a long-lived pool, means a segfault or an out-of-memory kill takes down only that
+  run, and the driver knows which run it was.
+* :class:`RayExecutor` submits each run as a Ray task (``num_cpus=1``), retried by Ray when its
+  worker dies; a run that keeps killing its worker is recorded as failed with Ray's reason.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.connection
+import os
+import signal
+import tempfile
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from morphcomp.errors import MorphcompError
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunTask:
+    """Everything a worker needs to train one run; picklable and small.
+
+    Args:
+        run_key: the run's id in the store.
+        grid: the body's material codes.
+        task: EvoGym task id.
+        algo, preset: training algorithm and hyperparameter preset.
+        hidden: the controller's hidden sizes.
+        timesteps: training budget; None for the preset's.
+        seed: the run's seed.
+        overrides: hyperparameter overrides.
+    """
+
+    run_key: str
+    grid: list[list[int]]
+    task: str
+    algo: str
+    preset: str
+    hidden: tuple[int, ...]
+    timesteps: int | None
+    seed: int
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a worker returns: ``result`` is run.json's content (None if the worker failed before
+    training produced one), ``artefacts`` the run folder as a tar, ``error`` a one-line reason."""
+
+    run_key: str
+    result: dict[str, Any] | None
+    artefacts: bytes
+    error: str | None
+
+
+Worker = Callable[[RunTask], RunOutcome]
+
+# What every run imports; a worker process forked from a server that has them loaded skips that.
+PRELOAD_MODULES = ("torch", "stable_baselines3", "evogym.envs", "morphcomp.control")
+
+
+def execute_run(task: RunTask) -> RunOutcome:
+    """Trains one run in this process and packs its folder. Never raises for a run's own failure."""
+    from morphcomp.body import Body
+    from morphcomp.control import train
+    from morphcomp.store import pack_run_dir
+
+    with tempfile.TemporaryDirectory(prefix=f"morphcomp-{task.run_key[:12]}-") as tmp:
+        run_dir = Path(tmp) / task.run_key
+        try:
+            result = train(
+                body=Body.from_grid(task.grid),
+                task=task.task,
+                out_dir=run_dir,
+                algo=task.algo,
+                preset=task.preset,
+                hidden=task.hidden,
+                timesteps=task.timesteps,
+                seed=task.seed,
+                overrides=task.overrides,
+                progress=False,
+            )
+        except Exception as err:  # a run's failure must not stop the study; the reason is kept
+            last = traceback.extract_tb(err.__traceback__)[-1]
+            where = f" at {Path(last.filename).name}:{last.lineno}"
+            return RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {err}{where}")
+        payload = result.to_json()
+        artefacts = pack_run_dir(run_dir) if run_dir.exists() else b""
+        error = payload.get("error") if payload.get("status") != "done" else None
+        return RunOutcome(task.run_key, payload, artefacts, error)
+
+
+def _die_with_parent() -> None:
+    """Asks Linux to SIGKILL this process when its parent dies, so that a killed driver leaves no
+    orphaned runs burning the cores its restart needs."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+    except (OSError, AttributeError):  # not Linux: orphans finish their run and exit
+        pass
+
+
+def _local_child(worker: Worker, task: RunTask, conn: multiprocessing.connection.Connection) -> None:
+    _die_with_parent()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    conn.send(worker(task))
+    conn.close()
+
+
+def describe_exit(exitcode: int | None) -> str:
+    """A worker's exit status in words, e.g. 'worker died from signal SIGSEGV'."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = str(-exitcode)
+        return f"worker died from signal {name}"
+    return f"worker exited with status {exitcode} without a result"
+
+
+class LocalExecutor:
+    """Runs each task in its own process, ``workers`` at a time.
+
+    Args:
+        workers: concurrent processes; default one per core.
+        worker: the function run in each process (tests substitute one that crashes).
+    """
+
+    def __init__(self, *, workers: int | None = None, worker: Worker = execute_run) -> None:
+        self.workers = workers or os.cpu_count() or 1
+        self.worker = worker
+        # forkserver: no inherited locks or torch threads from the driver. The server imports the
+        # heavy modules once, so each run's process starts in milliseconds instead of seconds.
+        self._context = multiprocessing.get_context("forkserver")
+        self._context.set_forkserver_preload(["morphcomp.executors", *PRELOAD_MODULES])
+
+    def run(
+        self,
+        tasks: Iterable[RunTask],
+        *,
+        on_start: Callable[[RunTask], None],
+        on_outcome: Callable[[RunOutcome], None],
+    ) -> None:
+        """Runs every task; calls ``on_start`` before and ``on_outcome`` after each, in the driver."""
+        queue = list(tasks)
+        queue.reverse()
+        active: dict[Any, tuple[RunTask, Any, multiprocessing.connection.Connection]] = {}
+        try:
+            while queue or active:
+                while queue and len(active) < self.workers:
+                    task = queue.pop()
+                    on_start(task)
+                    receiver, sender = self._context.Pipe(duplex=False)
+                    process = self._context.Process(
+                        target=_local_child, args=(self.worker, task, sender), daemon=True
+                    )
+                    process.start()
+                    sender.close()
+                    active[process.sentinel] = (task, process, receiver)
+                ready = multiprocessing.connection.wait(
+                    [r for _, _, r in active.values()] + list(active.keys())
+                )
+                for sentinel in list(active):
+                    task, process, receiver = active[sentinel]
+                    if receiver not in ready and sentinel not in ready:
+                        continue
+                    outcome = self._collect(task, process, receiver)
+                    if outcome is None:
+                        continue
+                    del active[sentinel]
+                    on_outcome(outcome)
+        finally:
+            for _, process, _ in active.values():
+                process.kill()
+                process.join()
+
+    @staticmethod
+    def _collect(
+        task: RunTask, process: Any, receiver: multiprocessing.connection.Connection
+    ) -> RunOutcome | None:
+        """The outcome of a finished process, or None while it is still sending."""
+        if receiver.poll():
+            try:
+                outcome = receiver.recv()
+            except (EOFError, OSError):
+                outcome = None
+            else:
+                process.join()
+                receiver.close()
+                return outcome
+        if process.is_alive():
+            return None
+        process.join()
+        receiver.close()
+        return RunOutcome(task.run_key, None, b"", describe_exit(process.exitcode))
+
+
+class RayExecutor:
+    """Runs each task as a Ray task with ``num_cpus=1``.
+
+    Args:
+        address: an existing cluster (``auto``, ``ray://host:10001``, or ``host:6379``); None starts
+            a local instance bound to 127.0.0.1 with the dashboard off.
+        workers: CPUs of the local instance (ignored with ``address``); default all cores.
+        max_retries: how often Ray restarts a run whose worker process died.
+        worker: the function each task runs.
+    """
+
+    def __init__(
+        self,
+        *,
+        address: str | None = None,
+        workers: int | None = None,
+        max_retries: int = 2,
+        worker: Worker = execute_run,
+    ) -> None:
+        self.address = address
+        self.workers = workers
+        self.max_retries = max_retries
+        self.worker = worker
+
+    def _init_ray(self):
+        try:
+            import ray
+        except ImportError:
+            raise MorphcompError("the ray executor needs Ray: pip install 'ray==2.60.0'") from None
+        if ray.is_initialized():
+            return ray
+        common = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        try:
+            if self.address:
+                ray.init(address=self.address, **common)
+            else:
+                ray.init(num_cpus=self.workers or os.cpu_count(), _node_ip_address="127.0.0.1", **common)
+        except ConnectionError as err:
+            raise MorphcompError(f"cannot connect to the Ray cluster at {self.address!r}: {err}") from None
+        return ray
+
+    def run(
+        self,
+        tasks: Iterable[RunTask],
+        *,
+        on_start: Callable[[RunTask], None],
+        on_outcome: Callable[[RunOutcome], None],
+    ) -> None:
+        """Submits every task; calls ``on_start`` at submission and ``on_outcome`` as each ends."""
+        ray = self._init_ray()
+        remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_ray_entry)
+        pending = {}
+        try:
+            for task in tasks:
+                on_start(task)
+                pending[remote.remote(self.worker, task)] = task
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    task = pending.pop(ref)
+                    try:
+                        outcome = ray.get(ref)
+                    except ray.exceptions.RayError as err:
+                        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                        outcome = RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {reason}")
+                    on_outcome(outcome)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            if not self.address:
+                ray.shutdown()
+
+
+def _ray_entry(worker: Worker, task: RunTask) -> RunOutcome:
+    import torch
+
+    torch.set_num_threads(1)
+    return worker(task)

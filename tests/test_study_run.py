@@ -1,0 +1,172 @@
+"""Studies end to end on real EvoGym: resume after SIGKILL, worker crashes, the Ray executor, export."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from morphcomp.body import Body
+from morphcomp.store import dataset_columns
+from morphcomp.study import ExecutorSpec, StudySpec, run_study
+from tests.cli_helpers import MORPHCOMP, morphcomp
+from tests.study_workers import crash_for_width_8
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SPEC = """
+name = "tiny"
+tasks = ["Walker-v0"]
+controllers = [[8], [16]]
+preset = "sane"
+timesteps = 256
+seeds = [0]
+
+[bodies]
+source = "folder"
+path = "bodies"
+
+[overrides]
+eval_interval = 256
+
+[executor]
+workers = 2
+max_attempts = {max_attempts}
+"""
+
+pytestmark = pytest.mark.slow
+
+
+def _make_spec(root: Path, max_attempts: int = 3) -> Path:
+    (root / "bodies").mkdir(parents=True, exist_ok=True)
+    Body.from_text("333/303").save(root / "bodies" / "a.json")
+    Body.from_text("34").save(root / "bodies" / "b.json")
+    path = root / "spec.toml"
+    path.write_text(SPEC.format(max_attempts=max_attempts))
+    return path
+
+
+def _status_counts(db: Path) -> dict[str, int]:
+    if not db.exists():
+        return {}
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as conn:
+        try:
+            rows = conn.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall()
+        except sqlite3.OperationalError:  # the driver is still creating the schema
+            return {}
+    return dict(rows)
+
+
+def _results(study: Path) -> dict[str, float]:
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        rows = conn.execute("SELECT run_key, fitness FROM results").fetchall()
+    assert len(rows) == len({key for key, _ in rows})
+    return dict(rows)
+
+
+def _kill_when(spec: Path, study: Path, condition, timeout: float = 240) -> dict[str, float]:
+    """Starts the study, SIGKILLs the driver once ``condition(counts)`` holds; returns results then."""
+    process = subprocess.Popen([MORPHCOMP, "study", "run", str(spec), "--out", str(study), "--no-progress"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + timeout
+    try:
+        while not condition(_status_counts(study / "study.sqlite")):
+            assert process.poll() is None, "the study ended before the kill point"
+            assert time.monotonic() < deadline, "the kill point never came"
+            time.sleep(0.1)
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait()
+    return _results(study)
+
+
+def test_a_study_killed_twice_resumes_to_the_uninterrupted_result(tmp_path) -> None:
+    spec = _make_spec(tmp_path)
+    reference = tmp_path / "uninterrupted"
+    assert morphcomp("study", "run", str(spec), "--out", str(reference), "--no-progress").returncode == 0
+    expected = _results(reference)
+    assert len(expected) == 4
+
+    study = tmp_path / "killed"
+    # Kill once while the first runs are in flight, and once with a run done and another running.
+    assert _kill_when(spec, study, lambda c: c.get("running", 0) >= 1 and not c.get("done")) == {}
+    done_before = _kill_when(spec, study, lambda c: c.get("done", 0) >= 1 and c.get("running", 0) >= 1)
+    assert done_before
+
+    result = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert "4 done, 0 failed" in result.stdout
+    resumed = _results(study)
+    assert resumed == expected  # same runs, bit-identical fitness: seeded, one thread
+    assert all(resumed[key] == value for key, value in done_before.items())  # nothing done was redone
+    assert sorted(p.name for p in (study / "runs").iterdir()) == sorted(expected)  # no partial folders
+    for key, fitness in resumed.items():
+        assert json.loads((study / "runs" / key / "run.json").read_text())["fitness"] == fitness
+
+
+def test_a_different_spec_on_an_existing_study_is_refused(tmp_path) -> None:
+    spec = _make_spec(tmp_path)
+    study = tmp_path / "study"
+    assert morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress").returncode == 0
+    spec.write_text(spec.read_text().replace("timesteps = 256", "timesteps = 512"))
+    result = morphcomp("study", "run", str(spec), "--out", str(study))
+    assert result.returncode == 2
+    assert "different spec" in result.stderr and "Traceback" not in result.stderr
+    status = morphcomp("study", "status", str(study))
+    assert "done          4" in status.stdout
+
+
+def test_a_worker_that_dies_fails_only_its_run(tmp_path) -> None:
+    spec = StudySpec.load(_make_spec(tmp_path, max_attempts=2))
+    study = tmp_path / "study"
+    counts = run_study(spec, "", study, progress=False, worker=crash_for_width_8)
+    assert counts == {"pending": 0, "running": 0, "done": 2, "failed": 2}
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        failed = conn.execute(
+            "SELECT controller, attempts, error FROM runs WHERE status = 'failed'"
+        ).fetchall()
+    assert failed == [("8", 2, "worker died from signal SIGKILL")] * 2
+    frame = pd.read_csv(_export(study, tmp_path / "data.csv"))
+    assert list(frame.columns) == dataset_columns()
+    assert sorted(frame["controller"].astype(str)) == ["16", "16"]
+
+
+def _export(study: Path, out: Path) -> Path:
+    result = morphcomp("study", "export", str(study), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"wrote {len(_results(study))} rows to {out}"
+    return out
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})  # fmt: skip
+    yield ray
+    ray.shutdown()
+
+
+def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_path, local_ray) -> None:
+    spec = StudySpec.load(_make_spec(tmp_path, max_attempts=1))
+    ray_executor = ExecutorSpec(kind="ray", max_attempts=1)
+    counts = run_study(spec, "", tmp_path / "ray", executor=ray_executor, progress=False)
+    assert counts["done"] == 4
+    local = run_study(spec, "", tmp_path / "local", progress=False)
+    assert local["done"] == 4
+    assert _results(tmp_path / "ray") == _results(tmp_path / "local")
+
+    crashed = run_study(spec, "", tmp_path / "ray-crash", executor=ray_executor, progress=False,
+                        worker=crash_for_width_8)  # fmt: skip
+    assert crashed["done"] == 2 and crashed["failed"] == 2
+    with sqlite3.connect(tmp_path / "ray-crash" / "study.sqlite") as conn:
+        errors = [e for (e,) in conn.execute("SELECT error FROM runs WHERE status = 'failed'")]
+    assert all(e.startswith(("WorkerCrashedError", "ActorDiedError", "RayTaskError")) for e in errors), errors
