@@ -226,15 +226,8 @@ def test_study_folder_figures_degenerate_fits_and_replacing_a_report(tmp_path) -
         study_dir=study,
     )
     out = tmp_path / "study" / "report"
-    first = write_report(inputs, out)
-    second = write_report(inputs, out)  # a previous report is replaced
-    assert second.html.is_file() and sorted(p.name for p in tmp_path.joinpath("study").iterdir()) == [
-        "bodies",
-        "report",
-        "runs",
-    ]
-    assert first.figures == second.figures
-    markdown = second.markdown.read_text()
+    files = write_report(inputs, out)
+    markdown = files.markdown.read_text()
     assert '```\n[study]\nname = "demo"\n```' in markdown
     assert "![MAP-Elites archive](figures/map-elites-archive.png)" in markdown
     assert "![Body gallery](figures/map-elites-gallery.png)" in markdown
@@ -244,8 +237,18 @@ def test_study_folder_figures_degenerate_fits_and_replacing_a_report(tmp_path) -
         "No regression was fitted" in markdown
     )
     missing = study / "runs" / runs.loc[runs[obstacle]["fitness"].idxmax(), "run_key"]
-    assert f"ObstacleTraverser-v1: no GIF: the run folder {missing} is missing" in second.notes
-    assert "log2_flops is constant" in second.html.read_text()
+    assert f"ObstacleTraverser-v1: no GIF: the run folder {missing} is missing" in files.notes
+    assert (out / "figures" / "tradeoff-ObstacleTraverser-v1.svg").is_file()
+
+    # A new report replaces the previous one whole: nothing stale is left, nothing temporary beside it.
+    walker = ReportInputs(dataset=prepare_dataset(runs[~obstacle], source="walker"), title="walker")
+    replaced = write_report(walker, out, render_gifs=False)
+    assert not (out / "figures" / "tradeoff-ObstacleTraverser-v1.svg").exists()
+    assert sorted(p.relative_to(out).as_posix() for p in replaced.figures) == sorted(
+        p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file() and p.parent != out
+    )
+    assert sorted(p.name for p in study.iterdir()) == ["bodies", "report", "runs"]
+    assert "Walker-v0: no GIF: rendering was turned off (--no-gif)" in replaced.notes
 
 
 @pytest.mark.slow

@@ -738,16 +738,16 @@ def format_text(analysis: Analysis) -> str:
         return "\n".join(lines)
     lines += ["", "Sensitivity: median fitness [runs] per metric level; Kruskal-Wallis p of a level effect"]
     for task, sens in analysis.sensitivity.items():
+        columns = sorted(set(range(DERIVED_LEVELS)).union(*(m.levels for m in sens.metrics)))
         lines.append(
             f"{task:<24}"
-            + "".join(f"{'level ' + str(i):>14}" for i in range(DERIVED_LEVELS))
+            + "".join(f"{'level ' + str(level):>14}" for level in columns)
             + f"{'p(fitness)':>12}{'p(log2 FLOPs)':>15}"
         )
         for m in sens.metrics:
             by_level = {
                 level: f"{fit.median:.4g} [{fit.n}]" for level, fit in zip(m.levels, m.fitness, strict=True)
             }
-            columns = sorted(set(range(DERIVED_LEVELS)) | set(m.levels))
             cells = "".join(f"{by_level.get(level, '-'):>14}" for level in columns)
             lines.append(f"  {m.metric:<22}{cells}{_p(m.fitness_p):>12}{_p(m.log2_flops_p):>15}")
         lines += [
