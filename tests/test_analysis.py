@@ -608,3 +608,15 @@ def test_a_study_csv_round_trips(tmp_path) -> None:
     dataset = load_csv_dataset(tmp_path / "s.csv")
     assert dataset.notes == () and dataset.has_metrics
     pd.testing.assert_frame_equal(dataset.frame[["fitness", "log2_flops"]], runs[["fitness", "log2_flops"]])
+
+
+def test_raw_flops_coefficients_keep_their_digits_and_the_paper_row_is_flagged() -> None:
+    runs, _ = synthetic_study(n_bodies=30, tasks=("Walker-v0",), rng_seed=7)
+    analysis = analyze(prepare_dataset(runs, source="t"), x2="flops")
+    beta2 = analysis.regression["Walker-v0"].params[2]
+    assert abs(beta2) < 0.01
+    text = format_text(analysis)
+    row = next(line for line in text.splitlines() if line.startswith("Walker-v0 "))
+    assert row.split()[3] == f"{beta2:.6g}"
+    assert "note: the paper's x2 is log2 FLOPs, so its β0 and β2 are on another scale" in text
+    assert "note: the paper" not in format_text(analyze(prepare_dataset(runs, source="t")))

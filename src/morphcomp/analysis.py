@@ -664,6 +664,14 @@ def analyze(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool 
 # Text
 
 
+def format_coefficient(value: float | None) -> str:
+    """A coefficient as the paper prints it (6 decimals), or with 6 significant digits when it is
+    smaller than 0.01 (as β for raw FLOPs is), so that no digit that matters is lost."""
+    if value is None:
+        return "-"
+    return f"{value:.6f}" if value == 0 or abs(value) >= 0.01 else f"{value:.6g}"
+
+
 def _num(value: float | None, spec: str = ".6f") -> str:
     return "-" if value is None else format(value, spec)
 
@@ -674,11 +682,23 @@ def _p(value: float | None) -> str:
     return "<1e-16" if value < 1e-16 else f"{value:.3g}"
 
 
+def paper_comparability(x2: X2Column, interaction: bool) -> str | None:
+    """Why the paper's row is not comparable with this model, or None when it is the paper's model."""
+    reasons = []
+    if x2 != "log2_flops":
+        reasons.append(
+            "the paper's x2 is log2 FLOPs, so its β0 and β2 are on another scale than with x2 = flops"
+        )
+    if interaction:
+        reasons.append("the paper's model has no interaction term, so its β0-β2 mean something else here")
+    return "; ".join(reasons) or None
+
+
 def format_table(analysis: Analysis) -> list[str]:
     """The paper's Table 2 layout, each task's row followed by the paper's."""
     extra = ["β3"] if analysis.interaction else []
     header = ["Task", "β0", "β1", "β2", *extra, "R²", "N"]
-    widths = [24] + [12] * (len(header) - 2) + [6]
+    widths = [24] + [13] * (len(header) - 2) + [6]
     lines = [
         "".join(
             f"{h:<{w}}" if i == 0 else f"{h:>{w}}"
@@ -687,7 +707,7 @@ def format_table(analysis: Analysis) -> list[str]:
     ]
     for task, fit in analysis.regression.items():
         k = len(fit.terms)
-        cells = [_num(None if fit.params is None else fit.params[i]) for i in range(k)]
+        cells = [format_coefficient(None if fit.params is None else fit.params[i]) for i in range(k)]
         cells += [_num(fit.r2), str(fit.n)]
         lines.append(f"{task:<24}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths[1:], strict=True)))
         row = paper_row(task)
@@ -713,7 +733,7 @@ def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
         lo, hi = fit.ci95[i]
         ci = f"[{_num(lo, '.4g')}, {_num(hi, '.4g')}]"
         lines.append(
-            f"{indent}{f'β{i} {term}':<30}{fit.params[i]:>13.6f}{_num(fit.se[i], '.4g'):>12}{ci:>28}"
+            f"{indent}{f'β{i} {term}':<30}{format_coefficient(fit.params[i]):>13}{_num(fit.se[i], '.4g'):>12}{ci:>28}"
             f"{_p(fit.p[i]):>10}{_num(fit.standardized[i], '.3f'):>11}"
         )
     lines.append(f"{indent}R² = {_num(fit.r2, '.4f')}, adjusted R² = {_num(fit.r2_adj, '.4f')}, N = {fit.n}")
@@ -731,6 +751,8 @@ def format_text(analysis: Analysis) -> str:
         f"Regression per task (OLS): {model_formula(analysis.x2, analysis.interaction)}",
         *format_table(analysis),
     ]
+    if (caveat := paper_comparability(analysis.x2, analysis.interaction)) is not None:
+        lines.append(f"note: {caveat}")
     for task, fit in analysis.regression.items():
         lines += ["", f"{task}:", *format_fit(fit)]
     if not analysis.sensitivity:

@@ -35,9 +35,11 @@ from morphcomp.analysis import (
     OlsFit,
     X2Column,
     analyze,
+    format_coefficient,
     load_csv_dataset,
     load_study_dataset,
     model_formula,
+    paper_comparability,
     paper_row,
 )
 from morphcomp.errors import MorphcompError
@@ -252,11 +254,13 @@ def _regression_section(page: _Page, analysis: Analysis) -> None:
         "(x1 = composite morphological complexity, x2 = control complexity). Each task's row is "
         "followed by the paper's (Table 2; the paper gives no standard errors or N)."
     )
+    if (caveat := paper_comparability(analysis.x2, analysis.interaction)) is not None:
+        page.paragraph(f"Note: {caveat}.")
     betas = [f"β{i}" for i in range(4 if analysis.interaction else 3)]
     header = ["Task", "source", *betas, "R²", "adj. R²", "N"]
     rows, classes = [], []
     for task, fit in analysis.regression.items():
-        values = [_fmt(v) for v in (fit.params or [None] * len(betas))]
+        values = [format_coefficient(v) for v in (fit.params or [None] * len(betas))]
         rows.append([task, "this study", *values, _fmt(fit.r2), _fmt(fit.r2_adj), str(fit.n)])
         classes.append("")
         row = paper_row(task)
@@ -277,7 +281,7 @@ def _fit_table(page: _Page, fit: OlsFit) -> None:
         rows = [
             [
                 f"β{i} {term}",
-                f"{fit.params[i]:.6f}",
+                format_coefficient(fit.params[i]),
                 _fmt(fit.se[i], ".4g"),
                 f"[{_fmt(fit.ci95[i][0], '.4g')}, {_fmt(fit.ci95[i][1], '.4g')}]",
                 _fmt_p(fit.p[i]),

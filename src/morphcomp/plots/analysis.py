@@ -92,7 +92,16 @@ def tradeoff_figure(frame: pd.DataFrame, fit: OlsFit, *, task: str, x2: str = "l
         levels = MaxNLocator(nbins=14).tick_values(vmin, vmax)
         if fit.ok:
             ax.contourf(gx, gy, plane, levels=levels, cmap=CMAP, norm=norm, extend="both")
-            ax.contour(gx, gy, plane, levels=levels[::2], colors="white", linewidths=0.7, alpha=0.8)
+            ax.contour(
+                gx,
+                gy,
+                plane,
+                levels=levels[::2],
+                colors="white",
+                linewidths=0.7,
+                linestyles="solid",
+                alpha=0.8,
+            )
             params = fit.params or ()
             equation = " + ".join(
                 [f"{params[0]:.3g}"]
