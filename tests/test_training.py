@@ -298,3 +298,41 @@ def test_train_command_bad_input_is_one_line(tmp_path, args, needle) -> None:
 
 def test_evaluate_command_on_a_folder_that_is_no_run(tmp_path) -> None:
     assert_one_line_error(morphcomp("evaluate", str(tmp_path)), "not a run directory")
+
+
+class SquareWave:
+    """A scripted controller: two steps fully contracted, two fully expanded, repeated."""
+
+    def __init__(self, n_actuators: int) -> None:
+        self.n_actuators, self.calls = n_actuators, 0
+
+    def predict(self, obs, deterministic: bool = True):
+        action = np.full(self.n_actuators, 1.6 if (self.calls // 2) % 2 else 0.6)
+        self.calls += 1
+        return action, None
+
+
+def test_an_evaluation_episode_counts_the_last_steps_reward_and_the_instability() -> None:
+    from morphcomp.control.evaluation import build_env, run_episode
+    from morphcomp.tasks import make_env
+
+    # This body and controller make EvoGym's simulator go unstable at step 449 (see test_tasks.py).
+    body = Body.from_text("4/4/4/4/4")
+    env = build_env("Walker-v0", body, seed=0, rescale_actions=False)
+    episode = run_episode(SquareWave(body.n_actuators), env, seed=0)
+    env.close()
+    # The same actions straight through make_env, summing every reward by hand.
+    raw = make_env("Walker-v0", body, seed=0)
+    raw.reset(seed=0)
+    controller, rewards = SquareWave(body.n_actuators), []
+    while True:
+        _, reward, terminated, truncated, _ = raw.step(controller.predict(None)[0])
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
+    raw.close()
+    assert (episode.length, episode.unstable) == (450, True)
+    assert episode.total_return == sum(rewards)
+    # EvoGym's example drops the last step's reward, here the -3 instability penalty.
+    assert rewards[-1] == pytest.approx(-3.0, abs=0.01)
+    assert episode.total_return < sum(rewards[:-1]) - 2.9
