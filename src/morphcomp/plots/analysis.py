@@ -65,7 +65,8 @@ def tradeoff_figure(frame: pd.DataFrame, fit: OlsFit, *, task: str, x2: str = "l
     """Composite (x) against control complexity (y), coloured by fitness, over the fitted plane.
 
     The plane (or, with an interaction term, the fitted surface) is a filled contour on the same
-    colour scale as the points, with white iso-fitness lines; one colour bar serves both. Where the
+    colour scale as the points, banded over the plane's own range, with white lines of equal
+    predicted fitness; one colour bar serves both. Where the
     fit was refused the points are drawn alone, with the reason.
 
     Args:
@@ -89,14 +90,21 @@ def tradeoff_figure(frame: pd.DataFrame, fit: OlsFit, *, task: str, x2: str = "l
         if vmax <= vmin:
             vmin, vmax = vmin - 0.5, vmax + 0.5
         norm = Normalize(vmin=vmin, vmax=vmax)
-        levels = MaxNLocator(nbins=14).tick_values(vmin, vmax)
         if fit.ok:
+            # Bands over the plane's own range (a weak plane still shows its direction), coloured on
+            # the shared scale.
+            low, high = float(plane.min()), float(plane.max())
+            levels = (
+                MaxNLocator(nbins=12).tick_values(low, high)
+                if high > low
+                else np.array([low - 0.5, low + 0.5])
+            )
             ax.contourf(gx, gy, plane, levels=levels, cmap=CMAP, norm=norm, extend="both")
             ax.contour(
                 gx,
                 gy,
                 plane,
-                levels=levels[::2],
+                levels=levels[1:-1],
                 colors="white",
                 linewidths=0.7,
                 linestyles="solid",
