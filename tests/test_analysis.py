@@ -591,6 +591,11 @@ def test_interaction_adds_beta3_and_text_has_no_paper_value_for_it(tmp_path) -> 
     analysis = analyze(dataset, interaction=True)
     fit = analysis.regression["Walker-v0"]
     assert fit.terms == ("const", "composite", "log2_flops", "composite:log2_flops")
+    x1, x2 = runs["composite"].to_numpy(), runs["log2_flops"].to_numpy()
+    design = np.column_stack([np.ones(len(runs)), x1, x2, x1 * x2])
+    np.testing.assert_allclose(
+        fit.predict({"composite": x1, "log2_flops": x2}), design @ np.array(fit.params)
+    )
     text = format_text(analysis)
     assert "fitness ~ composite + log2_flops + composite:log2_flops" in text
     paper_line = next(line for line in text.splitlines() if line.startswith("  paper"))

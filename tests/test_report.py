@@ -20,6 +20,7 @@ from PIL import Image
 
 from morphcomp.analysis import PAPER_REGRESSION, analyze, load_csv_dataset, prepare_dataset
 from morphcomp.body import Body
+from morphcomp.errors import MorphcompError
 from morphcomp.metrics import METRIC_NAMES, compute_metrics
 from morphcomp.report import MARKER, ReportInputs, write_report
 from tests.cli_helpers import assert_one_line_error, morphcomp
@@ -200,6 +201,16 @@ def test_an_existing_folder_that_is_not_a_report_is_never_replaced(tmp_path) -> 
     result = morphcomp("report", str(tmp_path / "study.csv"), "--out", str(tmp_path / "precious"))
     assert_one_line_error(result, "is not a morphcomp report folder; choose another --out")
     assert (tmp_path / "precious" / "data.txt").read_text() == "keep me"
+
+
+def test_bad_learning_curve_files_are_clear_errors(tmp_path) -> None:
+    runs, _ = synthetic_study(n_bodies=5, tasks=("Walker-v0",))
+    runs.to_csv(tmp_path / "study.csv", index=False)
+    with pytest.raises(MorphcompError, match="no such learning-curves file"):
+        ReportInputs.from_csv(tmp_path / "study.csv", curves_csv=tmp_path / "none.csv")
+    (tmp_path / "curves.csv").write_text("run_key,task,timestep\nk,Walker-v0,0\n")
+    with pytest.raises(MorphcompError, match=r"missing column\(s\) controller, mean_return"):
+        ReportInputs.from_csv(tmp_path / "study.csv", curves_csv=tmp_path / "curves.csv")
 
 
 def _stand_in_png(path: Path, colour: tuple[int, int, int]) -> None:

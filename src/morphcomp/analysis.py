@@ -245,8 +245,9 @@ def load_csv_dataset(path: Path) -> Dataset:
     return prepare_dataset(frame, source=str(path))
 
 
-def _study_store() -> Any:
-    """``morphcomp.store``, or a clear error where this version has none."""
+def study_store() -> Any:
+    """``morphcomp.store`` (imported on first use: it is only needed for study directories), or a
+    clear error where this version has none."""
     try:
         import morphcomp.store as store
     except ModuleNotFoundError as err:
@@ -261,7 +262,7 @@ def _study_store() -> Any:
 
 def load_study_dataset(study_dir: Path) -> Dataset:
     """The dataset of a study directory (its done runs), validated."""
-    return prepare_dataset(_study_store().load_dataset(Path(study_dir)), source=str(study_dir))
+    return prepare_dataset(study_store().load_dataset(Path(study_dir)), source=str(study_dir))
 
 
 def load_dataset(path: Path) -> Dataset:

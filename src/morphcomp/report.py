@@ -41,6 +41,7 @@ from morphcomp.analysis import (
     model_formula,
     paper_comparability,
     paper_row,
+    study_store,
 )
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import atomic_write_text
@@ -84,10 +85,8 @@ class ReportInputs:
     @classmethod
     def from_study(cls, study_dir: Path) -> ReportInputs:
         """Everything from a study directory (through ``morphcomp.store``)."""
-        from morphcomp.analysis import _study_store
-
         study_dir = Path(study_dir)
-        store = _study_store()
+        store = study_store()
         return cls(
             dataset=load_study_dataset(study_dir),
             title=study_dir.resolve().name,
