@@ -431,13 +431,13 @@ def _eigen_sum(values: np.ndarray) -> float:
     return float(total)
 
 
-def orientation(pos: np.ndarray, pos0: np.ndarray) -> float:
-    """``Environment::object_orientation_at_time``: the robot's rotation from time 0, in [0, 2π).
+def orientation_parts(pos: np.ndarray, pos0: np.ndarray) -> tuple[float, float]:
+    """EvoGym's unsigned mean rotation angle and the cross-product sum that gives it a side.
 
     A mean of the angles between each point's offset from the centre of mass now and at time 0,
-    weighted by its distance at time 0; counted clockwise-positive as EvoGym does (it uses
-    pi = 3.1415926). Dot products that round above 1 are replaced by 0.99999, so even at rest the
-    result depends on the last bit of every offset: the sums follow Eigen's order to reproduce them.
+    weighted by its distance at time 0, and the sum of the offsets' cross products. Dot products
+    that round above 1 are replaced by 0.99999, so even at rest the angle depends on the last bit of
+    every offset: the sums follow Eigen's order to reproduce them.
     """
     new = pos - _eigen_rowwise_sum(pos) / pos.shape[0]
     old = pos0 - _eigen_rowwise_sum(pos0) / pos0.shape[0]
@@ -450,7 +450,19 @@ def orientation(pos: np.ndarray, pos0: np.ndarray) -> float:
     dots = np.where(dots < -1.0, -0.99999, dots)
     angle = _eigen_sum(np.arccos(dots) * mag_old) / _eigen_sum(mag_old)
     cross = _eigen_sum(new[:, 0] * old[:, 1] - new[:, 1] * old[:, 0])
-    return float(2 * 3.1415926 - angle) if cross > 0 else float(angle)
+    return float(angle), float(cross)
+
+
+def orientation(pos: np.ndarray, pos0: np.ndarray) -> float:
+    """``Environment::object_orientation_at_time``: the robot's rotation from time 0, in [0, 2π).
+
+    The angle of :func:`orientation_parts`, replaced by 2π - angle (EvoGym uses pi = 3.1415926)
+    when the cross sum is positive. For a body deforming mirror-symmetrically the cross sum is zero
+    up to rounding while the angle is not, so there the result flips between θ and 2π - θ with the
+    last bits of the positions.
+    """
+    angle, cross = orientation_parts(pos, pos0)
+    return 2 * 3.1415926 - angle if cross > 0 else angle
 
 
 def floor_obs(
