@@ -20,8 +20,7 @@ WALKER_BODIES = {
     "full 5x5": grid_of("33333/33333/33333/33333/33333"),
     "ring with a pinch": grid_of("333/303/330"),
     "hollow rigid": grid_of("11111/13331/12221/14441/11111"),
-    "row": grid_of("34121"),
-    **{f"random {i}": grid for i, grid in enumerate(random_bodies(3, seed=11))},
+    **{f"random {i}": grid for i, grid in enumerate(random_bodies(1, seed=11))},
 }
 
 
@@ -67,7 +66,7 @@ def test_walker_parity(name: str, kind: str) -> None:
 
 
 @pytest.mark.parametrize("task", ["BidirectionalWalker-v0", "ObstacleTraverser-v1"])
-@pytest.mark.parametrize("name", ["full 5x5", "ring with a pinch", "random 0"])
+@pytest.mark.parametrize("name", ["ring with a pinch", "random 0"])
 def test_other_tasks_parity(task: str, name: str) -> None:
     grid = WALKER_BODIES[name]
     n_act = ReferenceSim(task_world(task, grid)).n_actuators

@@ -384,11 +384,13 @@ class World:
         robot: the robot object (local indices are global ones).
         terrain: the terrain object (local indices; add ``robot.n_points`` for global ones).
         robot_cell: world cell (x, y) of the body grid's bottom-left cell.
+        terrain_cell: world cell (x, y) of the terrain grid's bottom-left cell.
     """
 
     robot: VoxelObject
     terrain: VoxelObject
     robot_cell: tuple[int, int]
+    terrain_cell: tuple[int, int]
 
     @property
     def terrain_pos(self) -> np.ndarray:
@@ -403,6 +405,7 @@ def build_world(body_grid: np.ndarray, terrain: Terrain, robot_cell: tuple[int, 
         body_grid: H×W robot material codes (0..4), row 0 at the top, already validated.
         terrain: the task's terrain.
         robot_cell: world cell (x, y) of the body grid's bottom-left cell.
+        terrain_cell: world cell (x, y) of the terrain grid's bottom-left cell.
 
     Raises:
         WorldError: if the robot overlaps the terrain.
@@ -425,4 +428,4 @@ def build_world(body_grid: np.ndarray, terrain: Terrain, robot_cell: tuple[int, 
     ground = build_object(
         terrain.name, terrain.grid, terrain.connections, terrain.cell, point_offset=robot.n_points
     )
-    return World(robot=robot, terrain=ground, robot_cell=robot_cell)
+    return World(robot=robot, terrain=ground, robot_cell=robot_cell, terrain_cell=terrain.cell)

@@ -1,0 +1,153 @@
+"""morphcomp.sim.env / batched: the JAX simulator, batched over bodies, stepped against real EvoGym 2.0.0."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from morphcomp.sim.env import MAX_GOALS, BatchedTask, draw_goals
+from morphcomp.sim.reference import orientation_parts
+from tests.sim_helpers import (
+    action_sequence,
+    evogym_all_pos,
+    evogym_goals,
+    evogym_robot_pos,
+    grid_of,
+    make_evogym,
+    random_bodies,
+)
+
+GRIDS = [
+    grid_of("33333/33333/33333/33333/33333"),
+    grid_of("333/303/330"),
+    grid_of("11111/13331/12221/14441/11111"),
+    grid_of("3"),
+    *random_bodies(3, seed=11),
+]
+STEPS = 100
+
+
+def _orientation_flip_is_rounding(env, n: int, ours: float, theirs: float) -> bool:
+    """True when EvoGym's orientation and ours differ only by EvoGym's side rule on a zero cross sum.
+
+    EvoGym reports 2*pi - angle when the sum of cross products is positive; for mirror-symmetric
+    deformation that sum is zero up to rounding, so a state equal to 1e-12 m can land on either side.
+    """
+    _, cross = orientation_parts(evogym_robot_pos(env, n), evogym_all_pos(env)[:n])
+    return abs(cross) < 1e-9 and abs(ours + theirs - 2 * 3.1415926) <= 1e-8
+
+
+def _floor_columns_on_a_boundary(env, n: int, columns: np.ndarray, terrain_pos: np.ndarray) -> bool:
+    """True when each listed floor-observation column has a terrain point within 1e-9 voxel of its edge.
+
+    EvoGym bins terrain points into open intervals (com_x + i - 0.5, com_x + i + 0.5) voxels; for a
+    mirror-symmetric robot the centre of mass stays on a half-integer, terrain points sit exactly on
+    the interval ends, and which column sees them depends on the last bits of the positions.
+    """
+    com_x = float(np.mean(evogym_robot_pos(env, n)[:, 0] / 0.1))
+    tx = terrain_pos[:, 0] / 0.1
+    for j in columns:
+        edges = com_x + (j - 5) + np.array([-0.5, 0.5])
+        if np.min(np.abs(tx[:, None] - edges[None])) >= 1e-9:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("task", ["Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1"])
+def test_batched_parity_with_evogym(task: str) -> None:
+    # Acceptance: positions within 1e-8 m after 1 env step and 1e-4 m after 100, rewards of the
+    # first 10 steps to 1e-8, first observation to 1e-12, for a batch of different bodies.
+    sim = BatchedTask.build(task, GRIDS)
+    envs = [make_evogym(task, g) for g in GRIDS]
+    try:
+        goals = np.zeros((len(GRIDS), MAX_GOALS), np.int64)
+        n_goals = np.ones(len(GRIDS), np.int64)
+        for i, (env, _) in enumerate(envs):
+            drawn = evogym_goals(env)
+            if drawn:
+                goals[i, : len(drawn)], n_goals[i] = drawn, len(drawn)
+        state, obs = jax.jit(jax.vmap(sim.reset_with_goals))(
+            sim.params, jnp.asarray(goals), jnp.asarray(n_goals)
+        )
+        for i, (_, first) in enumerate(envs):
+            np.testing.assert_allclose(np.asarray(obs[i, : sim.obs_dims[i]]), first, rtol=0, atol=1e-12)
+            assert not np.asarray(obs[i, sim.obs_dims[i] :]).any()  # padding is zero
+        step = jax.jit(jax.vmap(sim.step))
+        actions = [action_sequence("sinusoid", int(k), STEPS, seed=3) for k in sim.act_dims]
+        pos_err = np.zeros((STEPS, len(GRIDS)))
+        rew_err = np.zeros((STEPS, len(GRIDS)))
+        obs_err = 0.0
+        for t in range(STEPS):
+            padded = np.zeros((len(GRIDS), sim.padding.actuators))
+            for i, a in enumerate(actions):
+                padded[i, : a.shape[1]] = a[t]
+            state, obs, reward, _, info = step(state, jnp.asarray(padded))
+            assert not np.asarray(info["overflow"]).any()
+            for i, (env, _) in enumerate(envs):
+                n = int(sim.params.n_points[i])
+                their_obs, their_reward, terminated, _, _ = env.step(actions[i][t].copy())
+                assert bool(info["terminated"][i]) == terminated
+                pos_err[t, i] = np.abs(evogym_robot_pos(env, n) - np.asarray(state.phys.pos[i, :n])).max()
+                rew_err[t, i] = abs(float(reward[i]) - their_reward)
+                diff = np.abs(np.asarray(obs[i, : sim.obs_dims[i]]) - their_obs)
+                if task == "ObstacleTraverser-v1" and diff[2] > 1e-8:
+                    assert _orientation_flip_is_rounding(env, n, float(obs[i, 2]), float(their_obs[2])), (
+                        i,
+                        t,
+                    )
+                    diff[2] = 0.0
+                if task == "ObstacleTraverser-v1" and diff[-11:].max() > 1e-8:
+                    bad = np.flatnonzero(diff[-11:] > 1e-8)
+                    assert _floor_columns_on_a_boundary(env, n, bad, np.asarray(sim.terrain.pos)), (i, t)
+                    diff[-11:] = 0.0
+                obs_err = max(obs_err, float(diff.max()))
+    finally:
+        for env, _ in envs:
+            env.close()
+    assert pos_err[0].max() <= 1e-8
+    assert pos_err[STEPS - 1].max() <= 1e-4
+    assert rew_err[:10].max() <= 1e-8
+    # Observed ~1e-12 m over 100 steps: only summation order differs from EvoGym.
+    assert pos_err.max() <= 1e-8
+    assert obs_err <= 1e-8
+
+
+def test_batching_contact_overflow_and_time_limit() -> None:
+    # One small configuration (two compiles) checks three things: environments of a batch are
+    # independent, too few contact slots are reported, and the time limit truncates.
+    sim = BatchedTask.build("Walker-v0", [grid_of("34343"), grid_of("3/4")], max_contacts=2)
+    n_envs = 3
+    params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)  # (B*E, ...)
+    keys = jax.random.split(jax.random.key(0), 2 * n_envs)
+    state, _ = jax.vmap(sim.reset)(keys, params)
+    state = state._replace(t=state.t.at[0].set(sim.spec.max_steps - 1))
+    rng = np.random.default_rng(0)
+    actions = jnp.asarray(rng.uniform(0.6, 1.6, (2 * n_envs, sim.padding.actuators)))
+    batched, obs, _, done, info = jax.jit(jax.vmap(sim.step))(state, actions)
+    single = jax.jit(sim.step)
+    for j in range(2 * n_envs):
+        one = jax.tree.map(lambda x, j=j: x[j], state)
+        alone, alone_obs, *_ = single(one, actions[j])
+        np.testing.assert_allclose(
+            np.asarray(batched.phys.pos[j]), np.asarray(alone.phys.pos), rtol=0, atol=1e-12
+        )
+        np.testing.assert_allclose(np.asarray(obs[j]), np.asarray(alone_obs), rtol=0, atol=1e-12)
+    assert np.asarray(info["overflow"][:n_envs]).all()  # a 5-wide body lands on more than 2 contacts
+    assert bool(done[0]) and bool(info["truncated"][0]) and not bool(info["terminated"][0])
+    assert not np.asarray(done[1:]).any()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_goal_draws_follow_evogym_rule(seed: int) -> None:
+    goals, count = draw_goals(jax.random.key(seed))
+    goals, count = np.asarray(goals), int(count)
+    assert ((goals >= 20) & (goals <= 49)).all()
+    path = np.cumsum(np.abs(np.diff(np.concatenate([[35], goals]))))
+    assert 1 <= count <= MAX_GOALS
+    assert path[count - 1] >= 100
+    assert count == 1 or path[count - 2] < 100
