@@ -9,3 +9,23 @@ Layers, each checked against real EvoGym in ``tests/test_sim_*.py`` (see ``docs/
 - :mod:`morphcomp.sim.reference`: a plain NumPy reference of one substep, one env step and the
   three tasks' observations and rewards, for one robot: the oracle for the batched code.
 """
+
+import gymnasium as _gym
+
+from morphcomp.sim.tasks import TASKS as _TASKS
+
+
+def _register() -> None:
+    """Registers ``morphcomp/<EvoGym id>`` (entry point :class:`morphcomp.sim.gym.FastEnv`)."""
+    for name, spec in _TASKS.items():
+        env_id = f"morphcomp/{name}"
+        if env_id not in _gym.registry:
+            _gym.register(
+                id=env_id,
+                entry_point="morphcomp.sim.gym:FastEnv",
+                kwargs={"task": name},
+                max_episode_steps=spec.max_steps,
+            )
+
+
+_register()
