@@ -304,7 +304,7 @@ def _sensitivity_section(page: _Page, analysis: Analysis, figures: dict[str, Pat
         return
     page.paragraph(
         "Per task: log2 FLOPs (left) and fitness (right) at each level of each metric (the MAP-Elites "
-        "bin of the body). The table gives the median fitness [runs] per level and the Kruskal-Wallis "
+        "bin of the body, or a derived tertile where a note above says so). The table gives the median fitness [runs] per level and the Kruskal-Wallis "
         "p-value for any difference between levels. The per-metric regression fits fitness on the four "
         "normalised metrics plus log2 FLOPs; its standardised coefficients put each metric's "
         "contribution on one scale."
