@@ -1,0 +1,118 @@
+"""Env-steps/s of EvoGym (one process per core) and of the JAX simulator (morphcomp.sim), Walker-v0.
+
+Run: .venv/bin/python benchmarks/sim_throughput.py [--sizes 1 64 512 4096] [--steps 5]
+
+Both sides step random valid 5x5 bodies with random actions in float64. EvoGym runs one process per
+CPU core, each stepping its own env; the JAX simulator steps B bodies x E envs in one jitted call
+(B = min(size, 64) distinct bodies). Compilation and warm-up steps are excluded. The last column is
+the ratio to EvoGym's all-core throughput measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+
+
+def _bodies(count: int, seed: int) -> list[np.ndarray]:
+    from morphcomp.body import Body, InvalidBodyError
+
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    while len(out) < count:
+        grid = np.where(rng.random((5, 5)) < 0.3, 0, rng.integers(1, 5, (5, 5)))
+        try:
+            out.append(Body.from_grid(grid).grid.astype(np.int64))
+        except InvalidBodyError:
+            continue
+    return out
+
+
+def _evogym_worker(args: tuple[int, int]) -> tuple[int, float]:
+    seed, steps = args
+    import evogym.envs  # noqa: F401
+    import gymnasium as gym
+
+    grids = _bodies(8, seed)
+    rng = np.random.default_rng(seed)
+    done_steps = 0
+    start = time.perf_counter()
+    for grid in grids:
+        env = gym.make("Walker-v0", body=grid.astype(float))
+        env.reset()
+        for _ in range(steps // len(grids)):
+            _, _, terminated, truncated, _ = env.step(rng.uniform(0.6, 1.6, env.action_space.shape))
+            done_steps += 1
+            if terminated or truncated:
+                env.reset()
+        env.close()
+    return done_steps, time.perf_counter() - start
+
+
+def evogym_throughput(processes: int, steps: int) -> float:
+    """All-process env-steps/s: total steps over the slowest process's wall time."""
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(processes) as pool:
+        results = pool.map(_evogym_worker, [(i, steps) for i in range(processes)])
+    return sum(n for n, _ in results) / max(t for _, t in results)
+
+
+def jax_throughput(size: int, steps: int) -> tuple[float, float]:
+    """(env-steps/s, compile seconds) of the JAX simulator at B*E = size."""
+    import jax
+    import jax.numpy as jnp
+
+    from morphcomp.sim.env import BatchedTask
+
+    n_bodies = min(size, 64)
+    n_envs = size // n_bodies
+    sim = BatchedTask.build("Walker-v0", _bodies(n_bodies, 123))
+    params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)
+    keys = jax.random.split(jax.random.key(0), size)
+    state, _ = jax.jit(jax.vmap(sim.reset))(keys, params)
+    step = jax.jit(jax.vmap(sim.step))
+    rng = np.random.default_rng(0)
+    actions = [jnp.asarray(rng.uniform(0.6, 1.6, (size, sim.padding.actuators))) for _ in range(steps + 1)]
+    start = time.perf_counter()
+    state, *_ = step(state, actions[0])
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    for t in range(steps):
+        state, *_ = step(state, actions[t + 1])
+    jax.block_until_ready(state)
+    return size * steps / (time.perf_counter() - start), compile_s
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 4096], help="B*E values")
+    parser.add_argument("--steps", type=int, default=5, help="timed env steps per JAX size")
+    parser.add_argument("--evogym-steps", type=int, default=800, help="env steps per EvoGym process")
+    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="EvoGym processes")
+    args = parser.parse_args()
+
+    from morphcomp.sim import batched
+
+    batched.enable_x64()
+    import jax
+
+    print(
+        f"machine: {os.cpu_count()} CPU cores, JAX {jax.__version__} on {jax.devices()[0].platform}, float64"
+    )
+    one = evogym_throughput(1, args.evogym_steps)
+    base = evogym_throughput(args.processes, args.evogym_steps)
+    print(f"EvoGym Walker-v0, 1 process:            {one:10.0f} env-steps/s")
+    print(f"EvoGym Walker-v0, {args.processes} processes (baseline): {base:10.0f} env-steps/s")
+    print(f"{'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
+    for size in args.sizes:
+        rate, compile_s = jax_throughput(size, args.steps)
+        print(f"{size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
