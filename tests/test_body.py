@@ -122,3 +122,14 @@ def test_load_errors_name_the_file(tmp_path) -> None:
         Body.load(tmp_path / "other.npz")
     with pytest.raises(InvalidBodyError, match="no such body file"):
         Body.load(tmp_path / "missing.json")
+
+
+def test_saved_files_follow_the_umask(tmp_path) -> None:
+    import os
+
+    umask = os.umask(0o022)
+    try:
+        Body.from_text("3").save(tmp_path / "b.json")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o644
