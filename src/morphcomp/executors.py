@@ -16,10 +16,13 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import os
+import shutil
 import signal
+import sys
 import tempfile
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,37 +68,67 @@ class RunOutcome:
 
 
 Worker = Callable[[RunTask], RunOutcome]
+WORKER_LOG = "worker.log"
 
 # What every run imports; a worker process forked from a server that has them loaded skips that.
 PRELOAD_MODULES = ("torch", "stable_baselines3", "evogym.envs", "morphcomp.control")
 
 
+@contextmanager
+def _output_to(path: Path) -> Iterator[None]:
+    """Sends this process's stdout and stderr, C++ output included, to ``path`` for a while.
+
+    EvoGym prints from C++ and Python (banners, "SIMULATION UNSTABLE"); in a study those lines
+    belong in the run's log, not across the driver's progress bar.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+
+
 def execute_run(task: RunTask) -> RunOutcome:
-    """Trains one run in this process and packs its folder. Never raises for a run's own failure."""
+    """Trains one run in this process and packs its folder, with the run's output in
+    ``worker.log``. Never raises for a run's own failure."""
     from morphcomp.body import Body
     from morphcomp.control import train
     from morphcomp.store import pack_run_dir
 
     with tempfile.TemporaryDirectory(prefix=f"morphcomp-{task.run_key[:12]}-") as tmp:
         run_dir = Path(tmp) / task.run_key
+        log_path = Path(tmp) / WORKER_LOG
         try:
-            result = train(
-                body=Body.from_grid(task.grid),
-                task=task.task,
-                out_dir=run_dir,
-                algo=task.algo,
-                preset=task.preset,
-                hidden=task.hidden,
-                timesteps=task.timesteps,
-                seed=task.seed,
-                overrides=task.overrides,
-                progress=False,
-            )
+            with _output_to(log_path):
+                result = train(
+                    body=Body.from_grid(task.grid),
+                    task=task.task,
+                    out_dir=run_dir,
+                    algo=task.algo,
+                    preset=task.preset,
+                    hidden=task.hidden,
+                    timesteps=task.timesteps,
+                    seed=task.seed,
+                    overrides=task.overrides,
+                    progress=False,
+                )
         except Exception as err:  # a run's failure must not stop the study; the reason is kept
             last = traceback.extract_tb(err.__traceback__)[-1]
             where = f" at {Path(last.filename).name}:{last.lineno}"
             return RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {err}{where}")
         payload = result.to_json()
+        if run_dir.exists():
+            shutil.copyfile(log_path, run_dir / WORKER_LOG)
         artefacts = pack_run_dir(run_dir) if run_dir.exists() else b""
         error = payload.get("error") if payload.get("status") != "done" else None
         return RunOutcome(task.run_key, payload, artefacts, error)

@@ -22,6 +22,7 @@ def run(args: argparse.Namespace) -> int:
     import time
     from dataclasses import replace
 
+    from morphcomp.report import ReportInputs, default_out_dir, write_report
     from morphcomp.store import load_dataset
     from morphcomp.study import StudySpec, run_study
 
@@ -41,4 +42,8 @@ def run(args: argparse.Namespace) -> int:
         runs=("fitness", "size"), fitness=("fitness", "mean"), log2_flops=("log2_flops", "mean")
     )
     print(summary.to_string(float_format=lambda v: f"{v:.3f}"))
+    files = write_report(ReportInputs.from_study(args.out), default_out_dir(args.out))
+    for note in files.notes:
+        print(f"note: {note}")
+    print(f"demo: finished in {time.monotonic() - started:.0f} s; the report is {files.html.resolve()}")
     return 0 if not counts["failed"] else 1
