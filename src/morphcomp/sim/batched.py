@@ -6,13 +6,14 @@ rewritten over fixed-size padded arrays so that many bodies and environments run
 - every body is padded to the same number of points, springs, actuators and voxel slots (the
   H×W grid cells); padded springs have zero stiffness, padded points never move, padded voxels
   are masked out of collisions;
-- collision candidates are (main voxel, corner, reference voxel) triples: all of them for the
-  robot with itself, and for robot and terrain only the terrain voxels of a window of world
-  columns around the robot (the terrain is static, so its surface voxels are binned once by
-  column; this replaces EvoGym's bounding-box trees). The cheap point-in-voxel test runs on all
-  candidates; the few that pass are compacted to ``max_contacts`` slots for the costly part
-  (edge intersections, nearest edge, forces). Overflowing either the window or the contact slots
-  is reported in ``overflow`` rather than silently dropped.
+- collision candidates are (point, reference voxel) pairs: all of them for the robot with
+  itself, and for robot and terrain only the terrain voxels and points of a window of world
+  columns around the robot (the terrain is static, so its surface voxels and its points are binned
+  once by column; this replaces EvoGym's bounding-box trees). The cheap point-in-voxel test runs
+  on all candidates; the few that pass are compacted to ``max_contacts`` slots and resolved once
+  per "main" voxel of the point (EvoGym resolves voxel pairs) for the costly part (edge
+  intersections, nearest edge, forces). Overflowing either the window or the contact slots is
+  reported in ``overflow`` rather than silently dropped.
 
 Float64 needs ``jax_enable_x64``; :func:`enable_x64` turns it on. All functions here take and
 return arrays of whatever float type the parameters hold.
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from morphcomp.sim import constants as c
-from morphcomp.sim.model import H_ACT, RIGID, SIDE_BOT, SIDE_LEFT, SIDE_RIGHT, SIDE_TOP, V_ACT, World
+from morphcomp.sim.model import H_ACT, SIDE_BOT, SIDE_LEFT, SIDE_RIGHT, SIDE_TOP, V_ACT, World
 from morphcomp.sim.reference import rigid_waves
 
 _CORNER_SIDES = np.array(
@@ -70,6 +71,9 @@ class BodyParams(NamedTuple):
     edge_surface: jax.Array  # (M,)
     waves: jax.Array  # (W, Wmax) spring indices of rigid sides
     wave_mask: jax.Array  # (W, Wmax)
+    point_voxels: jax.Array  # (P, 4) surface voxel slots having the point as a corner
+    point_corners: jax.Array  # (P, 4) which corner of that voxel it is
+    point_voxel_mask: jax.Array  # (P, 4)
 
 
 class TerrainParams(NamedTuple):
@@ -84,6 +88,10 @@ class TerrainParams(NamedTuple):
     vox_lo: jax.Array  # (Vt, 2)
     vox_hi: jax.Array
     columns: jax.Array  # (n_columns, R) surface voxel indices per world column, -1 padded
+    point_columns: jax.Array  # (n_columns + 1, Rp) point indices per world column (x = column), -1 padded
+    point_voxels: jax.Array  # (Nt, 4) surface voxels having the point as a corner
+    point_corners: jax.Array  # (Nt, 4)
+    point_voxel_mask: jax.Array  # (Nt, 4)
     first_column: int
     window: int
 
@@ -155,7 +163,7 @@ def body_params(world: World, pad: Padding, dtype: type = np.float64) -> BodyPar
     for i, wave in enumerate(rigid_waves(world)):
         waves[i, : wave.size] = wave
         wave_mask[i, : wave.size] = True
-    assert np.all(robot.voxel_type[robot.voxel_type == RIGID] == RIGID)
+    pv = _point_voxels(pad.points, robot.voxel_points, robot.voxel_surface, robot.voxel_grid_index)
     return BodyParams(
         pos0=jnp.asarray(pos0, dtype),
         point_mask=jnp.asarray(point_mask),
@@ -173,6 +181,9 @@ def body_params(world: World, pad: Padding, dtype: type = np.float64) -> BodyPar
         edge_surface=jnp.asarray(surface),
         waves=jnp.asarray(waves),
         wave_mask=jnp.asarray(wave_mask),
+        point_voxels=jnp.asarray(pv[0]),
+        point_corners=jnp.asarray(pv[1]),
+        point_voxel_mask=jnp.asarray(pv[2]),
     )
 
 
@@ -195,6 +206,16 @@ def terrain_params(world: World, window: int = 10, dtype: type = np.float64) -> 
     for v, col in zip(surface, column, strict=True):
         columns[col, fill[col]] = v
         fill[col] += 1
+    point_column = np.rint(t.pos[:, 0] / c.CELL_SIZE).astype(int) - world.terrain_cell[0]
+    point_counts = np.bincount(point_column, minlength=grid_w + 1)
+    point_columns = np.full((grid_w + 1, max(int(point_counts.max()), 1)), -1, np.int32)
+    fill = np.zeros(grid_w + 1, int)
+    for i, col in enumerate(point_column):
+        point_columns[col, fill[col]] = i
+        fill[col] += 1
+    tv, tk, tm = _point_voxels(
+        t.n_points, t.voxel_points, t.voxel_surface, np.arange(t.voxel_points.shape[0])
+    )
     if window > grid_w:
         window = grid_w
     return TerrainParams(
@@ -207,9 +228,27 @@ def terrain_params(world: World, window: int = 10, dtype: type = np.float64) -> 
         vox_lo=jnp.asarray(corners.min(axis=1), dtype),
         vox_hi=jnp.asarray(corners.max(axis=1), dtype),
         columns=jnp.asarray(columns),
+        point_columns=jnp.asarray(point_columns),
+        point_voxels=jnp.asarray(tv),
+        point_corners=jnp.asarray(tk),
+        point_voxel_mask=jnp.asarray(tm),
         first_column=int(world.terrain_cell[0]),
         window=int(window),
     )
+
+
+def _point_voxels(n_points: int, voxel_points: np.ndarray, surface: np.ndarray, slots: np.ndarray):
+    """(n, 4) tables: for each point, the surface voxels (as ``slots``) it is a corner of, and which corner."""
+    vox = np.zeros((n_points, 4), np.int32)
+    corner = np.zeros((n_points, 4), np.int32)
+    mask = np.zeros((n_points, 4), bool)
+    fill = np.zeros(n_points, int)
+    for v in np.flatnonzero(surface):
+        for k in range(4):
+            p = voxel_points[v, k]
+            vox[p, fill[p]], corner[p, fill[p]], mask[p, fill[p]] = slots[v], k, True
+            fill[p] += 1
+    return vox, corner, mask
 
 
 def stack(items: list[BodyParams]) -> BodyParams:
@@ -255,13 +294,24 @@ def _inside(p: jax.Array, corners: jax.Array) -> jax.Array:
     return ((cc * a >= 0.0) & (cc * b >= 0.0)) | ((cc * d >= 0.0) & (cc * e >= 0.0))
 
 
+def _first_k(mask: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Indices of the first k True entries of a 1-D mask (order kept), their validity, and the count."""
+    csum = jnp.cumsum(mask.astype(jnp.int32))
+    idx = jnp.searchsorted(csum, jnp.arange(1, k + 1, dtype=jnp.int32))
+    return jnp.minimum(idx, mask.shape[0] - 1), jnp.arange(k) < csum[-1], csum[-1]
+
+
 def collision_forces(
     params: BodyParams, terrain: TerrainParams, state: State, max_contacts: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Contact forces on the robot, the robot voxel boxes, and an overflow flag.
 
-    The arrays are indexed globally: robot points then terrain points, robot springs then
-    terrain springs.
+    Candidates are (point, reference voxel) pairs: robot points in robot voxels, robot points in
+    window terrain voxels, window terrain points in robot voxels. A pair counts if the point is
+    inside the voxel, is not one of its corners, and some surface voxel having the point as a
+    corner (a "main" voxel in EvoGym's terms) has a box overlapping the reference voxel's. Up to
+    ``max_contacts`` such pairs are kept; each is then resolved once per main voxel, as EvoGym does.
+    Global indices: robot points then terrain points, robot springs then terrain springs.
     """
     n_p = params.pos0.shape[0]
     n_m = params.edge_a.shape[0]
@@ -289,58 +339,74 @@ def collision_forces(
     tv_valid = tv >= 0
     tv = jnp.where(tv_valid, tv, 0)
     t_lo, t_hi = terrain.vox_lo[tv], terrain.vox_hi[tv]
-    t_points = terrain.vox_points[tv] + n_p  # (T, 4) global
-    t_edges = terrain.vox_edges[tv] + n_m
     t_corners = terrain.pos[terrain.vox_points[tv]]  # (T, 4, 2)
+    # Terrain points that can lie in a robot voxel: those of the same columns.
+    tp = jax.lax.dynamic_slice_in_dim(terrain.point_columns, start, terrain.window, axis=0).reshape(-1)
+    tp_valid = tp >= 0
+    tp = jnp.where(tp_valid, tp, 0)
 
-    r_points, r_edges = params.vox_points, params.vox_edges
-    own_sides = jnp.asarray(_CORNER_SIDES)  # (4, 2)
+    # Main voxels of each candidate point and their boxes.
+    r_main, r_main_ok = params.point_voxels, params.point_voxel_mask  # (P, 4)
+    r_main_lo, r_main_hi = lo[r_main], hi[r_main]  # (P, 4, 2)
+    t_main = terrain.point_voxels[tp]  # (Tp, 4)
+    t_main_ok = terrain.point_voxel_mask[tp] & tp_valid[:, None]
+    t_main_lo, t_main_hi = terrain.vox_lo[t_main], terrain.vox_hi[t_main]
 
-    # Robot with itself: main voxel v, corner k, reference voxel r; counted twice (see reference).
-    p_self = state.pos[r_points]  # (V, 4, 2)
-    inside_self = _inside(p_self[:, :, None, :], corners[None, None, :, :, :])  # (V, 4, V)
-    shared = (r_points[:, :, None, None] == r_points[None, None, :, :]).any(-1)  # (V, 4, V)
-    pair = (
-        surf[:, None]
+    def any_main(main_ok, main_lo, main_hi, ref_lo, ref_hi):  # (N,4), (N,4,2) vs (R,2) -> (N, R)
+        hit = _overlap(main_lo[:, :, None, :], main_hi[:, :, None, :], ref_lo[None, None], ref_hi[None, None])
+        return (hit & main_ok[:, :, None]).any(axis=1)
+
+    is_corner = (jnp.arange(n_p)[:, None, None] == params.vox_points[None]).any(-1)  # (P, V)
+    self_pairs = (
+        _inside(state.pos[:, None, :], corners[None])
         & surf[None, :]
-        & ~jnp.eye(n_v, dtype=bool)
-        & _overlap(lo[:, None], hi[:, None], lo[None], hi[None])
+        & ~is_corner
+        & any_main(r_main_ok, r_main_lo, r_main_hi, lo, hi)
     )
-    mask_self = inside_self & ~shared & pair[:, None, :]
-    self_p = jnp.broadcast_to(r_points[:, :, None], mask_self.shape)
-    self_own = jnp.broadcast_to(r_edges[:, own_sides][:, :, None, :], (*mask_self.shape, 2))
-    self_ref = jnp.broadcast_to(r_edges[None, None, :, :], (*mask_self.shape, 4))
+    rt_pairs = (
+        _inside(state.pos[:, None, :], t_corners[None])
+        & tv_valid[None, :]
+        & any_main(r_main_ok, r_main_lo, r_main_hi, t_lo, t_hi)
+    )
+    tr_pairs = (
+        _inside(terrain.pos[tp][:, None, :], corners[None])
+        & surf[None, :]
+        & any_main(t_main_ok, t_main_lo, t_main_hi, lo, hi)
+    )
+    n1, n2 = self_pairs.size, rt_pairs.size
+    mask = jnp.concatenate([self_pairs.ravel(), rt_pairs.ravel(), tr_pairs.ravel()])
+    sel, live, count = _first_k(mask, max_contacts)
 
-    # Robot points in terrain voxels.
-    inside_rt = _inside(p_self[:, :, None, :], t_corners[None, None])  # (V, 4, T)
-    pair_rt = surf[:, None] & tv_valid[None, :] & _overlap(lo[:, None], hi[:, None], t_lo[None], t_hi[None])
-    mask_rt = inside_rt & pair_rt[:, None, :]
-    rt_p = jnp.broadcast_to(r_points[:, :, None], mask_rt.shape)
-    rt_own = jnp.broadcast_to(r_edges[:, own_sides][:, :, None, :], (*mask_rt.shape, 2))
-    rt_ref = jnp.broadcast_to(t_edges[None, None], (*mask_rt.shape, 4))
-
-    # Terrain points in robot voxels.
-    p_t = pos_all[t_points]  # (T, 4, 2)
-    inside_tr = _inside(p_t[:, :, None, :], corners[None, None])  # (T, 4, V)
-    mask_tr = inside_tr & pair_rt.T[:, None, :]
-    tr_p = jnp.broadcast_to(t_points[:, :, None], mask_tr.shape)
-    tr_own = jnp.broadcast_to(t_edges[:, own_sides][:, :, None, :], (*mask_tr.shape, 2))
-    tr_ref = jnp.broadcast_to(r_edges[None, None], (*mask_tr.shape, 4))
-
-    mask = jnp.concatenate([mask_self.ravel(), mask_rt.ravel(), mask_tr.ravel()])
-    cand_p = jnp.concatenate([self_p.ravel(), rt_p.ravel(), tr_p.ravel()])
-    cand_own = jnp.concatenate([self_own.reshape(-1, 2), rt_own.reshape(-1, 2), tr_own.reshape(-1, 2)])
-    cand_ref = jnp.concatenate([self_ref.reshape(-1, 4), rt_ref.reshape(-1, 4), tr_ref.reshape(-1, 4)])
-    weight = jnp.concatenate(
-        [jnp.full(mask_self.size, 2.0), jnp.ones(mask_rt.size), jnp.ones(mask_tr.size)]
-    ).astype(state.pos.dtype)
-    count = mask.sum()
-    (idx,) = jnp.nonzero(mask, size=max_contacts, fill_value=0)
-    live = jnp.arange(max_contacts) < count
-    pt = cand_p[idx]
-    own = cand_own[idx]  # (K, 2)
-    ref = cand_ref[idx]  # (K, 4)
-    w = jnp.where(live, weight[idx], 0.0)
+    # Decode the kept pairs.
+    g_self, g_rt = sel < n1, (sel >= n1) & (sel < n1 + n2)
+    g_tr = sel >= n1 + n2
+    n_t = tv.shape[0]
+    p_robot = jnp.where(g_self, sel // n_v, (sel - n1) // n_t)
+    r_robot = jnp.where(g_self, sel % n_v, (sel - n1 - n2) % n_v)
+    p_terrain = (sel - n1 - n2) // n_v
+    r_terrain = (sel - n1) % n_t
+    on_robot_ref = ~g_rt
+    point = jnp.where(g_tr, tp[p_terrain] + n_p, p_robot)  # global
+    ref_edges = jnp.where(
+        on_robot_ref[:, None], params.vox_edges[r_robot], terrain.vox_edges[tv[r_terrain]] + n_m
+    )
+    ref_lo = jnp.where(on_robot_ref[:, None], lo[r_robot], t_lo[r_terrain])
+    ref_hi = jnp.where(on_robot_ref[:, None], hi[r_robot], t_hi[r_terrain])
+    main_ok = jnp.where(g_tr[:, None], t_main_ok[p_terrain], r_main_ok[p_robot])  # (K, 4)
+    main_lo = jnp.where(g_tr[:, None, None], t_main_lo[p_terrain], r_main_lo[p_robot])
+    main_hi = jnp.where(g_tr[:, None, None], t_main_hi[p_terrain], r_main_hi[p_robot])
+    sides = jnp.asarray(_CORNER_SIDES)
+    # The two sides of each main voxel meeting at the point: (K, 4 mains, 2).
+    r_own = params.vox_edges[r_main[p_robot][..., None], sides[params.point_corners[p_robot]]]
+    t_own = terrain.vox_edges[t_main[p_terrain][..., None], sides[terrain.point_corners[tp[p_terrain]]]] + n_m
+    own = jnp.where(g_tr[:, None, None], t_own, r_own)
+    valid = live[:, None] & main_ok & _overlap(main_lo, main_hi, ref_lo[:, None], ref_hi[:, None])
+    weight = jnp.where(g_self, 2.0, 1.0).astype(state.pos.dtype)
+    k4 = max_contacts * 4
+    pt = jnp.repeat(point, 4)
+    own = own.reshape(k4, 2)
+    ref = jnp.repeat(ref_edges, 4, axis=0)  # (K*4, 4)
+    w = jnp.where(valid.reshape(k4), jnp.repeat(weight, 4), 0.0)
 
     def intersecting(e1: jax.Array, e2: jax.Array) -> jax.Array:
         a1, a2 = pos_all[edge_a[e1]], pos_all[edge_a[e2]]
@@ -365,7 +431,7 @@ def collision_forces(
     )
     score = jnp.where(viable, dist, jnp.inf)
     best = jnp.argmin(score, axis=1)
-    has = viable.any(axis=1) & live
+    has = viable.any(axis=1) & (w != 0)
     w = jnp.where(has, w, 0.0)
     edge = jnp.take_along_axis(ref, best[:, None], axis=1)[:, 0]
     d = jnp.take_along_axis(dist, best[:, None], axis=1)[:, 0]
