@@ -151,3 +151,12 @@ def test_goal_draws_follow_evogym_rule(seed: int) -> None:
     assert 1 <= count <= MAX_GOALS
     assert path[count - 1] >= 100
     assert count == 1 or path[count - 2] < 100
+
+
+@pytest.mark.filterwarnings("error::FutureWarning")  # no silent float64 -> float32 casts
+def test_float32_option_stays_float32() -> None:
+    sim = BatchedTask.build("ObstacleTraverser-v1", [grid_of("333/303/330")], dtype=np.float32)
+    state, obs = sim.reset(jax.random.key(0), sim.body(0))
+    state, obs, reward, _, _ = jax.jit(sim.step)(state, jnp.full(sim.padding.actuators, 1.3, jnp.float32))
+    assert state.phys.pos.dtype == obs.dtype == reward.dtype == jnp.float32
+    assert np.isfinite(np.asarray(obs)).all()

@@ -82,7 +82,7 @@ def _orientation_numpy(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.n
     pos0 = pos0.reshape(-1, *pos0.shape[-2:])
     n = np.asarray(n).reshape(-1)
     out = np.array([orientation(p[:k], p0[:k]) for p, p0, k in zip(pos, pos0, n, strict=True)])
-    return out.reshape(batch)
+    return out.reshape(batch).astype(pos.dtype)
 
 
 def orientation_obs(pos: jax.Array, pos0: jax.Array, n: jax.Array) -> jax.Array:
@@ -112,7 +112,9 @@ def floor_obs(
         & (tx[None] < com[0] + (offsets[:, None] + 0.5))
     )
     highest = jnp.max(jnp.where(column, ty[None], -jnp.inf), axis=1)
-    elevations = jnp.where(column.any(axis=1), highest, jnp.zeros(2 * sight_dist + 1) - sight_range + com[1])
+    elevations = jnp.where(
+        column.any(axis=1), highest, jnp.zeros(2 * sight_dist + 1, pos.dtype) - sight_range + com[1]
+    )
     return jnp.clip(com[1] - elevations, 0, sight_range) * c.CELL_SIZE
 
 
@@ -149,21 +151,32 @@ class BatchedTask:
 
     @classmethod
     def build(
-        cls, task: str, grids: list[np.ndarray], *, max_contacts: int = 64, window: int = 10
+        cls,
+        task: str,
+        grids: list[np.ndarray],
+        *,
+        max_contacts: int = 64,
+        window: int = 10,
+        dtype: type = np.float64,
     ) -> BatchedTask:
-        """Builds the padded parameters of every body in the task's world."""
-        bt.enable_x64()
+        """Builds the padded parameters of every body in the task's world.
+
+        ``dtype=np.float32`` trades parity for speed; float64 (the default) turns on
+        ``jax_enable_x64`` process-wide, as JAX has no narrower switch.
+        """
+        if np.dtype(dtype) == np.float64:
+            bt.enable_x64()
         spec = task_spec(task)
         worlds = [task_world(task, np.asarray(g)) for g in grids]
         pad = bt.padding_for(worlds)
-        body = bt.stack([bt.body_params(w, pad) for w in worlds])
+        body = bt.stack([bt.body_params(w, pad, dtype) for w in worlds])
         n_points = np.array([w.robot.n_points for w in worlds])
         n_act = np.array([w.robot.actuator_voxels.size for w in worlds])
         params = EnvParams(body=body, n_points=jnp.asarray(n_points), n_actuators=jnp.asarray(n_act))
         return cls(
             spec=spec,
             padding=pad,
-            terrain=bt.terrain_params(worlds[0], window=window),
+            terrain=bt.terrain_params(worlds[0], window=window, dtype=dtype),
             params=params,
             obs_dims=_OBS_CONST[task] + 2 * n_points,
             act_dims=n_act,
@@ -198,7 +211,7 @@ class BatchedTask:
             tail = jnp.zeros(0, pos.dtype)
         if name == "BidirectionalWalker-v0":
             goal_index = jnp.minimum(state.current_goal, state.n_goals - 1)
-            goal = state.goals[goal_index] * 0.1
+            goal = (state.goals[goal_index] * 0.1).astype(pos.dtype)
             com_x = _seq_mean(_div(pos, c.CELL_SIZE) * c.CELL_SIZE, mask, n)[0]
             tail = jnp.stack([state.current_goal.astype(pos.dtype), goal, goal - com_x])
         h = head.shape[0]
