@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from morphcomp.sim.env import MAX_GOALS, BatchedTask, draw_goals
-from morphcomp.sim.reference import orientation_parts
+from morphcomp.sim.reference import ReferenceSim, orientation_parts
+from morphcomp.sim.tasks import task_world
 from tests.sim_helpers import (
     action_sequence,
     evogym_all_pos,
@@ -160,3 +161,32 @@ def test_float32_option_stays_float32() -> None:
     state, obs, reward, _, _ = jax.jit(sim.step)(state, jnp.full(sim.padding.actuators, 1.3, jnp.float32))
     assert state.phys.pos.dtype == obs.dtype == reward.dtype == jnp.float32
     assert np.isfinite(np.asarray(obs)).all()
+
+
+def test_instability_ends_the_step_with_the_pre_step_state() -> None:
+    # EvoGym's rule: more overlapping non-neighbour pairs of surface voxels than surface voxels.
+    # Fold a full 5x5 body in two about its middle column: its outer columns land on each other.
+    grid = grid_of("33333/33333/33333/33333/33333")
+    sim = BatchedTask.build("Walker-v0", [grid])
+    state, _ = sim.reset(jax.random.key(0), sim.body(0))
+    pos = np.asarray(state.phys.pos)
+    middle = pos[:, 0].mean()
+    crushed = pos.copy()
+    crushed[:, 0] = np.where(
+        pos[:, 0] > middle, 2 * middle - pos[:, 0] + 0.03, pos[:, 0]
+    )  # no zero-length sides
+    state = state._replace(phys=state.phys._replace(pos=jnp.asarray(crushed)))
+    before_obs = sim.observe(state)
+    reference = ReferenceSim(task_world("Walker-v0", grid))
+    boxes = (crushed[reference.r_points].min(axis=1), crushed[reference.r_points].max(axis=1))
+    assert reference.is_unstable(boxes)
+    new, obs, reward, done, info = jax.jit(sim.step)(state, jnp.ones(sim.padding.actuators))
+    assert bool(info["unstable"]) and bool(info["terminated"]) and bool(done)
+    assert float(reward) == -3.0  # the com has not moved: EvoGym keeps its last snapshot
+    np.testing.assert_array_equal(np.asarray(new.phys.pos), crushed)
+    np.testing.assert_array_equal(np.asarray(obs), np.asarray(before_obs))
+    # Reference: same verdict and the same pre-step state.
+    ref_state = reference.initial_state()
+    ref_state = type(ref_state)(pos=crushed, vel=ref_state.vel, vel_true=ref_state.vel_true)
+    after, unstable = reference.env_step(ref_state, np.ones(reference.n_actuators))
+    assert unstable and after is ref_state
