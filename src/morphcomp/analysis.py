@@ -673,11 +673,13 @@ def format_coefficient(value: float | None) -> str:
     return f"{value:.6f}" if value == 0 or abs(value) >= 0.01 else f"{value:.6g}"
 
 
-def _num(value: float | None, spec: str = ".6f") -> str:
+def format_number(value: float | None, spec: str = ".6f") -> str:
+    """``value`` in ``spec``, or "-" for a value that was not estimated."""
     return "-" if value is None else format(value, spec)
 
 
-def _p(value: float | None) -> str:
+def format_p(value: float | None) -> str:
+    """A p-value in 3 significant digits, "<1e-16" below double precision, "-" when not estimated."""
     if value is None:
         return "-"
     return "<1e-16" if value < 1e-16 else f"{value:.3g}"
@@ -709,7 +711,7 @@ def format_table(analysis: Analysis) -> list[str]:
     for task, fit in analysis.regression.items():
         k = len(fit.terms)
         cells = [format_coefficient(None if fit.params is None else fit.params[i]) for i in range(k)]
-        cells += [_num(fit.r2), str(fit.n)]
+        cells += [format_number(fit.r2), str(fit.n)]
         lines.append(f"{task:<24}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths[1:], strict=True)))
         row = paper_row(task)
         if row is not None:
@@ -732,12 +734,14 @@ def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
     ]
     for i, term in enumerate(fit.terms):
         lo, hi = fit.ci95[i]
-        ci = f"[{_num(lo, '.4g')}, {_num(hi, '.4g')}]"
+        ci = f"[{format_number(lo, '.4g')}, {format_number(hi, '.4g')}]"
         lines.append(
-            f"{indent}{f'β{i} {term}':<30}{format_coefficient(fit.params[i]):>13}{_num(fit.se[i], '.4g'):>12}{ci:>28}"
-            f"{_p(fit.p[i]):>10}{_num(fit.standardized[i], '.3f'):>11}"
+            f"{indent}{f'β{i} {term}':<30}{format_coefficient(fit.params[i]):>13}{format_number(fit.se[i], '.4g'):>12}{ci:>28}"
+            f"{format_p(fit.p[i]):>10}{format_number(fit.standardized[i], '.3f'):>11}"
         )
-    lines.append(f"{indent}R² = {_num(fit.r2, '.4f')}, adjusted R² = {_num(fit.r2_adj, '.4f')}, N = {fit.n}")
+    lines.append(
+        f"{indent}R² = {format_number(fit.r2, '.4f')}, adjusted R² = {format_number(fit.r2_adj, '.4f')}, N = {fit.n}"
+    )
     lines += [f"{indent}warning: {w}" for w in fit.warnings]
     return lines
 
@@ -772,7 +776,7 @@ def format_text(analysis: Analysis) -> str:
                 level: f"{fit.median:.4g} [{fit.n}]" for level, fit in zip(m.levels, m.fitness, strict=True)
             }
             cells = "".join(f"{by_level.get(level, '-'):>14}" for level in columns)
-            lines.append(f"  {m.metric:<22}{cells}{_p(m.fitness_p):>12}{_p(m.log2_flops_p):>15}")
+            lines.append(f"  {m.metric:<22}{cells}{format_p(m.fitness_p):>12}{format_p(m.log2_flops_p):>15}")
         lines += [
             "  per-metric regression: fitness ~ 4 normalised metrics + log2_flops",
             *format_fit(sens.metric_regression, indent="    "),

@@ -36,6 +36,8 @@ from morphcomp.analysis import (
     X2Column,
     analyze,
     format_coefficient,
+    format_number,
+    format_p,
     load_csv_dataset,
     load_study_dataset,
     model_formula,
@@ -225,16 +227,6 @@ figcaption { color: #555; font-size: .9em; }
 # Sections
 
 
-def _fmt(value: float | None, spec: str = ".6f") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def _fmt_p(value: float | None) -> str:
-    if value is None:
-        return "-"
-    return "<1e-16" if value < 1e-16 else f"{value:.3g}"
-
-
 def _versions() -> list[list[str]]:
     rows = [["python", platform.python_version()], ["morphcomp", __version__]]
     for name in VERSION_PACKAGES:
@@ -260,7 +252,9 @@ def _regression_section(page: _Page, analysis: Analysis) -> None:
     rows, classes = [], []
     for task, fit in analysis.regression.items():
         values = [format_coefficient(v) for v in (fit.params or [None] * len(betas))]
-        rows.append([task, "this study", *values, _fmt(fit.r2), _fmt(fit.r2_adj), str(fit.n)])
+        rows.append(
+            [task, "this study", *values, format_number(fit.r2), format_number(fit.r2_adj), str(fit.n)]
+        )
         classes.append("")
         row = paper_row(task)
         if row is not None:
@@ -281,15 +275,17 @@ def _fit_table(page: _Page, fit: OlsFit) -> None:
             [
                 f"β{i} {term}",
                 format_coefficient(fit.params[i]),
-                _fmt(fit.se[i], ".4g"),
-                f"[{_fmt(fit.ci95[i][0], '.4g')}, {_fmt(fit.ci95[i][1], '.4g')}]",
-                _fmt_p(fit.p[i]),
-                _fmt(fit.standardized[i], ".3f"),
+                format_number(fit.se[i], ".4g"),
+                f"[{format_number(fit.ci95[i][0], '.4g')}, {format_number(fit.ci95[i][1], '.4g')}]",
+                format_p(fit.p[i]),
+                format_number(fit.standardized[i], ".3f"),
             ]
             for i, term in enumerate(fit.terms)
         ]
         page.table(["term", "coefficient", "SE", "95% CI", "p", "standardised"], rows)
-        page.paragraph(f"R² = {_fmt(fit.r2, '.4f')}, adjusted R² = {_fmt(fit.r2_adj, '.4f')}, N = {fit.n}.")
+        page.paragraph(
+            f"R² = {format_number(fit.r2, '.4f')}, adjusted R² = {format_number(fit.r2_adj, '.4f')}, N = {fit.n}."
+        )
     if fit.warnings:
         page.bullets([("Warning: " if fit.ok else "Not estimated: ") + w for w in fit.warnings])
 
@@ -321,8 +317,8 @@ def _sensitivity_section(page: _Page, analysis: Analysis, figures: dict[str, Pat
                 [
                     m.metric,
                     *(by_level.get(lv, "-") for lv in levels),
-                    _fmt_p(m.fitness_p),
-                    _fmt_p(m.log2_flops_p),
+                    format_p(m.fitness_p),
+                    format_p(m.log2_flops_p),
                 ]
             )
         page.table(
