@@ -76,6 +76,12 @@ BAD_FIELDS = {
     "bad body source": (('source = "folder"', 'source = "random"'), 'field "bodies.source"'),
     "missing folder": (('path = "bodies"', 'path = "nowhere"'), 'field "bodies.path"'),
     "bad executor": (('kind = "local"', 'kind = "slurm"'), 'field "executor.kind"'),
+    "zero workers": (("workers = 2", "workers = 0"), 'field "executor.workers"'),
+    "unknown executor field": (
+        ("workers = 2", "cpus = 2"),
+        """section "executor": unknown field(s) ['cpus']""",
+    ),
+    "zero max_bodies": (('path = "bodies"', 'path = "bodies"\nmax_bodies = 0'), 'field "bodies.max_bodies"'),
     "unknown preset": (('preset = "sane"', 'preset = "fast"'), "fast"),
     "unknown algo": (('algo = "ppo"', 'algo = "dqn"'), "dqn"),
 }

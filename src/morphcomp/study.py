@@ -202,13 +202,22 @@ def _parse_str(data: dict[str, Any], key: str, default: str) -> str:
     return value
 
 
-def _parse_positive_int(data: dict[str, Any], key: str, default: int | None) -> int | None:
+def _parse_positive_int(
+    data: dict[str, Any], key: str, default: int | None, *, section: str | None = None
+) -> int | None:
     value = data.get(key, default)
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise SpecError(f'field "{key}" must be a positive integer, got {value!r}')
+        name = f"{section}.{key}" if section else key
+        raise SpecError(f'field "{name}" must be a positive integer, got {value!r}')
     return value
+
+
+def _reject_unknown_fields(section: str, value: dict[str, Any], known: set[str]) -> None:
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise SpecError(f'section "{section}": unknown field(s) {unknown}; known: {sorted(known)}')
 
 
 def _parse_tasks(value: Any) -> tuple[str, ...]:
@@ -258,12 +267,9 @@ def _parse_overrides(value: Any) -> dict[str, Any]:
 def _parse_bodies(value: Any, base_dir: Path) -> BodySource:
     if not isinstance(value, dict):
         raise SpecError('section "bodies" is required: source = "map_elites" or source = "folder"')
-    known = {"source", "map_elites", "max_bodies", "path"}
-    unknown = sorted(set(value) - known)
-    if unknown:
-        raise SpecError(f'section "bodies": unknown field(s) {unknown}; known: {sorted(known)}')
+    _reject_unknown_fields("bodies", value, {"source", "map_elites", "max_bodies", "path"})
     source = value.get("source")
-    max_bodies = _parse_positive_int(value, "max_bodies", None)
+    max_bodies = _parse_positive_int(value, "max_bodies", None, section="bodies")
     if source == "map_elites":
         config = value.get("map_elites", {})
         if not isinstance(config, dict):
@@ -289,10 +295,7 @@ def _parse_bodies(value: Any, base_dir: Path) -> BodySource:
 def _parse_executor(value: Any) -> ExecutorSpec:
     if not isinstance(value, dict):
         raise SpecError('section "executor" must be a table')
-    known = {"kind", "workers", "ray_address", "max_attempts"}
-    unknown = sorted(set(value) - known)
-    if unknown:
-        raise SpecError(f'section "executor": unknown field(s) {unknown}; known: {sorted(known)}')
+    _reject_unknown_fields("executor", value, {"kind", "workers", "ray_address", "max_attempts"})
     kind = value.get("kind", "local")
     if kind not in EXECUTOR_KINDS:
         raise SpecError(f'field "executor.kind" must be one of {list(EXECUTOR_KINDS)}, got {kind!r}')
@@ -301,9 +304,9 @@ def _parse_executor(value: Any) -> ExecutorSpec:
         raise SpecError('field "executor.ray_address" must be a string such as "ray://head:10001" or "auto"')
     return ExecutorSpec(
         kind=kind,
-        workers=_parse_positive_int(value, "workers", None),
+        workers=_parse_positive_int(value, "workers", None, section="executor"),
         ray_address=address,
-        max_attempts=_parse_positive_int(value, "max_attempts", 3) or 3,
+        max_attempts=_parse_positive_int(value, "max_attempts", 3, section="executor") or 3,
     )
 
 
