@@ -1,0 +1,554 @@
+"""EvoGym 2.0.0's env step as a compiled CPU kernel (Numba), over the JAX path's padded arrays.
+
+The algorithm is :mod:`morphcomp.sim.reference`'s, written as plain loops so that only real work is
+done: springs are visited once each, and the collision search visits only voxel pairs that can
+touch, with no fixed contact slots and so no overflow:
+
+- robot with itself: every ordered pair of distinct surface voxels whose boxes overlap (weight 2,
+  as EvoGym visits each pair in both orders);
+- robot with terrain: for each robot surface voxel, the terrain surface voxels binned in the world
+  columns its box spans (plus one either side, for rounding), tested box against box; each
+  overlapping pair is resolved both ways round (weight 1).
+
+Contact forces are summed in a fixed order: self pairs (main voxel slot, then reference slot),
+then robot-in-terrain pairs, then terrain-in-robot pairs (robot slot, then column, then the
+column's voxels), each contact adding to its point and then to the two ends of its edge. Spring
+and strain-limit sums follow the reference's order (all ``a`` ends in spring order, then all
+``b`` ends), so that part is bit-identical to it.
+
+:func:`env_step` runs one env step (30 substeps) for N independent robots in parallel
+(``prange`` over robots); :func:`env_step_callback` calls it from JAX through
+``jax.pure_callback``, so :class:`morphcomp.sim.env.BatchedTask` keeps its pure, jittable,
+vmappable API on this backend. The JAX path (:mod:`morphcomp.sim.batched`) stays the one for GPUs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+from numba import njit, prange
+
+from morphcomp.sim import batched as bt
+from morphcomp.sim import constants as c
+
+_CELL = c.CELL_SIZE
+_DT = c.DT
+_MASS = c.POINT_MASS
+_DRAG = c.VISCOUS_DRAG
+_GRAVITY = c.GRAVITY
+_K_GROUND = c.COLLISION_K_GROUND
+_K_OBJECT = c.COLLISION_K_OBJECT
+_DAMPING = c.COLLISION_VEL_DAMPING
+_BASE_DIST = c.COLLISION_BASE_DIST
+_DYN_FRICTION = c.DYNAMIC_FRICTION
+_FRICTION = c.FRICTION
+_CONVERGENCE = c.ACTUATOR_CONVERGENCE
+_LIMIT = c.STRAIN_LIMIT
+_LIMIT_RIGID = c.STRAIN_LIMIT_RIGID
+_RELAX = c.STRAIN_RELAX
+_RELAX_RIGID = c.STRAIN_RELAX_RIGID
+_PARALLEL_TOL = c.PARALLEL_TOL
+_DEGENERATE_EDGE = c.DEGENERATE_EDGE
+_DEGENERATE_DIST = c.DEGENERATE_DIST
+_SUBSTEPS = c.SUBSTEPS
+_LOW, _HIGH = c.ACTION_LOW, c.ACTION_HIGH
+# The two sides of a voxel meeting at each corner (TL, TR, BR, BL): side slots top 0, right 1, bottom 2, left 3.
+_CORNER_SIDES = bt._CORNER_SIDES.astype(np.int64)
+
+
+@njit(cache=True, inline="always")
+def _point(g, pos, tpos, n_p):
+    """Position of global point g (robot points first, then terrain points)."""
+    if g < n_p:
+        return pos[g, 0], pos[g, 1]
+    return tpos[g - n_p, 0], tpos[g - n_p, 1]
+
+
+@njit(cache=True, inline="always")
+def _ends(e, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m):
+    """Global end points of global edge e (robot springs first, then terrain springs)."""
+    if e < n_m:
+        return edge_a[e], edge_b[e]
+    return t_edge_a[e - n_m] + n_p, t_edge_b[e - n_m] + n_p
+
+
+@njit(cache=True)
+def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edge_surface, t_edge_a,
+             t_edge_b, t_edge_surface, n_p, n_m, corner_sides):  # fmt: skip
+    """``resolve_boxel_collisions(main, ref)``: points and sides as global indices (4 each)."""
+    c0x, c0y = _point(rp[0], pos, tpos, n_p)
+    c1x, c1y = _point(rp[1], pos, tpos, n_p)
+    c2x, c2y = _point(rp[2], pos, tpos, n_p)
+    c3x, c3y = _point(rp[3], pos, tpos, n_p)
+    for k in range(4):
+        p = mp[k]
+        if p == rp[0] or p == rp[1] or p == rp[2] or p == rp[3]:
+            continue
+        px, py = _point(p, pos, tpos, n_p)
+        tlx, tly = c0x - px, c0y - py
+        trx, try_ = c1x - px, c1y - py
+        brx, bry = c2x - px, c2y - py
+        blx, bly = c3x - px, c3y - py
+        a = tlx * try_ - tly * trx
+        b = trx * bry - try_ * brx
+        cc = brx * tly - bry * tlx
+        d = tlx * bly - tly * blx
+        e = blx * bry - bly * brx
+        if not ((cc * a >= 0.0 and cc * b >= 0.0) or (cc * d >= 0.0 and cc * e >= 0.0)):
+            continue
+        best = -1
+        best_dist = np.inf
+        for r in range(4):
+            edge = rs[r]
+            surface = edge_surface[edge] if edge < n_m else t_edge_surface[edge - n_m]
+            if not surface:
+                continue
+            ra, rb = _ends(edge, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
+            a2x, a2y = _point(ra, pos, tpos, n_p)
+            b2x, b2y = _point(rb, pos, tpos, n_p)
+            d2x, d2y = b2x - a2x, b2y - a2y
+            crossing = False
+            for j in range(2):
+                own = ms[corner_sides[k, j]]
+                oa, ob = _ends(own, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
+                a1x, a1y = _point(oa, pos, tpos, n_p)
+                b1x, b1y = _point(ob, pos, tpos, n_p)
+                d1x, d1y = b1x - a1x, b1y - a1y
+                det = -d1x * d2y + d2x * d1y
+                if abs(det) < _PARALLEL_TOL:
+                    continue
+                x_diff = a2x - a1x
+                y_diff = a2y - a1y
+                t = (-d2y * x_diff + d2x * y_diff) / det
+                s = (-d1y * x_diff + d1x * y_diff) / det
+                if t >= 0 and t <= 1 and s >= 0 and s <= 1:
+                    crossing = True
+                    break
+            if not crossing:
+                continue
+            length = math.sqrt(d2x * d2x + d2y * d2y)
+            if length < _DEGENERATE_EDGE:
+                dist = _DEGENERATE_DIST
+            else:
+                sx, sy = px - a2x, py - a2y
+                dist = abs(d2x * sy - sx * d2y) / length
+            if dist < best_dist:
+                best, best_dist = edge, dist
+        if best < 0:
+            continue
+        ea, eb = _ends(best, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
+        ax, ay = _point(ea, pos, tpos, n_p)
+        bx, by = _point(eb, pos, tpos, n_p)
+        nx, ny = -(by - ay), bx - ax
+        norm = math.sqrt(nx * nx + ny * ny)
+        nx, ny = nx / norm, ny / norm
+        gap = _BASE_DIST + best_dist
+        fx, fy = nx * _K_OBJECT * gap, ny * _K_OBJECT * gap
+        norm = math.sqrt(nx * nx + ny * ny)
+        ux, uy = nx / norm, ny / norm
+        vpx, vpy = (vel[p, 0], vel[p, 1]) if p < n_p else (0.0, 0.0)
+        vax, vay = (vel[ea, 0], vel[ea, 1]) if ea < n_p else (0.0, 0.0)
+        vbx, vby = (vel[eb, 0], vel[eb, 1]) if eb < n_p else (0.0, 0.0)
+        along_p = ux * vpx + uy * vpy
+        along_a = ux * vax + uy * vay
+        along_b = ux * vbx + uy * vby
+        dpx, dpy = ux * (-1) * along_p * _DAMPING, uy * (-1) * along_p * _DAMPING
+        dax, day = ux * along_a * _DAMPING, uy * along_a * _DAMPING
+        dbx, dby = ux * along_b * _DAMPING, uy * along_b * _DAMPING
+        tx, ty = -uy, ux
+        projected = tx * vpx + ty * vpy
+        if projected < 0:
+            projected = -projected
+            tx, ty = -tx, -ty
+        magnitude = math.sqrt(fx * fx + fy * fy)
+        scale = _DYN_FRICTION * magnitude
+        slip = math.tanh(projected / scale)
+        frx = _FRICTION * tx * (-1) * _DYN_FRICTION * magnitude * slip
+        fry = _FRICTION * ty * (-1) * _DYN_FRICTION * magnitude * slip
+        if p < n_p:
+            forces[p, 0] += weight * (fx + dpx)
+            forces[p, 1] += weight * (fy + dpy)
+        if ea < n_p:
+            forces[ea, 0] += -weight * (fx / 2 + dax / 2)
+            forces[ea, 1] += -weight * (fy / 2 + day / 2)
+        if eb < n_p:
+            forces[eb, 0] += -weight * (fx / 2 + dbx / 2)
+            forces[eb, 1] += -weight * (fy / 2 + dby / 2)
+        if p < n_p:
+            forces[p, 0] += weight * frx
+            forces[p, 1] += weight * fry
+        if ea < n_p:
+            forces[ea, 0] += -weight * (frx / 2)
+            forces[ea, 1] += -weight * (fry / 2)
+        if eb < n_p:
+            forces[eb, 0] += -weight * (frx / 2)
+            forces[eb, 1] += -weight * (fry / 2)
+
+
+@njit(cache=True, inline="always")
+def _overlap(lo, hi, i, olo, ohi, j):
+    """``BoundingBox::in`` of box i of (lo, hi) and box j of (olo, ohi), closed."""
+    return not (lo[i, 0] > ohi[j, 0] or lo[i, 1] > ohi[j, 1] or hi[i, 0] < olo[j, 0] or hi[i, 1] < olo[j, 1])
+
+
+@njit(cache=True)
+def _collisions(pos, vel, tpos, forces, lo, hi, edge_a, edge_b, edge_surface, vox_points, vox_edges,
+                vox_surface, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
+                columns, first_column, corner_sides):  # fmt: skip
+    """Contact forces on the robot (into ``forces``, zeroed here) and the surface voxels' boxes (lo, hi)."""
+    n_p = pos.shape[0]
+    n_m = edge_a.shape[0]
+    n_v = vox_points.shape[0]
+    forces[:] = 0.0
+    for v in range(n_v):
+        if vox_surface[v]:
+            for k in range(2):
+                lo_k = pos[vox_points[v, 0], k]
+                hi_k = lo_k
+                for q in range(1, 4):
+                    x = pos[vox_points[v, q], k]
+                    lo_k = min(lo_k, x)
+                    hi_k = max(hi_k, x)
+                lo[v, k], hi[v, k] = lo_k, hi_k
+    for i in range(n_v):
+        if not vox_surface[i]:
+            continue
+        for j in range(n_v):
+            if j != i and vox_surface[j] and _overlap(lo, hi, i, lo, hi, j):
+                _resolve(vox_points[i], vox_edges[i], vox_points[j], vox_edges[j], 2.0, pos, vel, tpos,
+                         forces, edge_a, edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
+                         corner_sides)  # fmt: skip
+    n_cols = columns.shape[0]
+    tp = np.empty(4, np.int64)
+    te = np.empty(4, np.int64)
+    for side in range(2):  # robot points in terrain voxels, then terrain points in robot voxels
+        for i in range(n_v):
+            if not vox_surface[i]:
+                continue
+            if not (math.isfinite(lo[i, 0]) and math.isfinite(hi[i, 0])):
+                continue
+            first = math.floor(lo[i, 0] / _CELL) - 1 - first_column
+            last = math.floor(hi[i, 0] / _CELL) + 1 - first_column
+            first = max(first, 0.0)
+            last = min(last, n_cols - 1.0)
+            for col in range(int(first), int(last) + 1):
+                for r in range(columns.shape[1]):
+                    t = columns[col, r]
+                    if t < 0:
+                        break
+                    if not _overlap(lo, hi, i, t_lo, t_hi, t):
+                        continue
+                    for q in range(4):
+                        tp[q] = t_vox_points[t, q] + n_p
+                        te[q] = t_vox_edges[t, q] + n_m
+                    if side == 0:
+                        _resolve(vox_points[i], vox_edges[i], tp, te, 1.0, pos, vel, tpos, forces, edge_a,
+                                 edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
+                                 corner_sides)  # fmt: skip
+                    else:
+                        _resolve(tp, te, vox_points[i], vox_edges[i], 1.0, pos, vel, tpos, forces, edge_a,
+                                 edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
+                                 corner_sides)  # fmt: skip
+
+
+@njit(cache=True)
+def _unstable(lo, hi, vox_surface, vox_xy):
+    """``is_any_robot_self_colliding``: overlapping non-neighbour surface pairs outnumber surface voxels."""
+    n_v = vox_surface.shape[0]
+    count = 0
+    n_surface = 0
+    for i in range(n_v):
+        if not vox_surface[i]:
+            continue
+        n_surface += 1
+        for j in range(n_v):
+            if not vox_surface[j] or not _overlap(lo, hi, i, lo, hi, j):
+                continue
+            if abs(vox_xy[i, 0] - vox_xy[j, 0]) < 1.001 and abs(vox_xy[i, 1] - vox_xy[j, 1]) < 1.001:
+                continue
+            count += 1
+    return count > n_surface
+
+
+@njit(cache=True)
+def _slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, kx, kv):
+    """``get_pos_vel_slope`` times dt into (kx, kv)."""
+    n_p = pos.shape[0]
+    n_m = edge_a.shape[0]
+    for e in range(n_m):
+        if edge_k[e] == 0:
+            continue
+        a, b = edge_a[e], edge_b[e]
+        qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
+        dist = math.sqrt(qx * qx + qy * qy)
+        scale = (dist - rest[e]) * edge_k[e] / dist
+        spring[e, 0], spring[e, 1] = qx * scale, qy * scale
+    kv[:] = 0.0
+    for e in range(n_m):  # all 'a' ends first, then all 'b' ends: the reference's order
+        if edge_k[e] != 0:
+            kv[edge_a[e], 0] -= spring[e, 0]
+            kv[edge_a[e], 1] -= spring[e, 1]
+    for e in range(n_m):
+        if edge_k[e] != 0:
+            kv[edge_b[e], 0] += spring[e, 0]
+            kv[edge_b[e], 1] += spring[e, 1]
+    for p in range(n_p):
+        if not point_mask[p]:
+            kx[p, 0] = kx[p, 1] = kv[p, 0] = kv[p, 1] = 0.0
+            continue
+        fx = kv[p, 0] + vel[p, 0] * (-_DRAG)
+        fy = kv[p, 1] + vel[p, 1] * (-_DRAG)
+        fy = fy + _MASS * (-_GRAVITY)
+        fx = fx + contact[p, 0]
+        fy = fy + contact[p, 1]
+        below = pos[p, 1] < 0
+        normal = (pos[p, 1] if below else 0.0) * (-_K_GROUND)
+        fy = fy + normal
+        slide = math.tanh(vel[p, 0] * normal * _DYN_FRICTION)
+        fx = fx + (-10 * _DYN_FRICTION) * (normal * (slide if below else 0.0))
+        kx[p, 0], kx[p, 1] = vel[p, 0] * _DT, vel[p, 1] * _DT
+        kv[p, 0], kv[p, 1] = fx / _MASS * _DT, fy / _MASS * _DT
+
+
+@njit(cache=True)
+def _strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, fix):
+    """``resolve_edge_constraints`` in place: Jacobi on all springs, then Gauss-Seidel on rigid sides."""
+    n_m = edge_a.shape[0]
+    for e in range(n_m):
+        if edge_k[e] == 0:
+            continue
+        a, b, rest = edge_a[e], edge_b[e], edge_length[e]
+        qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
+        dist = math.sqrt(qx * qx + qy * qy)
+        over = (dist - rest * (1 + _LIMIT)) / (dist * 2)
+        under = (dist - rest * (1 - _LIMIT)) / (dist * 2)
+        stress = dist / rest
+        ox, oy = (qx * over, qy * over) if stress > (1 + _LIMIT) else (0.0, 0.0)
+        ux, uy = (qx * under, qy * under) if stress < (1 - _LIMIT) else (0.0, 0.0)
+        fix[e, 0], fix[e, 1] = (ox + ux) * _RELAX, (oy + uy) * _RELAX
+    for e in range(n_m):
+        if edge_k[e] != 0:
+            pos[edge_a[e], 0] -= fix[e, 0]
+            pos[edge_a[e], 1] -= fix[e, 1]
+    for e in range(n_m):
+        if edge_k[e] != 0:
+            pos[edge_b[e], 0] += fix[e, 0]
+            pos[edge_b[e], 1] += fix[e, 1]
+    for w in range(waves.shape[0]):  # entries of a wave share no point: sequential = EvoGym's order
+        for j in range(waves.shape[1]):
+            if not wave_mask[w, j]:
+                continue
+            e = waves[w, j]
+            a, b, rest = edge_a[e], edge_b[e], edge_length[e]
+            qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
+            dist = math.sqrt(qx * qx + qy * qy)
+            over = (dist - rest * (1 + _LIMIT_RIGID)) / (dist * 2)
+            under = (dist - rest * (1 - _LIMIT_RIGID)) / (dist * 2)
+            stress = dist / rest
+            ox, oy = (0.0, 0.0) if stress < (1 + _LIMIT_RIGID) else (qx * over, qy * over)
+            ux, uy = (0.0, 0.0) if stress > (1 - _LIMIT_RIGID) else (qx * under, qy * under)
+            fx, fy = (ox + ux) * _RELAX_RIGID, (oy + uy) * _RELAX_RIGID
+            pos[a, 0] -= fx
+            pos[a, 1] -= fy
+            pos[b, 0] += fx
+            pos[b, 1] += fy
+
+
+@njit(cache=True)
+def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
+                  drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
+                  wave_mask, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
+                  t_hi, columns, first_column, corner_sides, out_pos, out_vel, out_vel_true):  # fmt: skip
+    """One env step of one robot into the out arrays; returns EvoGym's instability flag."""
+    n_p = pos.shape[0]
+    n_m = edge_a.shape[0]
+    n_v = vox_points.shape[0]
+    goal = np.empty(n_m)
+    for e in range(n_m):
+        total = 0.0
+        for j in range(drive.shape[1]):
+            if act_mask[j] and drive[e, j] != 0:
+                total += drive[e, j] * min(max(action[j], _LOW), _HIGH)
+        if drive_count[e] > 0:
+            goal[e] = total * (edge_length[e] / drive_count[e])
+        else:
+            goal[e] = edge_length[e]
+    x = pos.copy()
+    v = vel.copy()
+    vt = vel_true.copy()
+    x0 = np.empty_like(x)
+    xs = np.empty_like(x)
+    vs = np.empty_like(x)
+    contact = np.empty_like(x)
+    kx = np.empty((4, n_p, 2))
+    kv = np.empty((4, n_p, 2))
+    spring = np.zeros((n_m, 2))
+    rest = np.empty(n_m)
+    lo = np.zeros((n_v, 2))
+    hi = np.zeros((n_v, 2))
+    for _ in range(_SUBSTEPS):
+        _collisions(x, vt, tpos, contact, lo, hi, edge_a, edge_b, edge_surface, vox_points, vox_edges,
+                    vox_surface, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
+                    columns, first_column, corner_sides)  # fmt: skip
+        if _unstable(lo, hi, vox_surface, vox_xy):
+            out_pos[:] = pos
+            out_vel[:] = vel
+            out_vel_true[:] = vel_true
+            return True
+        for e in range(n_m):
+            if edge_k[e] == 0:
+                rest[e] = edge_length[e]
+                continue
+            a, b = edge_a[e], edge_b[e]
+            qx, qy = x[a, 0] - x[b, 0], x[a, 1] - x[b, 1]
+            dist = math.sqrt(qx * qx + qy * qy)
+            rest[e] = dist + (goal[e] - dist) * _CONVERGENCE
+        x0[:] = x
+        for stage in range(4):
+            if stage == 0:
+                xs[:] = x0
+                vs[:] = v
+            else:
+                half = 0.5 if stage < 3 else 1.0
+                for p in range(n_p):
+                    for k in range(2):
+                        if half == 1.0:
+                            xs[p, k] = x0[p, k] + kx[stage - 1, p, k]
+                            vs[p, k] = v[p, k] + kv[stage - 1, p, k]
+                        else:
+                            xs[p, k] = x0[p, k] + kx[stage - 1, p, k] * 0.5
+                            vs[p, k] = v[p, k] + kv[stage - 1, p, k] * 0.5
+            _slope(xs, vs, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, kx[stage], kv[stage])
+        for p in range(n_p):
+            for k in range(2):
+                x[p, k] = x0[p, k] + (kx[0, p, k] + 2 * kx[1, p, k] + 2 * kx[2, p, k] + kx[3, p, k]) / 6
+                v[p, k] = v[p, k] + (kv[0, p, k] + 2 * kv[1, p, k] + 2 * kv[2, p, k] + kv[3, p, k]) / 6
+        _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring)
+        for p in range(n_p):
+            for k in range(2):
+                vt[p, k] = (x[p, k] - x0[p, k]) / _DT
+    out_pos[:] = x
+    out_vel[:] = v
+    out_vel_true[:] = vt
+    return False
+
+
+@njit(cache=True, parallel=True)
+def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
+                    drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
+                    wave_mask, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
+                    t_hi, columns, first_column, corner_sides, out_pos, out_vel, out_vel_true,
+                    unstable):  # fmt: skip
+    for i in prange(pos.shape[0]):
+        unstable[i] = _env_step_one(pos[i], vel[i], vel_true[i], action[i], point_mask[i], edge_a[i],
+                                    edge_b[i], edge_length[i], edge_k[i], drive[i], drive_count[i],
+                                    act_mask[i], vox_points[i], vox_edges[i], vox_surface[i], vox_xy[i],
+                                    edge_surface[i], waves[i], wave_mask[i], tpos, t_edge_a, t_edge_b,
+                                    t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi, columns,
+                                    first_column, corner_sides, out_pos[i], out_vel[i],
+                                    out_vel_true[i])  # fmt: skip
+
+
+# Body fields the kernel reads, in its argument order, with the dtypes it is compiled for.
+_BODY_FIELDS = (
+    ("point_mask", np.bool_),
+    ("edge_a", np.int64),
+    ("edge_b", np.int64),
+    ("edge_length", np.float64),
+    ("edge_k", np.float64),
+    ("drive", np.float64),
+    ("drive_count", np.float64),
+    ("act_mask", np.bool_),
+    ("vox_points", np.int64),
+    ("vox_edges", np.int64),
+    ("vox_surface", np.bool_),
+    ("vox_xy", np.int64),
+    ("edge_surface", np.bool_),
+    ("waves", np.int64),
+    ("wave_mask", np.bool_),
+)
+
+
+def host_terrain(terrain: bt.TerrainParams) -> tuple:
+    """The terrain arrays the kernel reads, as contiguous NumPy arrays, in its argument order."""
+    return (
+        np.ascontiguousarray(terrain.pos, np.float64),
+        np.ascontiguousarray(terrain.edge_a, np.int64),
+        np.ascontiguousarray(terrain.edge_b, np.int64),
+        np.ascontiguousarray(terrain.edge_surface, np.bool_),
+        np.ascontiguousarray(terrain.vox_points, np.int64),
+        np.ascontiguousarray(terrain.vox_edges, np.int64),
+        np.ascontiguousarray(terrain.vox_lo, np.float64),
+        np.ascontiguousarray(terrain.vox_hi, np.float64),
+        np.ascontiguousarray(terrain.columns, np.int64),
+        float(terrain.first_column),
+        _CORNER_SIDES,
+    )
+
+
+def env_step(
+    body: dict[str, np.ndarray], terrain: tuple, pos: np.ndarray, vel: np.ndarray, vel_true: np.ndarray,
+    action: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One env step for N robots in parallel, on NumPy arrays with a leading robot axis.
+
+    Args:
+        body: the :class:`~morphcomp.sim.batched.BodyParams` fields of ``_BODY_FIELDS``, each (N, ...).
+        terrain: :func:`host_terrain` of the task's terrain.
+        pos, vel, vel_true: (N, P, 2) state.
+        action: (N, A) padded actions (clipped here).
+
+    Returns:
+        (pos, vel, vel_true, unstable): the new state, or the old one where unstable (EvoGym keeps
+        its last snapshot), and the (N,) instability flags.
+    """
+    n = pos.shape[0]
+    pos = np.ascontiguousarray(pos, np.float64)
+    vel = np.ascontiguousarray(vel, np.float64)
+    vel_true = np.ascontiguousarray(vel_true, np.float64)
+    action = np.ascontiguousarray(action, np.float64)
+    fields = [np.ascontiguousarray(body[name], dtype) for name, dtype in _BODY_FIELDS]
+    out = np.empty_like(pos), np.empty_like(pos), np.empty_like(pos)
+    unstable = np.zeros(n, np.bool_)
+    _env_step_batch(pos, vel, vel_true, action, *fields, *terrain, *out, unstable)
+    return (*out, unstable)
+
+
+def env_step_callback(
+    terrain: tuple, params: bt.BodyParams, state: bt.State, action: jax.Array
+) -> tuple[bt.State, jax.Array, jax.Array]:
+    """:func:`morphcomp.sim.batched.env_step` on this kernel, through ``jax.pure_callback``.
+
+    Same signature and results as the JAX function (``overflow`` is always False: the kernel has no
+    fixed contact slots), jittable and vmappable (vmapped calls reach the kernel as one batch).
+    """
+    names = [name for name, _ in _BODY_FIELDS]
+    dtype = state.pos.dtype
+
+    def host(pos, vel, vel_true, action, *fields):
+        lead = pos.shape[:-2]
+        flat = [np.asarray(x).reshape(-1, *np.shape(x)[len(lead) :]) for x in (pos, vel, vel_true, action)]
+        body = {
+            name: np.asarray(f).reshape(-1, *np.shape(f)[len(lead) :])
+            for name, f in zip(names, fields, strict=True)
+        }
+        p, v, vt, unstable = env_step(body, terrain, *flat)
+        shape = pos.shape
+        return (
+            p.reshape(shape).astype(dtype),
+            v.reshape(shape).astype(dtype),
+            vt.reshape(shape).astype(dtype),
+            unstable.reshape(lead),
+        )
+
+    shapes = (
+        jax.ShapeDtypeStruct(state.pos.shape, dtype),
+        jax.ShapeDtypeStruct(state.pos.shape, dtype),
+        jax.ShapeDtypeStruct(state.pos.shape, dtype),
+        jax.ShapeDtypeStruct(state.pos.shape[:-2], np.bool_),
+    )
+    args = (state.pos, state.vel, state.vel_true, action, *(getattr(params, name) for name in names))
+    pos, vel, vel_true, unstable = jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+    return bt.State(pos=pos, vel=vel, vel_true=vel_true), unstable, jax.numpy.zeros_like(unstable)
