@@ -152,3 +152,11 @@ def test_pack_run_dir_round_trips(tmp_path) -> None:
     (run / "policies" / "best.zip").write_bytes(b"\x00\x01")
     with tarfile.open(fileobj=BytesIO(pack_run_dir(run))) as tar:
         assert sorted(tar.getnames()) == ["policies/best.zip", "run.json"]
+
+
+def test_readers_open_the_store_read_only(tmp_path) -> None:
+    _store(tmp_path).close()
+    with StudyStore(tmp_path / "study") as reader:
+        assert reader.counts()["pending"] == 3
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            reader.mark_running("r0")
