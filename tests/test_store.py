@@ -52,7 +52,7 @@ def test_a_missing_study_is_a_clear_error(tmp_path) -> None:
 
 def test_a_different_spec_is_refused(tmp_path) -> None:
     _store(tmp_path).close()
-    with StudyStore(tmp_path / "study") as store:
+    with StudyStore(tmp_path / "study", create=True) as store:
         store.init_spec(spec_hash="h1", spec_text="", spec_json="{}", version="0")  # same: fine
         with pytest.raises(MorphcompError, match="different spec"):
             store.init_spec(spec_hash="h2", spec_text="", spec_json="{}", version="0")

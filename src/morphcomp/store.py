@@ -101,16 +101,23 @@ class StudyStore:
 
     Args:
         study_dir: the folder; ``study.sqlite`` and ``runs/`` live in it.
-        create: create the folder and the database if they do not exist.
+        create: open as the study's driver, the one writer, creating the folder and the database
+            if they do not exist. Without it the store is opened read-only, so ``study status``
+            or an export can run beside a running study without ever writing to it.
     """
 
     def __init__(self, study_dir: Path, *, create: bool = False) -> None:
         self.study_dir = Path(study_dir)
         self.db_path = self.study_dir / DB_NAME
-        if not self.db_path.exists() and not create:
-            raise MorphcompError(
-                f"{self.study_dir} is not a study folder (no {DB_NAME}); run `morphcomp study run`"
-            )
+        if not create:
+            if not self.db_path.exists():
+                raise MorphcompError(
+                    f"{self.study_dir} is not a study folder (no {DB_NAME}); run `morphcomp study run`"
+                )
+            uri = f"{self.db_path.resolve().as_uri()}?mode=ro"
+            self._db = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=30)
+            self._db.row_factory = sqlite3.Row
+            return
         self.study_dir.mkdir(parents=True, exist_ok=True)
         self.runs_dir.mkdir(exist_ok=True)
         # isolation_level=None: transactions are explicit (see `transaction`), never implicit.
