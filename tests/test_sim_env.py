@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from morphcomp.errors import MorphcompError
 from morphcomp.sim.env import MAX_GOALS, BatchedTask, draw_goals
 from morphcomp.sim.reference import ReferenceSim, orientation_parts
 from morphcomp.sim.tasks import task_world
@@ -58,11 +59,16 @@ def _floor_columns_on_a_boundary(env, n: int, columns: np.ndarray, terrain_pos: 
     return True
 
 
+BACKENDS = ["jax", "numba"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("task", ["Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1"])
-def test_batched_parity_with_evogym(task: str) -> None:
+def test_batched_parity_with_evogym(task: str, backend: str) -> None:
     # Acceptance: positions within 1e-8 m after 1 env step and 1e-4 m after 100, rewards of the
     # first 10 steps to 1e-8, first observation to 1e-12, for a batch of different bodies.
-    sim = BatchedTask.build(task, GRIDS)
+    sim = BatchedTask.build(task, GRIDS, backend=backend)
+    assert sim.backend == backend
     envs = [make_evogym(task, g) for g in GRIDS]
     try:
         goals = np.zeros((len(GRIDS), MAX_GOALS), np.int64)
@@ -117,10 +123,12 @@ def test_batched_parity_with_evogym(task: str) -> None:
     assert obs_err <= 1e-8
 
 
-def test_batching_contact_overflow_and_time_limit() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_batching_contact_overflow_and_time_limit(backend: str) -> None:
     # One small configuration (two compiles) checks three things: environments of a batch are
-    # independent, too few contact slots are reported, and the time limit truncates.
-    sim = BatchedTask.build("Walker-v0", [grid_of("34343"), grid_of("3/4")], max_contacts=2)
+    # independent, too few contact slots are reported (JAX; the numba kernel has no slots), and
+    # the time limit truncates.
+    sim = BatchedTask.build("Walker-v0", [grid_of("34343"), grid_of("3/4")], max_contacts=2, backend=backend)
     n_envs = 3
     params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)  # (B*E, ...)
     keys = jax.random.split(jax.random.key(0), 2 * n_envs)
@@ -137,7 +145,10 @@ def test_batching_contact_overflow_and_time_limit() -> None:
             np.asarray(batched.phys.pos[j]), np.asarray(alone.phys.pos), rtol=0, atol=1e-12
         )
         np.testing.assert_allclose(np.asarray(obs[j]), np.asarray(alone_obs), rtol=0, atol=1e-12)
-    assert np.asarray(info["overflow"][:n_envs]).all()  # a 5-wide body lands on more than 2 contacts
+    if backend == "jax":
+        assert np.asarray(info["overflow"][:n_envs]).all()  # a 5-wide body lands on more than 2 contacts
+    else:
+        assert not np.asarray(info["overflow"]).any()
     assert bool(done[0]) and bool(info["truncated"][0]) and not bool(info["terminated"][0])
     assert not np.asarray(done[1:]).any()
 
@@ -156,18 +167,30 @@ def test_goal_draws_follow_evogym_rule(seed: int) -> None:
 
 @pytest.mark.filterwarnings("error::FutureWarning")  # no silent float64 -> float32 casts
 def test_float32_option_stays_float32() -> None:
-    sim = BatchedTask.build("ObstacleTraverser-v1", [grid_of("333/303/330")], dtype=np.float32)
+    sim = BatchedTask.build(
+        "ObstacleTraverser-v1", [grid_of("333/303/330")], dtype=np.float32, backend="auto"
+    )
+    assert sim.backend == "jax"  # the numba kernel is float64 only
     state, obs = sim.reset(jax.random.key(0), sim.body(0))
     state, obs, reward, _, _ = jax.jit(sim.step)(state, jnp.full(sim.padding.actuators, 1.3, jnp.float32))
     assert state.phys.pos.dtype == obs.dtype == reward.dtype == jnp.float32
     assert np.isfinite(np.asarray(obs)).all()
 
 
-def test_instability_ends_the_step_with_the_pre_step_state() -> None:
+def test_backend_choice_errors() -> None:
+    with pytest.raises(MorphcompError, match="unknown simulator backend 'gpu'"):
+        BatchedTask.build("Walker-v0", [grid_of("3")], backend="gpu")
+    with pytest.raises(MorphcompError, match="float64 only"):
+        BatchedTask.build("Walker-v0", [grid_of("3")], backend="numba", dtype=np.float32)
+    assert BatchedTask.build("Walker-v0", [grid_of("3")]).backend == "numba"  # CPU, float64
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_instability_ends_the_step_with_the_pre_step_state(backend: str) -> None:
     # EvoGym's rule: more overlapping non-neighbour pairs of surface voxels than surface voxels.
     # Fold a full 5x5 body in two about its middle column: its outer columns land on each other.
     grid = grid_of("33333/33333/33333/33333/33333")
-    sim = BatchedTask.build("Walker-v0", [grid])
+    sim = BatchedTask.build("Walker-v0", [grid], backend=backend)
     state, _ = sim.reset(jax.random.key(0), sim.body(0))
     pos = np.asarray(state.phys.pos)
     middle = pos[:, 0].mean()

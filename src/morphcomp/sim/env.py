@@ -20,8 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from morphcomp.errors import MorphcompError
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
+from morphcomp.sim import kernel_numba
 from morphcomp.sim.reference import orientation
 from morphcomp.sim.tasks import UNSTABLE_PENALTY, TaskSpec, task_spec, task_world
 
@@ -139,6 +141,10 @@ class BatchedTask:
         grids: the bodies (validated H×W codes, row 0 at the top).
         max_contacts: contact slots per robot and substep (overflow is reported in ``info``).
         window: world columns searched for terrain contacts per substep.
+        backend: the physics of ``step``: ``"jax"`` (:mod:`morphcomp.sim.batched`, any device) or
+            ``"numba"`` (:mod:`morphcomp.sim.kernel_numba`, a compiled CPU kernel called through
+            ``jax.pure_callback``; float64 only, no contact slots so never an overflow). Both pass
+            the same parity tests against EvoGym.
     """
 
     spec: TaskSpec
@@ -148,6 +154,8 @@ class BatchedTask:
     obs_dims: np.ndarray
     act_dims: np.ndarray
     max_contacts: int
+    backend: str = "jax"
+    host_terrain: tuple | None = None  # the numba backend's copy of the terrain
 
     @classmethod
     def build(
@@ -158,13 +166,24 @@ class BatchedTask:
         max_contacts: int = 64,
         window: int = 10,
         dtype: type = np.float64,
+        backend: str = "auto",
     ) -> BatchedTask:
         """Builds the padded parameters of every body in the task's world.
 
         ``dtype=np.float32`` trades parity for speed; float64 (the default) turns on
-        ``jax_enable_x64`` process-wide, as JAX has no narrower switch.
+        ``jax_enable_x64`` process-wide, as JAX has no narrower switch. ``backend="auto"`` picks
+        ``"numba"`` for float64 when JAX runs on the CPU, else ``"jax"``.
         """
-        if np.dtype(dtype) == np.float64:
+        float64 = np.dtype(dtype) == np.float64
+        if backend == "auto":
+            backend = "numba" if float64 and jax.default_backend() == "cpu" else "jax"
+        if backend not in ("jax", "numba"):
+            raise MorphcompError(f"unknown simulator backend {backend!r}; use 'jax', 'numba' or 'auto'")
+        if backend == "numba" and not float64:
+            raise MorphcompError(
+                "the numba simulator backend runs in float64 only; use backend='jax' for float32"
+            )
+        if float64:
             bt.enable_x64()
         spec = task_spec(task)
         worlds = [task_world(task, np.asarray(g)) for g in grids]
@@ -173,14 +192,20 @@ class BatchedTask:
         n_points = np.array([w.robot.n_points for w in worlds])
         n_act = np.array([w.robot.actuator_voxels.size for w in worlds])
         params = EnvParams(body=body, n_points=jnp.asarray(n_points), n_actuators=jnp.asarray(n_act))
+        terrain = bt.terrain_params(worlds[0], window=window, dtype=dtype)
+        host_terrain = None
+        if backend == "numba":
+            host_terrain = kernel_numba.host_terrain(terrain)
         return cls(
             spec=spec,
             padding=pad,
-            terrain=bt.terrain_params(worlds[0], window=window, dtype=dtype),
+            terrain=terrain,
             params=params,
             obs_dims=_OBS_CONST[task] + 2 * n_points,
             act_dims=n_act,
             max_contacts=max_contacts,
+            backend=backend,
+            host_terrain=host_terrain,
         )
 
     @property
@@ -257,7 +282,14 @@ class BatchedTask:
         p = state.params
         mask, n = p.body.point_mask, p.n_points
         before = _seq_mean(_div(state.phys.pos, c.CELL_SIZE) * c.CELL_SIZE, mask, n)
-        phys, unstable, overflow = bt.env_step(p.body, self.terrain, state.phys, action, self.max_contacts)
+        if self.backend == "numba":
+            phys, unstable, overflow = kernel_numba.env_step_callback(
+                self.host_terrain, p.body, state.phys, action
+            )
+        else:
+            phys, unstable, overflow = bt.env_step(
+                p.body, self.terrain, state.phys, action, self.max_contacts
+            )
         after = _seq_mean(_div(phys.pos, c.CELL_SIZE) * c.CELL_SIZE, mask, n)
         moved = state._replace(phys=phys, t=state.t + 1)
         name = self.spec.name
