@@ -56,37 +56,27 @@ _SUBSTEPS = c.SUBSTEPS
 _LOW, _HIGH = c.ACTION_LOW, c.ACTION_HIGH
 # The two sides of a voxel meeting at each corner (TL, TR, BR, BL): side slots top 0, right 1, bottom 2, left 3.
 _CORNER_SIDES = bt._CORNER_SIDES.astype(np.int64)
-
-
-@njit(cache=True, inline="always")
-def _point(g, pos, tpos, n_p):
-    """Position of global point g (robot points first, then terrain points)."""
-    if g < n_p:
-        return pos[g, 0], pos[g, 1]
-    return tpos[g - n_p, 0], tpos[g - n_p, 1]
-
-
-@njit(cache=True, inline="always")
-def _ends(e, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m):
-    """Global end points of global edge e (robot springs first, then terrain springs)."""
-    if e < n_m:
-        return edge_a[e], edge_b[e]
-    return t_edge_a[e - n_m] + n_p, t_edge_b[e - n_m] + n_p
+# A point EvoGym's point-in-voxel test (cross products, closed) finds inside lies in the voxel's
+# corner box up to rounding (~1e-16 m at these coordinates); the pre-filter widens the box by far
+# more than that, so it never drops a pair EvoGym would resolve.
+_BOX_MARGIN = 1e-9
 
 
 @njit(cache=True)
-def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edge_surface, t_edge_a,
-             t_edge_b, t_edge_surface, n_p, n_m, corner_sides):  # fmt: skip
-    """``resolve_boxel_collisions(main, ref)``: points and sides as global indices (4 each)."""
-    c0x, c0y = _point(rp[0], pos, tpos, n_p)
-    c1x, c1y = _point(rp[1], pos, tpos, n_p)
-    c2x, c2y = _point(rp[2], pos, tpos, n_p)
-    c3x, c3y = _point(rp[3], pos, tpos, n_p)
+def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, corner_sides):
+    """``resolve_boxel_collisions(main, ref)`` for main voxel mv and reference voxel rv, in the global
+    tables (robot slots then terrain voxels; robot points then terrain points; robot springs then
+    terrain springs), adding ``weight`` times the forces on robot points (global index < n_p)."""
+    r0, r1, r2, r3 = gvp[rv, 0], gvp[rv, 1], gvp[rv, 2], gvp[rv, 3]
+    c0x, c0y = pts[r0, 0], pts[r0, 1]
+    c1x, c1y = pts[r1, 0], pts[r1, 1]
+    c2x, c2y = pts[r2, 0], pts[r2, 1]
+    c3x, c3y = pts[r3, 0], pts[r3, 1]
     for k in range(4):
-        p = mp[k]
-        if p == rp[0] or p == rp[1] or p == rp[2] or p == rp[3]:
+        p = gvp[mv, k]
+        if p in (r0, r1, r2, r3):
             continue
-        px, py = _point(p, pos, tpos, n_p)
+        px, py = pts[p, 0], pts[p, 1]
         tlx, tly = c0x - px, c0y - py
         trx, try_ = c1x - px, c1y - py
         brx, bry = c2x - px, c2y - py
@@ -101,21 +91,18 @@ def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edg
         best = -1
         best_dist = np.inf
         for r in range(4):
-            edge = rs[r]
-            surface = edge_surface[edge] if edge < n_m else t_edge_surface[edge - n_m]
-            if not surface:
+            edge = gve[rv, r]
+            if not gsurf[edge]:
                 continue
-            ra, rb = _ends(edge, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
-            a2x, a2y = _point(ra, pos, tpos, n_p)
-            b2x, b2y = _point(rb, pos, tpos, n_p)
-            d2x, d2y = b2x - a2x, b2y - a2y
+            ra, rb = ga[edge], gb[edge]
+            a2x, a2y = pts[ra, 0], pts[ra, 1]
+            d2x, d2y = pts[rb, 0] - a2x, pts[rb, 1] - a2y
             crossing = False
             for j in range(2):
-                own = ms[corner_sides[k, j]]
-                oa, ob = _ends(own, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
-                a1x, a1y = _point(oa, pos, tpos, n_p)
-                b1x, b1y = _point(ob, pos, tpos, n_p)
-                d1x, d1y = b1x - a1x, b1y - a1y
+                own = gve[mv, corner_sides[k, j]]
+                oa, ob = ga[own], gb[own]
+                a1x, a1y = pts[oa, 0], pts[oa, 1]
+                d1x, d1y = pts[ob, 0] - a1x, pts[ob, 1] - a1y
                 det = -d1x * d2y + d2x * d1y
                 if abs(det) < _PARALLEL_TOL:
                     continue
@@ -138,9 +125,9 @@ def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edg
                 best, best_dist = edge, dist
         if best < 0:
             continue
-        ea, eb = _ends(best, edge_a, edge_b, t_edge_a, t_edge_b, n_p, n_m)
-        ax, ay = _point(ea, pos, tpos, n_p)
-        bx, by = _point(eb, pos, tpos, n_p)
+        ea, eb = ga[best], gb[best]
+        ax, ay = pts[ea, 0], pts[ea, 1]
+        bx, by = pts[eb, 0], pts[eb, 1]
         nx, ny = -(by - ay), bx - ax
         norm = math.sqrt(nx * nx + ny * ny)
         nx, ny = nx / norm, ny / norm
@@ -148,12 +135,10 @@ def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edg
         fx, fy = nx * _K_OBJECT * gap, ny * _K_OBJECT * gap
         norm = math.sqrt(nx * nx + ny * ny)
         ux, uy = nx / norm, ny / norm
-        vpx, vpy = (vel[p, 0], vel[p, 1]) if p < n_p else (0.0, 0.0)
-        vax, vay = (vel[ea, 0], vel[ea, 1]) if ea < n_p else (0.0, 0.0)
-        vbx, vby = (vel[eb, 0], vel[eb, 1]) if eb < n_p else (0.0, 0.0)
+        vpx, vpy = vel[p, 0], vel[p, 1]
         along_p = ux * vpx + uy * vpy
-        along_a = ux * vax + uy * vay
-        along_b = ux * vbx + uy * vby
+        along_a = ux * vel[ea, 0] + uy * vel[ea, 1]
+        along_b = ux * vel[eb, 0] + uy * vel[eb, 1]
         dpx, dpy = ux * (-1) * along_p * _DAMPING, uy * (-1) * along_p * _DAMPING
         dax, day = ux * along_a * _DAMPING, uy * along_a * _DAMPING
         dbx, dby = ux * along_b * _DAMPING, uy * along_b * _DAMPING
@@ -187,76 +172,83 @@ def _resolve(mp, ms, rp, rs, weight, pos, vel, tpos, forces, edge_a, edge_b, edg
             forces[eb, 1] += -weight * (fry / 2)
 
 
-@njit(cache=True, inline="always")
-def _overlap(lo, hi, i, olo, ohi, j):
-    """``BoundingBox::in`` of box i of (lo, hi) and box j of (olo, ohi), closed."""
-    return not (lo[i, 0] > ohi[j, 0] or lo[i, 1] > ohi[j, 1] or hi[i, 0] < olo[j, 0] or hi[i, 1] < olo[j, 1])
-
-
 @njit(cache=True)
-def _collisions(pos, vel, tpos, forces, lo, hi, edge_a, edge_b, edge_surface, vox_points, vox_edges,
-                vox_surface, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
-                columns, first_column, corner_sides):  # fmt: skip
-    """Contact forces on the robot (into ``forces``, zeroed here) and the surface voxels' boxes (lo, hi)."""
-    n_p = pos.shape[0]
-    n_m = edge_a.shape[0]
-    n_v = vox_points.shape[0]
+def _collisions(n_p, n_v, vox_surface, pts, vel, forces, glo, ghi, ga, gb, gsurf, gvp, gve, columns,
+                first_column, corner_sides):  # fmt: skip
+    """Contact forces on the robot (into ``forces``, zeroed here); sets the robot slots' boxes in (glo, ghi).
+
+    Helpers taking arrays are kept out of the pair loops on purpose: each such call costs Numba
+    reference-count updates (about 30 ns), more than the box tests themselves.
+    """
     forces[:] = 0.0
     for v in range(n_v):
         if vox_surface[v]:
             for k in range(2):
-                lo_k = pos[vox_points[v, 0], k]
+                lo_k = pts[gvp[v, 0], k]
                 hi_k = lo_k
                 for q in range(1, 4):
-                    x = pos[vox_points[v, q], k]
+                    x = pts[gvp[v, q], k]
                     lo_k = min(lo_k, x)
                     hi_k = max(hi_k, x)
-                lo[v, k], hi[v, k] = lo_k, hi_k
-    for i in range(n_v):
-        if not vox_surface[i]:
-            continue
-        for j in range(n_v):
-            if j != i and vox_surface[j] and _overlap(lo, hi, i, lo, hi, j):
-                _resolve(vox_points[i], vox_edges[i], vox_points[j], vox_edges[j], 2.0, pos, vel, tpos,
-                         forces, edge_a, edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
-                         corner_sides)  # fmt: skip
+                glo[v, k], ghi[v, k] = lo_k, hi_k
     n_cols = columns.shape[0]
-    tp = np.empty(4, np.int64)
-    te = np.empty(4, np.int64)
-    for side in range(2):  # robot points in terrain voxels, then terrain points in robot voxels
+    for stage in range(
+        3
+    ):  # robot with itself; robot points in terrain voxels; terrain points in robot voxels
         for i in range(n_v):
             if not vox_surface[i]:
                 continue
-            if not (math.isfinite(lo[i, 0]) and math.isfinite(hi[i, 0])):
-                continue
-            first = math.floor(lo[i, 0] / _CELL) - 1 - first_column
-            last = math.floor(hi[i, 0] / _CELL) + 1 - first_column
-            first = max(first, 0.0)
-            last = min(last, n_cols - 1.0)
-            for col in range(int(first), int(last) + 1):
-                for r in range(columns.shape[1]):
-                    t = columns[col, r]
-                    if t < 0:
-                        break
-                    if not _overlap(lo, hi, i, t_lo, t_hi, t):
+            if stage == 0:
+                first, last = 0, n_v - 1
+            else:
+                if not (math.isfinite(glo[i, 0]) and math.isfinite(ghi[i, 0])):
+                    continue
+                # The terrain columns this box spans, one more either side for rounding.
+                lo_col = max(math.floor(glo[i, 0] / _CELL) - 1 - first_column, 0.0)
+                hi_col = min(math.floor(ghi[i, 0] / _CELL) + 1 - first_column, n_cols - 1.0)
+                first, last = (
+                    int(lo_col) * columns.shape[1],
+                    int(hi_col) * columns.shape[1] + columns.shape[1] - 1,
+                )
+            for slot in range(first, last + 1):
+                if stage == 0:
+                    j = slot
+                    if j == i or not vox_surface[j]:
                         continue
-                    for q in range(4):
-                        tp[q] = t_vox_points[t, q] + n_p
-                        te[q] = t_vox_edges[t, q] + n_m
-                    if side == 0:
-                        _resolve(vox_points[i], vox_edges[i], tp, te, 1.0, pos, vel, tpos, forces, edge_a,
-                                 edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
-                                 corner_sides)  # fmt: skip
-                    else:
-                        _resolve(tp, te, vox_points[i], vox_edges[i], 1.0, pos, vel, tpos, forces, edge_a,
-                                 edge_b, edge_surface, t_edge_a, t_edge_b, t_edge_surface, n_p, n_m,
-                                 corner_sides)  # fmt: skip
+                else:
+                    j = columns[slot // columns.shape[1], slot % columns.shape[1]]
+                    if j < 0:
+                        continue
+                    j += n_v
+                if (
+                    glo[i, 0] > ghi[j, 0]
+                    or glo[i, 1] > ghi[j, 1]
+                    or ghi[i, 0] < glo[j, 0]
+                    or ghi[i, 1] < glo[j, 1]
+                ):
+                    continue
+                main, ref = (j, i) if stage == 2 else (i, j)
+                # Cheap, conservative filter: some corner of main not shared with ref lies in ref's box
+                # widened by _BOX_MARGIN (EvoGym's cross-product test can only err by rounding).
+                candidate = False
+                for k in range(4):
+                    p = gvp[main, k]
+                    if p in (gvp[ref, 0], gvp[ref, 1], gvp[ref, 2], gvp[ref, 3]):
+                        continue
+                    if (
+                        glo[ref, 0] - _BOX_MARGIN <= pts[p, 0] <= ghi[ref, 0] + _BOX_MARGIN
+                        and glo[ref, 1] - _BOX_MARGIN <= pts[p, 1] <= ghi[ref, 1] + _BOX_MARGIN
+                    ):
+                        candidate = True
+                        break
+                if candidate:
+                    weight = 2.0 if stage == 0 else 1.0
+                    _resolve(main, ref, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, corner_sides)
 
 
 @njit(cache=True)
-def _unstable(lo, hi, vox_surface, vox_xy):
+def _unstable(glo, ghi, n_v, vox_surface, vox_xy):
     """``is_any_robot_self_colliding``: overlapping non-neighbour surface pairs outnumber surface voxels."""
-    n_v = vox_surface.shape[0]
     count = 0
     n_surface = 0
     for i in range(n_v):
@@ -264,7 +256,14 @@ def _unstable(lo, hi, vox_surface, vox_xy):
             continue
         n_surface += 1
         for j in range(n_v):
-            if not vox_surface[j] or not _overlap(lo, hi, i, lo, hi, j):
+            if not vox_surface[j]:
+                continue
+            if (
+                glo[i, 0] > ghi[j, 0]
+                or glo[i, 1] > ghi[j, 1]
+                or ghi[i, 0] < glo[j, 0]
+                or ghi[i, 1] < glo[j, 1]
+            ):
                 continue
             if abs(vox_xy[i, 0] - vox_xy[j, 0]) < 1.001 and abs(vox_xy[i, 1] - vox_xy[j, 1]) < 1.001:
                 continue
@@ -377,7 +376,6 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
             goal[e] = edge_length[e]
     x = pos.copy()
     v = vel.copy()
-    vt = vel_true.copy()
     x0 = np.empty_like(x)
     xs = np.empty_like(x)
     vs = np.empty_like(x)
@@ -386,13 +384,29 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
     kv = np.empty((4, n_p, 2))
     spring = np.zeros((n_m, 2))
     rest = np.empty(n_m)
-    lo = np.zeros((n_v, 2))
-    hi = np.zeros((n_v, 2))
+    # Global tables for the collision search: robot then terrain, with terrain indices shifted.
+    n_t, m_t, v_t = tpos.shape[0], t_edge_a.shape[0], t_vox_points.shape[0]
+    pts = np.empty((n_p + n_t, 2))
+    pts[n_p:] = tpos
+    vel_all = np.zeros((n_p + n_t, 2))
+    vel_all[:n_p] = vel_true
+    ga = np.empty(n_m + m_t, np.int64)
+    gb = np.empty(n_m + m_t, np.int64)
+    gsurf = np.empty(n_m + m_t, np.bool_)
+    ga[:n_m], gb[:n_m], gsurf[:n_m] = edge_a, edge_b, edge_surface
+    ga[n_m:], gb[n_m:], gsurf[n_m:] = t_edge_a + n_p, t_edge_b + n_p, t_edge_surface
+    gvp = np.empty((n_v + v_t, 4), np.int64)
+    gve = np.empty((n_v + v_t, 4), np.int64)
+    gvp[:n_v], gve[:n_v] = vox_points, vox_edges
+    gvp[n_v:], gve[n_v:] = t_vox_points + n_p, t_vox_edges + n_m
+    glo = np.zeros((n_v + v_t, 2))
+    ghi = np.zeros((n_v + v_t, 2))
+    glo[n_v:], ghi[n_v:] = t_lo, t_hi
     for _ in range(_SUBSTEPS):
-        _collisions(x, vt, tpos, contact, lo, hi, edge_a, edge_b, edge_surface, vox_points, vox_edges,
-                    vox_surface, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
-                    columns, first_column, corner_sides)  # fmt: skip
-        if _unstable(lo, hi, vox_surface, vox_xy):
+        pts[:n_p] = x
+        _collisions(n_p, n_v, vox_surface, pts, vel_all, contact, glo, ghi, ga, gb, gsurf, gvp, gve, columns,
+                    first_column, corner_sides)  # fmt: skip
+        if _unstable(glo, ghi, n_v, vox_surface, vox_xy):
             out_pos[:] = pos
             out_vel[:] = vel
             out_vel_true[:] = vel_true
@@ -428,10 +442,10 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
         _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring)
         for p in range(n_p):
             for k in range(2):
-                vt[p, k] = (x[p, k] - x0[p, k]) / _DT
+                vel_all[p, k] = (x[p, k] - x0[p, k]) / _DT
     out_pos[:] = x
     out_vel[:] = v
-    out_vel_true[:] = vt
+    out_vel_true[:] = vel_all[:n_p]
     return False
 
 
@@ -451,22 +465,23 @@ def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge
                                     out_vel_true[i])  # fmt: skip
 
 
-# Body fields the kernel reads, in its argument order, with the dtypes it is compiled for.
+# Body fields the kernel reads, in its argument order, with the dtypes it is compiled for: those of
+# ``batched.body_params``, so that a vmapped call hands JAX's buffers over without a copy.
 _BODY_FIELDS = (
     ("point_mask", np.bool_),
-    ("edge_a", np.int64),
-    ("edge_b", np.int64),
+    ("edge_a", np.int32),
+    ("edge_b", np.int32),
     ("edge_length", np.float64),
     ("edge_k", np.float64),
     ("drive", np.float64),
     ("drive_count", np.float64),
     ("act_mask", np.bool_),
-    ("vox_points", np.int64),
-    ("vox_edges", np.int64),
+    ("vox_points", np.int32),
+    ("vox_edges", np.int32),
     ("vox_surface", np.bool_),
-    ("vox_xy", np.int64),
+    ("vox_xy", np.int32),
     ("edge_surface", np.bool_),
-    ("waves", np.int64),
+    ("waves", np.int32),
     ("wave_mask", np.bool_),
 )
 
@@ -537,9 +552,9 @@ def env_step_callback(
         p, v, vt, unstable = env_step(body, terrain, *flat)
         shape = pos.shape
         return (
-            p.reshape(shape).astype(dtype),
-            v.reshape(shape).astype(dtype),
-            vt.reshape(shape).astype(dtype),
+            p.reshape(shape).astype(dtype, copy=False),
+            v.reshape(shape).astype(dtype, copy=False),
+            vt.reshape(shape).astype(dtype, copy=False),
             unstable.reshape(lead),
         )
 
