@@ -206,6 +206,7 @@ def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
         ({"hidden": (256, 0)}, "hidden sizes must be positive"),
         ({"timesteps": 0}, "timesteps must be at least 1"),
         ({"seed": -1}, "seed must be a non-negative integer"),
+        ({"seed": 2**32}, "seed must be a non-negative integer below 2**32"),
         ({"body": [[3, 0, 3]]}, "train needs a morphcomp Body"),
         ({"task": "ObstacleTraverser-v1", "body": Body.from_text("3" * 43)}, "cannot be placed"),
     ],
@@ -285,6 +286,7 @@ def test_train_and_evaluate_commands(tmp_path) -> None:
         (["--algo", "dqn"], "unknown algorithm 'dqn'"),
         (["--timesteps", "1.5"], "--timesteps needs a positive whole number"),
         (["--body", "303"], "body is disconnected"),
+        (["--seed", str(2**32)], "seed must be a non-negative integer below 2**32"),
     ],
 )
 def test_train_command_bad_input_is_one_line(tmp_path, args, needle) -> None:

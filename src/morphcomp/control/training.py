@@ -411,8 +411,9 @@ def train(
     spec = ControllerSpec(hidden=tuple(hidden))
     out_dir = Path(out_dir)
     _check_out_dir(out_dir)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise MorphcompError(f"seed must be a non-negative integer, got {seed!r}")
+    # NumPy's legacy global seed (np.random.seed), which SB3 sets, takes 32 bits only.
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise MorphcompError(f"seed must be a non-negative integer below 2**32 (NumPy's seed range), got {seed!r}")
     eval_seed = seed + EVAL_SEED_OFFSET
 
     import numpy as np
