@@ -66,10 +66,11 @@ def _goals(env: gym.Env) -> list[int]:
 
 def test_bidirectional_walker_goals_are_seeded_and_leave_global_random_alone() -> None:
     body = Body.from_text("33333/30303")
-    first = make_env("BidirectionalWalker-v0", body, seed=7)
     random.seed(1)
     expected_global = [random.random() for _ in range(3)]
     random.seed(1)
+    # EvoGym's constructor draws goals too: building the env must not consume global draws either.
+    first = make_env("BidirectionalWalker-v0", body, seed=7)
     first.reset(seed=11)
     goals_a = _goals(first)
     first.reset()

@@ -193,11 +193,17 @@ def make_env(task_id: str, body: Body, *, seed: int, render_mode: str | None = N
     task = resolve_task(task_id)
     import evogym.envs  # noqa: F401  (registers the ids)
 
+    # BidirectionalWalker draws its first goals from the global random in its constructor, before
+    # the wrapper can take over; those goals are replaced at the first reset, so the global state is
+    # simply put back.
+    outer = random.getstate()
     try:
         with native_stdout_to_stderr():
             env = gym.make(task.task_id, body=body.grid.astype(np.float64), render_mode=render_mode)
     except ValueError as err:
         raise MorphcompError(f"body {body.text} cannot be placed in {task.task_id}: {err}") from None
+    finally:
+        random.setstate(outer)
     wrapped = EvoGymTaskWrapper(env, seed=seed)
     wrapped.action_space.seed(seed)
     return wrapped
