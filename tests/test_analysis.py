@@ -461,6 +461,36 @@ def test_rows_with_missing_values_are_dropped_and_noted() -> None:
     assert dataset.notes == ("dropped 2 of 20 rows with missing values (fitness 2)",)
 
 
+def test_a_missing_flops_cell_is_filled_from_the_other_column_and_rows_lacking_both_are_dropped(
+    tmp_path,
+) -> None:
+    frame = small_frame(40)
+    frame["log2_flops"] = np.log2(frame["flops"])
+    expected = frame.copy()
+    frame.loc[3, "log2_flops"] = np.nan  # derivable from flops
+    frame.loc[5, "flops"] = np.nan  # derivable from log2_flops
+    frame.loc[9, ["flops", "log2_flops"]] = np.nan  # lacks both: dropped
+    frame.to_csv(tmp_path / "d.csv", index=False)
+    dataset = load_csv_dataset(tmp_path / "d.csv")
+    assert dataset.notes == ("dropped 1 of 40 rows with missing values (flops 1)",)
+    kept = expected.drop(index=9).reset_index(drop=True)
+    np.testing.assert_allclose(dataset.frame["log2_flops"], kept["log2_flops"], rtol=1e-15)
+    np.testing.assert_allclose(dataset.frame["flops"], kept["flops"], rtol=1e-12)
+    fit = analyze(dataset).regression["Walker-v0"]
+    assert fit.ok and fit.n == 39
+
+
+def test_the_flops_columns_are_compared_only_where_both_are_filled() -> None:
+    frame = small_frame(20)
+    frame["log2_flops"] = np.log2(frame["flops"])
+    frame.loc[0, "log2_flops"] = np.nan
+    frame.loc[4, "log2_flops"] += 0.01
+    with pytest.raises(
+        MorphcompError, match=r"^t: flops and log2_flops disagree in 1 rows \(first: data row 5"
+    ):
+        prepare_dataset(frame, source="t")
+
+
 def test_levels_are_derived_at_the_tertiles_over_bodies_when_absent() -> None:
     # Nine bodies with values 0.1 .. 0.9; body 0 is trained three times (counted once).
     values = np.round(np.arange(1, 10) / 10, 2)

@@ -158,24 +158,24 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
         raise MorphcompError(f"{source}: {int(frame['task'].isna().sum())} rows have no task; fill them in")
     frame["task"] = frame["task"].astype(str)
 
-    if "flops" in frame:
-        if (frame["flops"] <= 0).any():
+    if "flops" in frame and (frame["flops"] <= 0).any():
+        raise MorphcompError(f"{source}: column 'flops' has values <= 0; FLOPs of a controller are positive")
+    if "flops" in frame and "log2_flops" in frame:
+        derived = np.log2(frame["flops"])
+        # Only rows with both filled can disagree; a row with one of them is completed from the other.
+        gap = (derived - frame["log2_flops"]).abs()
+        disagree = (gap > _LOG2_ATOL).to_numpy()
+        if disagree.any():
+            first = int(np.flatnonzero(disagree)[0])
             raise MorphcompError(
-                f"{source}: column 'flops' has values <= 0; FLOPs of a controller are positive"
+                f"{source}: flops and log2_flops disagree in {int(disagree.sum())} rows "
+                f"(first: data row {first + 1}, log2({frame['flops'][first]:g}) = {derived[first]:.6f} "
+                f"vs {frame['log2_flops'][first]:.6f}); drop one of the two columns"
             )
-        with np.errstate(divide="ignore", invalid="ignore"):
-            derived = np.log2(frame["flops"])
-        if "log2_flops" in frame:
-            gap = (derived - frame["log2_flops"]).abs()
-            if (gap > _LOG2_ATOL).any():
-                first = int(np.flatnonzero(gap.to_numpy() > _LOG2_ATOL)[0])
-                raise MorphcompError(
-                    f"{source}: flops and log2_flops disagree in {int((gap > _LOG2_ATOL).sum())} rows "
-                    f"(first: data row {first + 1}, log2({frame['flops'][first]:g}) = {derived[first]:.6f} "
-                    f"vs {frame['log2_flops'][first]:.6f}); drop one of the two columns"
-                )
-        else:
-            frame["log2_flops"] = derived
+        frame["log2_flops"] = frame["log2_flops"].fillna(derived)
+        frame["flops"] = frame["flops"].fillna(np.exp2(frame["log2_flops"]))
+    elif "flops" in frame:
+        frame["log2_flops"] = np.log2(frame["flops"])
     else:
         frame["flops"] = np.exp2(frame["log2_flops"])
 
