@@ -25,6 +25,9 @@ INVALID = {
     "empty row": ([[]], "body is empty"),
     "not 2-D": ([[[3]]], "2-D grid"),
     "not numbers": ([["a", 3]], "non-numeric"),
+    "numeric strings": ([["3", "3"]], "non-numeric code '3'"),
+    "booleans": ([[True, 3]], "non-numeric code True"),
+    "not a list": (3, "body must be a list of rows"),
 }
 
 
@@ -125,11 +128,8 @@ def test_load_errors_name_the_file(tmp_path) -> None:
 
 
 def test_saved_files_follow_the_umask(tmp_path) -> None:
-    import os
+    from morphcomp import fileio
 
-    umask = os.umask(0o022)
-    try:
-        Body.from_text("3").save(tmp_path / "b.json")
-    finally:
-        os.umask(umask)
-    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o644
+    Body.from_text("3").save(tmp_path / "b.json")
+    # mkstemp alone would leave 0600, private to the writer.
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o666 & ~fileio._UMASK

@@ -82,3 +82,9 @@ def test_validate_accepts_good_bodies_and_npz(tmp_path) -> None:
     result = morphcomp("validate", str(tmp_path / "robot.npz"), "33333/30303")
     assert result.returncode == 0, result.stderr
     assert result.stdout.count("ok ") == 2
+
+
+def test_transpose_symmetry_of_a_non_square_body_is_one_line() -> None:
+    assert_one_line_error(
+        morphcomp("metrics", "333/303", "--symmetry-axis", "transpose"), "needs a square grid"
+    )

@@ -39,10 +39,21 @@ def _as_grid(data: Any) -> np.ndarray:
     if isinstance(data, np.ndarray):
         array = data
     else:
-        if not isinstance(data, list | tuple) or not data:
+        if not isinstance(data, list | tuple):
+            raise InvalidBodyError(f"body must be a list of rows (a list of lists of codes), got {data!r}")
+        if not data:
             raise InvalidBodyError("body is empty: expected a non-empty list of rows")
         if not all(isinstance(row, list | tuple) for row in data):
             raise InvalidBodyError("body must be a list of rows (a list of lists of codes)")
+        for row in data:
+            for value in row:
+                if isinstance(value, list | tuple):
+                    raise InvalidBodyError("body must be a 2-D grid: rows of codes, not rows of lists")
+                # JSON's true and "3" would otherwise pass as codes 1 and 3.
+                if isinstance(value, bool) or not isinstance(value, int | float):
+                    raise InvalidBodyError(
+                        f"body holds a non-numeric code {value!r}: codes are the numbers 0..4"
+                    )
         lengths = sorted({len(row) for row in data})
         if len(lengths) > 1:
             raise InvalidBodyError(

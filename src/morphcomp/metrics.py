@@ -25,10 +25,15 @@ from typing import Literal
 import numpy as np
 
 from morphcomp.body import ACTUATORS, MATERIALS, Body
+from morphcomp.errors import MorphcompError
 
 METRIC_NAMES = ("heterogeneity", "connectivity", "symmetry", "actuator_distribution")
 SymmetryAxis = Literal["vertical", "horizontal", "transpose"]
 SYMMETRY_AXES: tuple[SymmetryAxis, ...] = ("vertical", "horizontal", "transpose")
+
+
+class MetricError(MorphcompError, ValueError):
+    """A metric asked of a grid it is not defined for (e.g. a transpose mirror of a non-square grid)."""
 
 
 def _as_batch(grids: np.ndarray) -> np.ndarray:
@@ -72,12 +77,12 @@ def mirror(grids: np.ndarray, axis: SymmetryAxis = "vertical") -> np.ndarray:
         return grids[:, ::-1, :]
     if axis == "transpose":
         if grids.shape[1] != grids.shape[2]:
-            raise ValueError(
+            raise MetricError(
                 f"symmetry axis 'transpose' needs a square grid, got {grids.shape[1]}x{grids.shape[2]}; "
                 "use axis 'vertical' or 'horizontal'"
             )
         return grids.transpose(0, 2, 1)
-    raise ValueError(f"unknown symmetry axis {axis!r}: choose one of {', '.join(SYMMETRY_AXES)}")
+    raise MetricError(f"unknown symmetry axis {axis!r}: choose one of {', '.join(SYMMETRY_AXES)}")
 
 
 def symmetry(grids: np.ndarray, axis: SymmetryAxis = "vertical") -> np.ndarray:
