@@ -84,3 +84,52 @@ def test_render_of_a_folder_that_is_no_run_is_one_line(tmp_path) -> None:
     assert_one_line_error(
         morphcomp("render", str(tmp_path), "--out", str(tmp_path / "x.gif")), "not a run directory"
     )
+
+
+def _free_display() -> str:
+    """A display number no X server listens on here (no socket in /tmp/.X11-unix)."""
+    number = next(n for n in range(987, 1100) if not os.path.exists(f"/tmp/.X11-unix/X{n}"))
+    return f":{number}"
+
+
+def test_an_unusable_display_is_detected_and_xvfb_started_instead(monkeypatch) -> None:
+    from morphcomp.control.render import display_usable, virtual_display
+
+    bad = _free_display()
+    assert not display_usable(bad) and not display_usable("")
+    monkeypatch.setenv("DISPLAY", bad)
+    with virtual_display() as name:
+        assert name != bad and os.environ["DISPLAY"] == name
+        assert display_usable(name)
+    # The caller's $DISPLAY is put back, unusable or not.
+    assert os.environ["DISPLAY"] == bad
+
+
+def test_render_with_an_unusable_display_does_not_crash(run_dir, tmp_path) -> None:
+    import subprocess
+
+    # GLFW segfaulted (exit 139) on a $DISPLAY it could not open.
+    gif = tmp_path / "robot.gif"
+    result = subprocess.run(
+        [
+            MORPHCOMP,
+            "render",
+            str(run_dir),
+            "--out",
+            str(gif),
+            "--every",
+            "100",
+            "--width",
+            "64",
+            "--height",
+            "32",
+        ],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DISPLAY": _free_display()},
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"wrote {gif}: 6 frames of a 500-step episode")
+    assert iio.imread(gif, index=None).shape[1:] == (32, 64, 3)

@@ -1,14 +1,17 @@
 """A GIF of one episode of a trained policy, drawn by EvoGym's own renderer.
 
 EvoGym renders with OpenGL through GLFW, which needs an X display even for off-screen images
-(``render_mode="rgb_array"``); without one it segfaults. When ``$DISPLAY`` is unset,
-:func:`virtual_display` starts an Xvfb server for the duration of the rendering. EvoGym's viewer
+(``render_mode="rgb_array"``); without a usable one it segfaults. :func:`virtual_display` first
+opens ``$DISPLAY`` with Xlib to check that it works; when it is unset or cannot be opened (a stale
+SSH forwarding, a display that has gone), it starts an Xvfb server for the duration of the rendering. EvoGym's viewer
 also sleeps to hold 50 renders per second; the throttle is switched off here.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
 import shutil
 import subprocess
@@ -22,20 +25,43 @@ from morphcomp.errors import MorphcompError
 _XVFB_START_TIMEOUT_S = 30
 
 
+def display_usable(name: str) -> bool:
+    """Whether the X display ``name`` (e.g. ``:0``) accepts a connection, opened and closed with Xlib.
+
+    GLFW segfaults on a display it cannot open, so it is probed here first. Without libX11, GLFW's X11
+    backend cannot run either, and the display counts as unusable.
+    """
+    library = ctypes.util.find_library("X11")
+    if not name or library is None:
+        return False
+    xlib = ctypes.CDLL(library)
+    xlib.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    xlib.XOpenDisplay.restype = ctypes.c_void_p
+    xlib.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    handle = xlib.XOpenDisplay(name.encode())
+    if not handle:
+        return False
+    xlib.XCloseDisplay(handle)
+    return True
+
+
 @contextlib.contextmanager
 def virtual_display() -> Iterator[str]:
-    """Yields the X display to render on, starting Xvfb when ``$DISPLAY`` is unset.
+    """Yields the X display to render on: ``$DISPLAY`` if it can be opened, else a new Xvfb server.
 
     Xvfb picks a free display number itself (``-displayfd``) and accepts local connections only.
+    ``$DISPLAY`` is restored afterwards.
     """
-    if os.environ.get("DISPLAY"):
-        yield os.environ["DISPLAY"]
+    outer = os.environ.get("DISPLAY")
+    if outer and display_usable(outer):
+        yield outer
         return
+    problem = f"$DISPLAY {outer!r} cannot be opened" if outer else "$DISPLAY is unset"
     xvfb = shutil.which("Xvfb")
     if xvfb is None:
         raise MorphcompError(
-            "no X display ($DISPLAY is unset) and Xvfb is not installed: run scripts/setup.sh "
-            "(or apt-get install xvfb), or set DISPLAY"
+            f"no usable X display ({problem}) and Xvfb is not installed: run scripts/setup.sh "
+            "(or apt-get install xvfb), or set DISPLAY to a working display"
         )
     read_fd, write_fd = os.pipe()
     server = subprocess.Popen(
@@ -51,7 +77,10 @@ def virtual_display() -> Iterator[str]:
         yield os.environ["DISPLAY"]
     finally:
         os.close(read_fd)
-        os.environ.pop("DISPLAY", None)
+        if outer is None:
+            os.environ.pop("DISPLAY", None)
+        else:
+            os.environ["DISPLAY"] = outer
         server.terminate()
         try:
             server.wait(timeout=10)
