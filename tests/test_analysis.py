@@ -11,6 +11,7 @@ import itertools
 import json
 import math
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -489,6 +490,31 @@ def test_the_flops_columns_are_compared_only_where_both_are_filled() -> None:
         MorphcompError, match=r"^t: flops and log2_flops disagree in 1 rows \(first: data row 5"
     ):
         prepare_dataset(frame, source="t")
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            lambda f: f.drop(columns=["flops"]).assign(log2_flops=[1100.0, *np.log2(f["flops"][1:])]),
+            "t: column 'log2_flops' gives non-finite FLOPs in data row 1 (2**1100 overflows)",
+        ),
+        (
+            lambda f: f.assign(fitness=[*f["fitness"][:2], -math.inf, *f["fitness"][3:]]),
+            "t: column 'fitness' has infinite values in 1 rows (first: data row 3)",
+        ),
+        (
+            lambda f: f.assign(flops=[math.inf, *f["flops"][1:]]),
+            "t: column 'flops' has infinite values in 1 rows (first: data row 1)",
+        ),
+    ],
+)
+def test_non_finite_values_are_one_line_errors_naming_the_column_and_row(change, message: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow RuntimeWarning on the way
+        with pytest.raises(MorphcompError) as err:
+            prepare_dataset(change(small_frame(20)), source="t")
+    assert message in str(err.value) and "\n" not in str(err.value)
 
 
 def test_levels_are_derived_at_the_tertiles_over_bodies_when_absent() -> None:

@@ -106,8 +106,12 @@ def _numeric(frame: pd.DataFrame, column: str, source: str) -> pd.Series:
             f"{source}: column {column!r} has {int(bad.sum())} non-numeric values "
             f"(first: {frame[column][first]!r} in data row {first + 1}); fix or remove those rows"
         )
-    if np.isinf(values).any():
-        raise MorphcompError(f"{source}: column {column!r} has infinite values; fix or remove those rows")
+    infinite = np.isinf(values).to_numpy()
+    if infinite.any():
+        raise MorphcompError(
+            f"{source}: column {column!r} has infinite values in {int(infinite.sum())} rows "
+            f"(first: data row {int(np.flatnonzero(infinite)[0]) + 1}); fix or remove those rows"
+        )
     return values.astype(float)
 
 
@@ -173,11 +177,20 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
                 f"vs {frame['log2_flops'][first]:.6f}); drop one of the two columns"
             )
         frame["log2_flops"] = frame["log2_flops"].fillna(derived)
-        frame["flops"] = frame["flops"].fillna(np.exp2(frame["log2_flops"]))
+        with np.errstate(over="ignore"):
+            frame["flops"] = frame["flops"].fillna(np.exp2(frame["log2_flops"]))
     elif "flops" in frame:
         frame["log2_flops"] = np.log2(frame["flops"])
     else:
-        frame["flops"] = np.exp2(frame["log2_flops"])
+        with np.errstate(over="ignore"):
+            frame["flops"] = np.exp2(frame["log2_flops"])
+    overflow = np.isinf(frame["flops"]).to_numpy()
+    if overflow.any():
+        first = int(np.flatnonzero(overflow)[0])
+        raise MorphcompError(
+            f"{source}: column 'log2_flops' gives non-finite FLOPs in data row {first + 1} "
+            f"(2**{frame['log2_flops'][first]:g} overflows); fix that value or give flops instead"
+        )
 
     needed = ["fitness", "composite", "flops"]
     incomplete = frame[needed].isna().any(axis=1)
