@@ -681,3 +681,16 @@ def test_raw_flops_coefficients_keep_their_digits_and_the_paper_row_is_flagged()
     assert row.split()[3] == f"{beta2:.6g}"
     assert "note: the paper's x2 is log2 FLOPs, so its β0 and β2 are on another scale" in text
     assert "note: the paper" not in format_text(analyze(prepare_dataset(runs, source="t")))
+
+
+def test_the_x2_choices_are_defined_once_and_match_the_analysis_type() -> None:
+    from typing import get_args
+
+    from morphcomp.analysis import X2Column
+    from morphcomp.commands import analyze as analyze_command
+    from morphcomp.commands import report as report_command
+
+    assert report_command.X2_CHOICES is analyze_command.X2_CHOICES
+    assert get_args(X2Column) == analyze_command.X2_CHOICES
+    with pytest.raises(MorphcompError, match="unknown x2 'x': choose one of log2_flops, flops"):
+        analyze(prepare_dataset(small_frame(40), source="t"), x2="x")  # type: ignore[arg-type]

@@ -20,7 +20,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
@@ -28,8 +28,8 @@ import pandas as pd
 from morphcomp.errors import MorphcompError
 from morphcomp.metrics import METRIC_NAMES
 
+# The CLI's --x2 choices are morphcomp.commands.analyze.X2_CHOICES, which a test holds equal to these.
 X2Column = Literal["log2_flops", "flops"]
-X2_CHOICES: tuple[X2Column, ...] = ("log2_flops", "flops")
 REQUIRED_COLUMNS = ("task", "fitness", "composite")
 NORM_COLUMNS = tuple(f"{name}_norm" for name in METRIC_NAMES)
 LEVEL_COLUMNS = tuple(f"{name}_level" for name in METRIC_NAMES)
@@ -474,8 +474,8 @@ _X2_HINT = (
 
 def regress(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False) -> dict[str, OlsFit]:
     """The paper's regression per task: ``fitness ~ composite + x2`` (``+ composite:x2``)."""
-    if x2 not in X2_CHOICES:
-        raise MorphcompError(f"unknown x2 {x2!r}: choose one of {', '.join(X2_CHOICES)}")
+    if x2 not in get_args(X2Column):
+        raise MorphcompError(f"unknown x2 {x2!r}: choose one of {', '.join(get_args(X2Column))}")
     return {
         task: fit_ols(
             dataset.task_frame(task),

@@ -7,6 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
+# The one list of --x2 choices (equal to morphcomp.analysis.X2Column); kept here, not in
+# morphcomp.analysis, so that building the CLI parser does not import pandas and statsmodels.
 X2_CHOICES = ("log2_flops", "flops")
 
 

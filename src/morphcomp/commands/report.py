@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-X2_CHOICES = ("log2_flops", "flops")
+from morphcomp.commands.analyze import X2_CHOICES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
