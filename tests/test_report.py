@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from PIL import Image
 
 from morphcomp.analysis import PAPER_REGRESSION, analyze, load_csv_dataset, prepare_dataset
@@ -316,3 +318,25 @@ def test_a_real_run_gets_its_gif_in_the_report(tmp_path) -> None:
     assert "N = 1 runs is too few to fit 3 coefficients" in markdown
     assert "data:image/gif;base64," in files.html.read_text()
     assert json.loads((study / "runs" / run_key / "run.json").read_text())["fitness"] == result.fitness
+
+
+def test_task_file_names_are_distinct_for_distinct_tasks(tmp_path) -> None:
+    from morphcomp.report import _slug
+
+    assert _slug("Walker-v0") == "Walker-v0"
+    assert _slug("a.b") == "a_2eb" and _slug("a_b") == "a_5fb"
+    runs, _ = synthetic_study(n_bodies=12, tasks=("Walker-v0",))
+    runs = pd.concat([runs.assign(task="a.b"), runs.assign(task="a_b")], ignore_index=True)
+    files = write_report(
+        ReportInputs(dataset=prepare_dataset(runs, source="t"), title="t"), tmp_path / "r", render_gifs=False
+    )
+    tradeoff = sorted(p.name for p in files.figures if p.name.startswith("tradeoff-") and p.suffix == ".png")
+    assert tradeoff == ["tradeoff-a_2eb.png", "tradeoff-a_5fb.png"]
+
+
+@given(st.text(max_size=12), st.text(max_size=12))
+def test_slug_is_injective_and_file_name_safe(first: str, second: str) -> None:
+    from morphcomp.report import _slug
+
+    assert (_slug(first) == _slug(second)) == (first == second)
+    assert re.fullmatch(r"[A-Za-z0-9_-]*", _slug(first))

@@ -420,7 +420,13 @@ def _cell(value: Any) -> str:
 
 
 def _slug(task: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in task)
+    """A file-name-safe form of ``task``, distinct for distinct names (``a.b`` and ``a_b`` get different
+    files): ASCII letters, digits and ``-`` are kept, every other UTF-8 byte becomes ``_`` and two hex
+    digits, so ``Walker-v0`` stays ``Walker-v0``."""
+    return "".join(
+        chr(byte) if chr(byte).isascii() and (chr(byte).isalnum() or chr(byte) == "-") else f"_{byte:02x}"
+        for byte in task.encode()
+    )
 
 
 def _caveats(analysis: Analysis) -> list[str]:
