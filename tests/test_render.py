@@ -133,3 +133,50 @@ def test_render_with_an_unusable_display_does_not_crash(run_dir, tmp_path) -> No
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith(f"wrote {gif}: 6 frames of a 500-step episode")
     assert iio.imread(gif, index=None).shape[1:] == (32, 64, 3)
+
+
+def test_render_to_an_existing_folder_is_refused_before_rendering(tmp_path, capsys) -> None:
+    from morphcomp.cli import main
+
+    # Checked first: the run folder is not even read.
+    assert main(["render", str(tmp_path / "no-run"), "--out", str(tmp_path)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and f"--out {tmp_path} is a folder" in lines[0]
+
+
+def test_render_of_a_run_json_without_settings_is_one_line(run_dir, tmp_path, capsys) -> None:
+    import json
+    import shutil
+
+    from morphcomp.cli import main
+
+    broken = tmp_path / "run"
+    shutil.copytree(run_dir, broken)
+    run = json.loads((broken / "run.json").read_text())
+    del run["settings"]
+    (broken / "run.json").write_text(json.dumps(run))
+    assert main(["render", str(broken), "--out", str(tmp_path / "x.gif")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "run.json lacks settings" in lines[0]
+    assert not (tmp_path / "x.gif").exists()
+
+
+def test_render_with_a_diverging_simulation_is_one_line(run_dir, tmp_path, capsys, monkeypatch) -> None:
+    from morphcomp.cli import main
+    from morphcomp.tasks import EvoGymTaskWrapper
+
+    real_step = EvoGymTaskWrapper.step
+    calls = {"n": 0}
+
+    def corrupting_step(self, action):
+        obs, reward, terminated, truncated, info = real_step(self, action)
+        calls["n"] += 1
+        return (np.full_like(obs, np.nan) if calls["n"] == 20 else obs), reward, terminated, truncated, info
+
+    monkeypatch.setattr(EvoGymTaskWrapper, "step", corrupting_step)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    args = ["render", str(run_dir), "--out", str(tmp_path / "x.gif"), "--width", "64", "--height", "32"]
+    assert main(args) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "rendering the best policy failed: non-finite observation" in lines[0]
+    assert not (tmp_path / "x.gif").exists() and "DISPLAY" not in os.environ

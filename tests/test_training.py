@@ -338,3 +338,71 @@ def test_an_evaluation_episode_counts_the_last_steps_reward_and_the_instability(
     # EvoGym's example drops the last step's reward, here the -3 instability penalty.
     assert rewards[-1] == pytest.approx(-3.0, abs=0.01)
     assert episode.total_return < sum(rewards[:-1]) - 2.9
+
+
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    """``morphcomp ARGS`` in this process (so a test can patch EvoGym), as (rc, stdout, stderr)."""
+    from morphcomp.cli import main
+
+    rc = main(list(args))
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def _assert_one_line(rc: int, err: str, needle: str) -> None:
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and needle in lines[0], err
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("small") / "run"
+    train(
+        body=Body.from_text("333/343"),
+        task="Walker-v0",
+        out_dir=out,
+        preset="sane",
+        timesteps=128,
+        progress=False,
+    )
+    return out
+
+
+@pytest.mark.parametrize("key", ["settings", "eval_seed"])
+def test_evaluate_of_a_run_json_without_what_replay_needs_is_one_line(
+    small_run, tmp_path, capsys, key
+) -> None:
+    import shutil
+
+    broken = tmp_path / "run"
+    shutil.copytree(small_run, broken)
+    run = json.loads((broken / "run.json").read_text())
+    del run[key]
+    (broken / "run.json").write_text(json.dumps(run))
+    rc, _, err = _cli(capsys, "evaluate", str(broken))
+    _assert_one_line(rc, err, f"run.json lacks {key}")
+
+
+def test_evaluate_with_a_diverging_simulation_is_one_line(small_run, capsys, monkeypatch) -> None:
+    real_step = EvoGymTaskWrapper.step
+
+    def corrupting_step(self, action):
+        obs, reward, terminated, truncated, info = real_step(self, action)
+        return np.full_like(obs, np.nan), reward, terminated, truncated, info
+
+    monkeypatch.setattr(EvoGymTaskWrapper, "step", corrupting_step)
+    rc, _, err = _cli(capsys, "evaluate", str(small_run))
+    _assert_one_line(rc, err, "re-evaluating the best policy failed: non-finite observation")
+
+
+def test_evaluate_of_a_policy_with_nan_weights_is_one_line(small_run, tmp_path, capsys) -> None:
+    import shutil
+
+    broken = tmp_path / "run"
+    shutil.copytree(small_run, broken)
+    model = load_policy(broken, json.loads((broken / "run.json").read_text()), "best")
+    with torch.no_grad():
+        model.policy.action_net.bias.fill_(float("nan"))
+    model.save(broken / "policy_best.zip")
+    rc, _, err = _cli(capsys, "evaluate", str(broken))
+    _assert_one_line(rc, err, "the policy has non-finite weights")

@@ -27,6 +27,8 @@ from morphcomp.errors import MorphcompError
 RUN_JSON = "run.json"
 POLICY_FILES = {"best": "policy_best.zip", "final": "policy_final.zip"}
 EVAL_SEED_OFFSET = 1_000_000
+# What replaying a run's policy reads from its run.json.
+_REPLAY_KEYS = ("task", "algo", "body", "eval_seed", "settings")
 
 
 class NonFiniteObservation(Exception):
@@ -116,9 +118,31 @@ def load_run(run_dir: Path) -> dict[str, Any]:
             f"{run_dir}: not a run directory (no {RUN_JSON}); train one with morphcomp train"
         )
     try:
-        return json.loads(path.read_text())
+        run = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise MorphcompError(f"{path}: unreadable run.json ({err})") from None
+    if not isinstance(run, dict):
+        raise MorphcompError(f"{path}: run.json holds no JSON object; train the run again")
+    missing = [key for key in _REPLAY_KEYS if key not in run]
+    if "settings" in run and not (isinstance(run["settings"], dict) and "rescale_actions" in run["settings"]):
+        missing.append("settings.rescale_actions")
+    if missing:
+        raise MorphcompError(
+            f"{path}: run.json lacks {', '.join(missing)}, needed to replay the policy; "
+            "it was not written by morphcomp train (train the run again)"
+        )
+    return run
+
+
+def run_env(run: dict[str, Any], *, render_mode: str | None = None) -> gym.Env:
+    """The evaluation environment of a run read by :func:`load_run` (its task, body and eval seed)."""
+    return build_env(
+        run["task"],
+        Body.from_json(run["body"]),
+        seed=run["eval_seed"],
+        rescale_actions=run["settings"]["rescale_actions"],
+        render_mode=render_mode,
+    )
 
 
 def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
@@ -127,10 +151,16 @@ def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
 
     if which not in POLICY_FILES:
         raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_FILES)}")
+    import torch
+
     path = Path(run_dir) / POLICY_FILES[which]
     if not path.is_file():
         raise MorphcompError(f"{run_dir}: no {which} policy ({POLICY_FILES[which]}); the run saved none")
-    return algo_class(run["algo"]).load(path, device="cpu")
+    model = algo_class(run["algo"]).load(path, device="cpu")
+    # SB3 raises a ValueError deep inside predict() on NaN weights.
+    if not all(bool(torch.isfinite(p).all()) for p in model.policy.parameters()):
+        raise MorphcompError(f"{path}: the policy has non-finite weights (its training diverged)")
+    return model
 
 
 def evaluate_run(run_dir: Path, *, episodes: int = 1, which: str = "best") -> list[float]:
@@ -150,14 +180,13 @@ def evaluate_run(run_dir: Path, *, episodes: int = 1, which: str = "best") -> li
         raise MorphcompError(f"episodes must be at least 1, got {episodes}")
     run = load_run(Path(run_dir))
     model = load_policy(Path(run_dir), run, which)
-    body = Body.from_json(run["body"])
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    env = build_env(
-        run["task"], body, seed=run["eval_seed"], rescale_actions=run["settings"]["rescale_actions"]
-    )
+    env = run_env(run)
     try:
         played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
+    except NonFiniteObservation as err:
+        raise MorphcompError(f"{run_dir}: re-evaluating the {which} policy failed: {err}") from None
     finally:
         env.close()
         torch.set_num_threads(threads)

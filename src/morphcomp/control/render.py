@@ -142,8 +142,7 @@ def render_gif(
     import imageio.v3 as iio
     import torch
 
-    from morphcomp.body import Body
-    from morphcomp.control.evaluation import build_env, load_policy, load_run, run_episode
+    from morphcomp.control.evaluation import NonFiniteObservation, load_policy, load_run, run_env, run_episode
     from morphcomp.fileio import atomic_write_bytes
     from morphcomp.tasks import native_stdout_to_stderr
 
@@ -152,20 +151,17 @@ def render_gif(
             f"need every >= 1, fps > 0 and a size of at least 16x16 pixels, got {every}, {fps}, {width}x{height}"
         )
     run_dir, out_path = Path(run_dir), Path(out_path)
+    if out_path.is_dir():
+        raise MorphcompError(
+            f"--out {out_path} is a folder: name the GIF file to write, e.g. {out_path}/robot.gif"
+        )
     run = load_run(run_dir)
     model = load_policy(run_dir, run, which)
-    body = Body.from_json(run["body"])
     frames = []
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with virtual_display():
-        env = build_env(
-            run["task"],
-            body,
-            seed=run["eval_seed"],
-            rescale_actions=run["settings"]["rescale_actions"],
-            render_mode="rgb_array",
-        )
+        env = run_env(run, render_mode="rgb_array")
         viewer = env.unwrapped.default_viewer
         viewer.set_target_rps(None)
         viewer.set_resolution((width, height))
@@ -183,6 +179,8 @@ def render_gif(
 
         try:
             episode = run_episode(model, env, seed=run["eval_seed"], on_frame=on_frame)
+        except NonFiniteObservation as err:
+            raise MorphcompError(f"{run_dir}: rendering the {which} policy failed: {err}") from None
         finally:
             env.close()
             torch.set_num_threads(threads)
