@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -340,3 +341,44 @@ def test_slug_is_injective_and_file_name_safe(first: str, second: str) -> None:
 
     assert (_slug(first) == _slug(second)) == (first == second)
     assert re.fullmatch(r"[A-Za-z0-9_-]*", _slug(first))
+
+
+def test_a_report_stranded_by_a_kill_between_the_two_renames_is_restored(tmp_path) -> None:
+    runs, _ = synthetic_study(n_bodies=12, tasks=("Walker-v0",))
+    inputs = ReportInputs(dataset=prepare_dataset(runs, source="t"), title="t")
+    out = tmp_path / "report"
+    write_report(inputs, out, render_gifs=False)
+    page = (out / "report.html").read_text()
+    # The state the two-rename fallback leaves when killed between its renames (and an empty
+    # '.old.' folder from a kill before the first).
+    stranded = tmp_path / ".report.old.k1ll3d"
+    stranded.mkdir()
+    os.replace(out, stranded / "report")
+    (tmp_path / ".report.old.empty").mkdir()
+    # Even a report that then fails leaves the previous one back in place, and no '.old.' folder.
+    with pytest.raises(MorphcompError, match="unknown x2"):
+        write_report(inputs, out, x2="x", render_gifs=False)  # type: ignore[arg-type]
+    assert (out / "report.html").read_text() == page
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+    # And a good one says what it restored.
+    (tmp_path / ".report.old.again").mkdir()
+    os.replace(out, tmp_path / ".report.old.again" / "report")
+    files = write_report(inputs, out, render_gifs=False)
+    assert any(
+        note.startswith(f"restored the previous report from {tmp_path / '.report.old.again' / 'report'}")
+        for note in files.notes
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+
+
+def test_replacing_a_report_exchanges_the_folders_in_one_step(tmp_path) -> None:
+    from morphcomp.report import _exchange
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x").write_text("a")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "x").write_text("b")
+    assert _exchange(tmp_path / "a", tmp_path / "b")  # Linux with a local file system, as in CI
+    assert (tmp_path / "a" / "x").read_text() == "b" and (tmp_path / "b" / "x").read_text() == "a"
+    with pytest.raises(FileNotFoundError):
+        _exchange(tmp_path / "a", tmp_path / "missing")

@@ -5,19 +5,23 @@ with the full statistics, the trade-off and sensitivity figures, learning curves
 archive figures, the best robot of each task (with a GIF where the controller renderer works), and
 the caveats a reader needs to weigh the numbers: N, R², seeds, confounding.
 
-The report folder is built in a temporary folder beside its destination and renamed into place,
-so an interrupted run leaves the previous report intact.
+The report folder is built in a temporary folder beside its destination and exchanged with it in one
+step, so an interrupted run leaves the previous report intact (see :func:`_recover_stranded` for the
+two-rename fallback).
 """
 
 from __future__ import annotations
 
 import base64
+import ctypes
+import errno
 import html
 import importlib.metadata
 import os
 import platform
 import re
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -485,7 +489,30 @@ def _caveats(analysis: Analysis) -> list[str]:
 # The report
 
 
-def _prepare_out_dir(out_dir: Path) -> None:
+def _recover_stranded(out_dir: Path) -> list[str]:
+    """Puts back a previous report that an interrupted :func:`_swap_into_place` left aside.
+
+    Where the exchange rename is unavailable the swap takes two renames; a run killed between them
+    leaves ``out_dir`` missing and the old report in ``.NAME.old.*/report``. That report is moved
+    back, and emptied ``.NAME.old.*`` folders are removed. Returns what was done, for the notes.
+    """
+    notes = []
+    stranded = sorted(
+        (p for p in out_dir.parent.glob(f".{out_dir.name}.old.*/report") if (p / MARKER).is_file()),
+        key=lambda p: p.stat().st_mtime,
+    )
+    if stranded and not out_dir.exists():
+        os.replace(stranded[-1], out_dir)
+        notes.append(f"restored the previous report from {stranded[-1]}, left there by an interrupted report")
+    for old in out_dir.parent.glob(f".{out_dir.name}.old.*"):
+        if old.is_dir() and all((p / MARKER).is_file() for p in old.iterdir()):
+            shutil.rmtree(old)
+    return notes
+
+
+def _prepare_out_dir(out_dir: Path) -> list[str]:
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    notes = _recover_stranded(out_dir)
     if out_dir.exists():
         if not out_dir.is_dir():
             raise MorphcompError(f"{out_dir} exists and is not a folder; choose another --out")
@@ -493,16 +520,46 @@ def _prepare_out_dir(out_dir: Path) -> None:
             raise MorphcompError(
                 f"{out_dir} exists and is not a morphcomp report folder; choose another --out or remove it"
             )
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    return notes
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _exchange(first: Path, second: Path) -> bool:
+    """Swaps two existing paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``).
+
+    Returns:
+        False where the system or file system cannot (not Linux, an old libc or kernel, or a file
+        system without the flag); the caller then falls back to two renames.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint)
+    renameat2.restype = ctypes.c_int
+    if renameat2(_AT_FDCWD, os.fsencode(first), _AT_FDCWD, os.fsencode(second), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, os.strerror(code), str(second))
 
 
 def _swap_into_place(tmp: Path, out_dir: Path) -> None:
-    old = None
-    if out_dir.exists():
+    if not out_dir.exists():
+        os.replace(tmp, out_dir)
+    elif _exchange(tmp, out_dir):
+        shutil.rmtree(tmp)  # it now holds the previous report
+    else:
+        # Two renames: a kill between them strands the old report, which _recover_stranded puts back.
         old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old."))
         os.replace(out_dir, old / "report")
-    os.replace(tmp, out_dir)
-    if old is not None:
+        os.replace(tmp, out_dir)
         shutil.rmtree(old)
 
 
@@ -530,7 +587,7 @@ def write_report(
     from morphcomp.plots.analysis import learning_curves_figure, sensitivity_figure, tradeoff_figure
 
     out_dir = Path(out_dir)
-    _prepare_out_dir(out_dir)
+    recovered = _prepare_out_dir(out_dir)
     analysis = analyze(inputs.dataset, x2=x2, interaction=interaction)
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp."))
     # mkdtemp makes the folder private; a report is meant to be shared like any folder the user makes.
@@ -540,7 +597,7 @@ def write_report(
     try:
         page = _Page(tmp)
         written: list[Path] = []
-        notes: list[str] = []
+        notes: list[str] = list(recovered)
         dataset = inputs.dataset
         figures = tmp / "figures"
 
