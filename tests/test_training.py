@@ -249,6 +249,21 @@ def test_a_nan_observation_fails_the_run_with_a_reason(tmp_path, monkeypatch) ->
     assert (tmp_path / "run" / "policy_final.zip").is_file()
 
 
+def test_a_nan_observation_at_the_first_reset_fails_the_run_with_a_reason(tmp_path, monkeypatch) -> None:
+    # SB3 resets the env before the callback's training start: closing the callback must still work.
+    real_reset = EvoGymTaskWrapper.reset
+
+    def corrupting_reset(self, **kwargs):
+        obs, info = real_reset(self, **kwargs)
+        return np.full_like(obs, np.nan), info
+
+    monkeypatch.setattr(EvoGymTaskWrapper, "reset", corrupting_reset)
+    result = _short(tmp_path, "run", timesteps=128)
+    assert (result.status, result.timesteps, result.evals) == ("failed", 0, [])
+    assert result.error == "non-finite observation after reset (at timestep 0)"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["error"] == result.error
+
+
 @pytest.mark.parametrize("algo", ["sac", "td3"])
 def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
     result = _short(tmp_path, algo, algo=algo, preset="paper", timesteps=300, hidden=(64, 64))

@@ -191,7 +191,10 @@ def _make_callback(
     class TrainingCallback(BaseCallback):
         """Evaluates on schedule, saves the best policy, counts episodes and drives the progress bar."""
 
-        def _on_training_start(self) -> None:
+        def __init__(self) -> None:
+            super().__init__()
+            # Made here, not at training start: learn() can fail before that (a NaN at the first
+            # reset), and close() must still work.
             self.next_eval = settings.eval_interval
             self.shown = 0
             self.bar = tqdm(
@@ -247,7 +250,8 @@ def _make_callback(
             return True
 
         def close(self) -> None:
-            self.bar.update(self.model.num_timesteps - self.shown)
+            # self.num_timesteps follows the model's on every step and is 0 before learn() starts.
+            self.bar.update(self.num_timesteps - self.shown)
             self.bar.close()
 
     return TrainingCallback()
@@ -413,7 +417,9 @@ def train(
     _check_out_dir(out_dir)
     # NumPy's legacy global seed (np.random.seed), which SB3 sets, takes 32 bits only.
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
-        raise MorphcompError(f"seed must be a non-negative integer below 2**32 (NumPy's seed range), got {seed!r}")
+        raise MorphcompError(
+            f"seed must be a non-negative integer below 2**32 (NumPy's seed range), got {seed!r}"
+        )
     eval_seed = seed + EVAL_SEED_OFFSET
 
     import numpy as np
