@@ -12,7 +12,7 @@ import pytest
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.metrics import compute_metrics
-from morphcomp.store import StudyStore, dataset_columns, dataset_records, pack_run_dir
+from morphcomp.store import MAX_INTERRUPTIONS, StudyStore, dataset_columns, dataset_records, pack_run_dir
 
 
 def _store(tmp_path, **spec) -> StudyStore:
@@ -92,21 +92,62 @@ def test_a_retried_run_replaces_its_folder_and_rows(tmp_path) -> None:
         assert sorted(p.name for p in store.runs_dir.iterdir()) == ["r1"]
 
 
-def test_interrupted_runs_are_retried_within_their_attempts(tmp_path) -> None:
+def test_an_interruption_gives_the_attempt_back(tmp_path) -> None:
     with _store(tmp_path) as store:
         store.mark_running("r0")
         store.mark_running("r1")
         store.complete_run("r1", _result(), _tar({}))
         assert store.recover_interrupted() == 1  # r0 was running when the driver died
         [r0] = [r for r in store.runs() if r.run_key == "r0"]
-        assert (r0.status, r0.attempts) == ("failed", 1)
+        assert (r0.status, r0.attempts, r0.interruptions) == ("pending", 0, 1)
         assert "interrupted" in r0.error
         assert [r.run_key for r in store.runs_to_start(max_attempts=3)] == ["r0", "r2"]
         store.mark_running("r0")
         store.mark_failed("r0", "worker died from signal SIGSEGV")
         store.mark_running("r0")
         store.mark_failed("r0", "worker died from signal SIGSEGV")
+        store.mark_running("r0")
+        store.mark_failed("r0", "worker died from signal SIGSEGV")
         assert [r.run_key for r in store.runs_to_start(max_attempts=3)] == ["r2"]
+
+
+def test_repeated_interruptions_are_bounded(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        for _ in range(MAX_INTERRUPTIONS - 1):
+            store.mark_running("r0")
+            store.recover_interrupted()
+        [r0] = [r for r in store.runs() if r.run_key == "r0"]
+        assert (r0.status, r0.attempts, r0.interruptions) == ("pending", 0, MAX_INTERRUPTIONS - 1)
+        store.mark_running("r0")  # the driver dies on this run once more: now it counts
+        store.recover_interrupted()
+        [r0] = [r for r in store.runs() if r.run_key == "r0"]
+        assert (r0.status, r0.attempts, r0.interruptions) == ("failed", 1, MAX_INTERRUPTIONS)
+        assert r0.error == f"interrupted {MAX_INTERRUPTIONS} times: the study stopped while it ran"
+
+
+def test_a_second_driver_is_locked_out(tmp_path) -> None:
+    with _store(tmp_path):
+        with pytest.raises(MorphcompError, match=r"in use by a running study driver \(pid \d+\)"):
+            StudyStore(tmp_path / "study", create=True)
+        with StudyStore(tmp_path / "study") as reader:  # readers need no lock
+            assert reader.counts()["pending"] == 3
+    StudyStore(tmp_path / "study", create=True).close()  # released on close
+
+
+def test_changed_bodies_are_refused(tmp_path) -> None:
+    with _store(tmp_path) as store:
+        store.check_bodies(["a", "b"])
+        store.check_bodies(["b", "a"])
+        with pytest.raises(
+            MorphcompError, match=r"bodies .* changed since the study started \(1 added, 1 removed"
+        ):
+            store.check_bodies(["a", "c"])
+
+
+def test_a_file_is_not_a_study_folder(tmp_path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(MorphcompError, match="is a file, not a study folder"):
+        StudyStore(tmp_path / "file", create=True)
 
 
 def test_a_failed_training_result_records_its_reason(tmp_path) -> None:

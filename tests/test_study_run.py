@@ -67,12 +67,20 @@ def _status_counts(db: Path) -> dict[str, int]:
 def _results(study: Path) -> dict[str, float]:
     with sqlite3.connect(study / "study.sqlite") as conn:
         rows = conn.execute("SELECT run_key, fitness FROM results").fetchall()
-    assert len(rows) == len({key for key, _ in rows})
     return dict(rows)
 
 
-def _kill_when(spec: Path, study: Path, condition, timeout: float = 240) -> dict[str, float]:
-    """Starts the study, SIGKILLs the driver once ``condition(counts)`` holds; returns results then."""
+def _done_runs(study: Path) -> dict[str, tuple[int, float]]:
+    """(attempts, finished_at) of each done run: they change if a done run is ever run again."""
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        rows = conn.execute(
+            "SELECT run_key, attempts, finished_at FROM runs WHERE status = 'done'"
+        ).fetchall()
+    return {key: (attempts, finished) for key, attempts, finished in rows}
+
+
+def _kill_when(spec: Path, study: Path, condition, timeout: float = 240) -> dict[str, tuple[int, float]]:
+    """Starts the study, SIGKILLs the driver once ``condition(counts)`` holds; returns the done runs then."""
     process = subprocess.Popen([MORPHCOMP, "study", "run", str(spec), "--out", str(study), "--no-progress"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     deadline = time.monotonic() + timeout
@@ -84,7 +92,7 @@ def _kill_when(spec: Path, study: Path, condition, timeout: float = 240) -> dict
         os.kill(process.pid, signal.SIGKILL)
     finally:
         process.wait()
-    return _results(study)
+    return _done_runs(study)
 
 
 def test_a_study_killed_twice_resumes_to_the_uninterrupted_result(tmp_path) -> None:
@@ -99,13 +107,19 @@ def test_a_study_killed_twice_resumes_to_the_uninterrupted_result(tmp_path) -> N
     assert _kill_when(spec, study, lambda c: c.get("running", 0) >= 1 and not c.get("done")) == {}
     done_before = _kill_when(spec, study, lambda c: c.get("done", 0) >= 1 and c.get("running", 0) >= 1)
     assert done_before
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        interrupted = conn.execute("SELECT COUNT(*) FROM runs WHERE status = 'running'").fetchone()[0]
+    assert interrupted >= 1  # the kill left runs in flight
 
     result = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "4 done, 0 failed" in result.stdout
     resumed = _results(study)
     assert resumed == expected  # same runs, bit-identical fitness: seeded, one thread
-    assert all(resumed[key] == value for key, value in done_before.items())  # nothing done was redone
+    done_after = _done_runs(study)
+    assert {key: done_after[key] for key in done_before} == done_before  # nothing done was run again
+    # The runs cut short by the kills were charged interruptions, not attempts.
+    assert all(attempts == 1 for attempts, _ in done_after.values())
     assert sorted(p.name for p in (study / "runs").iterdir()) == sorted(expected)  # no partial folders
     for key, fitness in resumed.items():
         assert json.loads((study / "runs" / key / "run.json").read_text())["fitness"] == fitness
@@ -145,21 +159,16 @@ def _export(study: Path, out: Path) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def local_ray():
+def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_path, monkeypatch) -> None:
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})  # fmt: skip
-    yield ray
-    ray.shutdown()
-
-
-def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_path, local_ray) -> None:
+    # The executor starts (and stops) its own local Ray; its workers import tests.study_workers.
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
     spec = StudySpec.load(_make_spec(tmp_path, max_attempts=1))
-    ray_executor = ExecutorSpec(kind="ray", max_attempts=1)
+    ray_executor = ExecutorSpec(kind="ray", workers=2, max_attempts=1)
     counts = run_study(spec, "", tmp_path / "ray", executor=ray_executor, progress=False)
     assert counts["done"] == 4
+    assert not ray.is_initialized()  # it stopped the instance it started
     local = run_study(spec, "", tmp_path / "local", progress=False)
     assert local["done"] == 4
     assert _results(tmp_path / "ray") == _results(tmp_path / "local")

@@ -174,6 +174,8 @@ class LocalExecutor:
     """
 
     def __init__(self, *, workers: int | None = None, worker: Worker = execute_run) -> None:
+        if workers is not None and workers < 1:
+            raise MorphcompError(f"workers must be a positive integer, got {workers}")
         self.workers = workers or os.cpu_count() or 1
         self.worker = worker
         # forkserver: no inherited locks or torch threads from the driver. The server imports the
@@ -267,12 +269,13 @@ class RayExecutor:
         self.worker = worker
 
     def _init_ray(self):
+        """Connects to Ray; returns the module and whether this call started the instance."""
         try:
             import ray
         except ImportError:
             raise MorphcompError("the ray executor needs Ray: pip install 'ray==2.60.0'") from None
         if ray.is_initialized():
-            return ray
+            return ray, False
         common = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
         try:
             if self.address:
@@ -281,7 +284,7 @@ class RayExecutor:
                 ray.init(num_cpus=self.workers or os.cpu_count(), _node_ip_address="127.0.0.1", **common)
         except ConnectionError as err:
             raise MorphcompError(f"cannot connect to the Ray cluster at {self.address!r}: {err}") from None
-        return ray
+        return ray, True
 
     def run(
         self,
@@ -290,15 +293,25 @@ class RayExecutor:
         on_start: Callable[[RunTask], None],
         on_outcome: Callable[[RunOutcome], None],
     ) -> None:
-        """Submits every task; calls ``on_start`` at submission and ``on_outcome`` as each ends."""
-        ray = self._init_ray()
+        """Runs every task; calls ``on_start`` when a task is handed to Ray and ``on_outcome`` as
+        each ends.
+
+        At most as many tasks as the cluster has CPUs are in flight, so the store's ``running``
+        runs are the ones Ray is running, and a driver killed mid-study has charged an
+        interruption only to those.
+        """
+        ray, started = self._init_ray()
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_ray_entry)
+        capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        queue = list(tasks)
+        queue.reverse()
         pending = {}
         try:
-            for task in tasks:
-                on_start(task)
-                pending[remote.remote(self.worker, task)] = task
-            while pending:
+            while queue or pending:
+                while queue and len(pending) < capacity:
+                    task = queue.pop()
+                    on_start(task)
+                    pending[remote.remote(self.worker, task)] = task
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for ref in done:
                     task = pending.pop(ref)
@@ -311,7 +324,7 @@ class RayExecutor:
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
-            if not self.address:
+            if started:  # a cluster we only connected to keeps running; ours is stopped
                 ray.shutdown()
 
 

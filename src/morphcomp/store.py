@@ -1,21 +1,26 @@
 """The study store: ``STUDY_DIR/study.sqlite`` (stdlib sqlite3, WAL) and ``STUDY_DIR/runs/<key>/``.
 
-The study driver is the only writer. Every change of state is one transaction, so a study killed
-at any instant leaves the store as it was before or after that change, never between: a run is
-``done`` exactly when its result, its evaluation curve and its artefact folder all exist.
+The study driver is the only writer, and a lock file (``STUDY_DIR/.lock``) keeps a second driver
+out. Every change of state is one transaction, so a study killed at any instant leaves the store
+as it was before or after that change, never between. A run's artefact folder is renamed into
+place, and synced to disk, before the transaction that marks it ``done``: a done run always has its
+result, its evaluation curve and its folder. (A folder without a done run is an attempt whose
+result never committed; the next attempt replaces it.)
 
 Tables:
     meta     key/value: spec hash, spec text, creation time, morphcomp version.
     bodies   one row per body: key, text, grid, MAP-Elites cell, metrics.
     runs     one row per run: key (body, task, algo, controller, seed), status
-             (pending/running/done/failed), attempts, error, times.
+             (pending/running/done/failed), attempts, interruptions, error, times.
     results  one row per done run: fitness, final_return, dims, FLOPs, throughput, full run.json.
     evals    evaluation curve points (run_key, timestep, mean_return).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import shutil
 import sqlite3
 import tarfile
@@ -25,13 +30,17 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from morphcomp.errors import MorphcompError
+from morphcomp.fileio import fsync_dir, fsync_tree
 from morphcomp.metrics import METRIC_NAMES
 
 STATUSES = ("pending", "running", "done", "failed")
 DB_NAME = "study.sqlite"
+LOCK_NAME = ".lock"
+# How often a run may be cut short by the driver stopping before that counts as a failed attempt.
+MAX_INTERRUPTIONS = 5
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -51,6 +60,7 @@ CREATE TABLE IF NOT EXISTS runs (
     seed INTEGER NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
     attempts INTEGER NOT NULL DEFAULT 0,
+    interruptions INTEGER NOT NULL DEFAULT 0,
     error TEXT,
     started_at REAL,
     finished_at REAL,
@@ -91,6 +101,7 @@ class RunRow:
     seed: int
     status: str
     attempts: int
+    interruptions: int
     error: str | None
     started_at: float | None
     finished_at: float | None
@@ -117,8 +128,12 @@ class StudyStore:
             uri = f"{self.db_path.resolve().as_uri()}?mode=ro"
             self._db = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=30)
             self._db.row_factory = sqlite3.Row
+            self._lock = None
             return
+        if self.study_dir.exists() and not self.study_dir.is_dir():
+            raise MorphcompError(f"{self.study_dir} is a file, not a study folder; choose another --out")
         self.study_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = _lock_study(self.study_dir)
         self.runs_dir.mkdir(exist_ok=True)
         # isolation_level=None: transactions are explicit (see `transaction`), never implicit.
         self._db = sqlite3.connect(self.db_path, isolation_level=None, timeout=30)
@@ -134,6 +149,9 @@ class StudyStore:
 
     def close(self) -> None:
         self._db.close()
+        if self._lock is not None:
+            self._lock.close()  # closing the file releases the lock
+            self._lock = None
 
     def __enter__(self) -> StudyStore:
         return self
@@ -221,19 +239,45 @@ class StudyStore:
             counts[row["status"]] = row["n"]
         return counts
 
-    def recover_interrupted(self) -> int:
-        """Marks runs left ``running`` by a driver that stopped as failed-interrupted; returns how many.
+    def recover_interrupted(self, max_interruptions: int = MAX_INTERRUPTIONS) -> int:
+        """Returns runs left ``running`` by a driver that stopped to ``pending``; returns how many.
 
-        Their started attempt counts, so a run that takes the whole driver down each time is
-        still bounded by max_attempts.
+        The driver's death is not the run's failure, so the attempt is given back and counted as
+        an interruption instead. A run interrupted ``max_interruptions`` times (one that may be
+        what kills the driver, e.g. by exhausting memory) is failed with its attempt kept, so
+        retries stay bounded either way.
         """
+        now = time.time()
         with self.transaction() as db:
-            cursor = db.execute(
-                "UPDATE runs SET status = 'failed', error = 'interrupted: the study stopped while it ran', "
+            given_back = db.execute(
+                "UPDATE runs SET status = 'pending', attempts = attempts - 1, interruptions = interruptions + 1, "
+                "error = 'interrupted: the study stopped while it ran', finished_at = ? "
+                "WHERE status = 'running' AND interruptions + 1 < ?",
+                (now, max_interruptions),
+            ).rowcount
+            failed = db.execute(
+                "UPDATE runs SET status = 'failed', interruptions = interruptions + 1, "
+                "error = 'interrupted ' || (interruptions + 1) || ' times: the study stopped while it ran', "
                 "finished_at = ? WHERE status = 'running'",
-                (time.time(),),
+                (now,),
+            ).rowcount
+        return given_back + failed
+
+    def check_bodies(self, body_keys: list[str]) -> None:
+        """Records the study's bodies, or refuses a resume whose bodies changed (a body folder edited)."""
+        stored = self.get_meta("body_keys")
+        current = sorted(body_keys)
+        if stored is None:
+            with self.transaction() as db:
+                db.execute("INSERT INTO meta (key, value) VALUES ('body_keys', ?)", (json.dumps(current),))
+            return
+        before = set(json.loads(stored))
+        if before != set(current):
+            added, removed = len(set(current) - before), len(before - set(current))
+            raise MorphcompError(
+                f"the bodies of {self.study_dir} changed since the study started ({added} added, "
+                f"{removed} removed or edited); restore the body folder, or use a new --out folder"
             )
-        return cursor.rowcount
 
     def runs_to_start(self, max_attempts: int) -> list[RunRow]:
         """Pending runs, then failed runs with attempts left, in insertion order."""
@@ -311,6 +355,8 @@ class StudyStore:
         staging.mkdir(parents=True)
         with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
             tar.extractall(staging, filter="data")
+        # The transaction that follows is durable (synchronous=FULL); the files must be too.
+        fsync_tree(staging)
         # A rename cannot replace a non-empty folder: move an older attempt aside first.
         if final.exists():
             old = self.runs_dir / f".{run_key}.old"
@@ -320,6 +366,7 @@ class StudyStore:
             shutil.rmtree(old, ignore_errors=True)
         else:
             staging.rename(final)
+        fsync_dir(self.runs_dir)
 
     # --- reading ---------------------------------------------------------------------------
 
@@ -339,6 +386,26 @@ class StudyStore:
             "ORDER BY runs.rowid, evals.timestep"
         )
         return [dict(row) for row in self._db.execute(query)]
+
+
+def _lock_study(study_dir: Path) -> TextIO:
+    """Takes the study's exclusive lock, or says which process holds it. The OS drops the lock
+    when its holder dies, so a killed driver never leaves the study locked."""
+    handle = open(study_dir / LOCK_NAME, "a+")  # noqa: SIM115 (held open for the store's lifetime)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "another process"
+        handle.close()
+        raise MorphcompError(
+            f"{study_dir} is in use by a running study driver ({holder}); wait for it or stop it first"
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"pid {os.getpid()}\n")
+    handle.flush()
+    return handle
 
 
 def pack_run_dir(run_dir: Path) -> bytes:

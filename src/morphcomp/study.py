@@ -356,7 +356,7 @@ def resolve_bodies(spec: StudySpec, study_dir: Path, *, progress: bool = True) -
         for path in files:
             body = Body.load(path)
             unique.setdefault(body.key, StudyBody(body, None))
-        chosen = list(unique.values())
+        chosen = sorted(unique.values(), key=lambda b: (compute_metrics(b.body).composite, b.body.text))
     else:
         from morphcomp.map_elites import Archive, MapElitesConfig, run_map_elites
 
@@ -418,6 +418,7 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
             version=__version__,
         )
         bodies = resolve_bodies(spec, study_dir, progress=progress)
+        store.check_bodies([sb.body.key for sb in bodies])
         store.add_bodies(
             (sb.body.key, sb.body.text, sb.body.grid.tolist(), None if sb.cell is None else list(sb.cell),
              compute_metrics(sb.body).to_json())
@@ -536,23 +537,24 @@ def study_status(study_dir: Path) -> StudyStatus:
     """Reads a study's progress from its store (it may be running at the same time)."""
     with StudyStore(Path(study_dir)) as store:
         spec_json = json.loads(store.get_meta("spec_json") or "{}")
-        spec_text = store.get_meta("spec_text") or ""
+        executor = _recorded_executor(store.get_meta("spec_text") or "")
         counts = store.counts()
         walls = [row["wall_time_s"] for row in store.done_rows() if row["wall_time_s"] is not None]
         failures = [(r.run_key, r.attempts, r.error) for r in store.runs("failed")]
-    workers = _spec_workers(spec_text)
+        retryable = len(store.runs_to_start(executor.max_attempts)) - counts["pending"]
+    workers = executor.workers or os.cpu_count() or 1
     mean = sum(walls) / len(walls) if walls else None
-    remaining = counts["pending"] + counts["running"] + counts["failed"]
+    remaining = counts["pending"] + counts["running"] + retryable
     eta = None if mean is None else remaining * mean / workers
     return StudyStatus(spec_json.get("name", "?"), counts, mean, eta, workers, failures)
 
 
-def _spec_workers(spec_text: str) -> int:
+def _recorded_executor(spec_text: str) -> ExecutorSpec:
+    """The executor section of the spec the study was started with (defaults if unreadable)."""
     try:
-        workers = tomllib.loads(spec_text).get("executor", {}).get("workers")
-    except tomllib.TOMLDecodeError:
-        workers = None
-    return int(workers) if isinstance(workers, int) and workers > 0 else os.cpu_count() or 1
+        return _parse_executor(tomllib.loads(spec_text).get("executor", {}))
+    except (tomllib.TOMLDecodeError, SpecError):
+        return ExecutorSpec()
 
 
 def export_dataset(study_dir: Path, out: Path) -> int:
@@ -566,5 +568,8 @@ def export_dataset(study_dir: Path, out: Path) -> int:
         frame.to_csv(buffer, index=False)
     else:
         frame.to_parquet(buffer, index=False)
-    atomic_write_bytes(out, buffer.getvalue())
+    try:
+        atomic_write_bytes(out, buffer.getvalue())
+    except OSError as err:
+        raise MorphcompError(f"cannot write {out}: {err.strerror}") from None
     return len(frame)

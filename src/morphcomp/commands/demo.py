@@ -22,10 +22,13 @@ def run(args: argparse.Namespace) -> int:
     import time
     from dataclasses import replace
 
+    from morphcomp.errors import MorphcompError
     from morphcomp.report import ReportInputs, default_out_dir, write_report
     from morphcomp.store import load_dataset
     from morphcomp.study import StudySpec, run_study
 
+    if args.workers is not None and args.workers <= 0:
+        raise MorphcompError(f"--workers must be a positive integer, got {args.workers}")
     started = time.monotonic()
     spec = StudySpec.load(args.spec)
     executor = replace(spec.executor, workers=args.workers) if args.workers else spec.executor
