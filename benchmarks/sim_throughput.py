@@ -1,11 +1,14 @@
-"""Env-steps/s of EvoGym (one process per core) and of the JAX simulator (morphcomp.sim), Walker-v0.
+"""Env-steps/s of EvoGym (one process per core) and of morphcomp.sim on both backends, Walker-v0.
 
 Run: .venv/bin/python benchmarks/sim_throughput.py [--sizes 1 64 512 4096] [--steps 5]
+     [--backends numba jax]
 
-Both sides step random valid 5x5 bodies with random actions in float64. EvoGym runs one process per
-CPU core, each stepping its own env; the JAX simulator steps B bodies x E envs in one jitted call
-(B = min(size, 64) distinct bodies). Compilation and warm-up steps are excluded. The last column is
-the ratio to EvoGym's all-core throughput measured in the same run.
+All sides step random valid 5x5 bodies with random actions in float64. EvoGym runs one process per
+CPU core, each stepping its own env; morphcomp.sim steps B bodies x E envs in one jitted, vmapped
+``BatchedTask.step`` call (B = min(size, 64) distinct bodies), with the physics either in JAX
+(``backend="jax"``) or in the compiled Numba kernel called through ``jax.pure_callback``
+(``backend="numba"``). Compilation and warm-up steps are excluded. The last column is the ratio to
+EvoGym's all-core throughput measured in the same run.
 """
 
 from __future__ import annotations
@@ -61,8 +64,8 @@ def evogym_throughput(processes: int, steps: int) -> float:
     return sum(n for n, _ in results) / max(t for _, t in results)
 
 
-def jax_throughput(size: int, steps: int) -> tuple[float, float]:
-    """(env-steps/s, compile seconds) of the JAX simulator at B*E = size."""
+def sim_throughput(size: int, steps: int, backend: str) -> tuple[float, float]:
+    """(env-steps/s, compile seconds) of morphcomp.sim on ``backend`` at B*E = size."""
     import jax
     import jax.numpy as jnp
 
@@ -70,7 +73,7 @@ def jax_throughput(size: int, steps: int) -> tuple[float, float]:
 
     n_bodies = min(size, 64)
     n_envs = size // n_bodies
-    sim = BatchedTask.build("Walker-v0", _bodies(n_bodies, 123))
+    sim = BatchedTask.build("Walker-v0", _bodies(n_bodies, 123), backend=backend)
     params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)
     keys = jax.random.split(jax.random.key(0), size)
     state, _ = jax.jit(jax.vmap(sim.reset))(keys, params)
@@ -91,7 +94,10 @@ def jax_throughput(size: int, steps: int) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 4096], help="B*E values")
-    parser.add_argument("--steps", type=int, default=5, help="timed env steps per JAX size")
+    parser.add_argument("--steps", type=int, default=5, help="timed env steps per size and backend")
+    parser.add_argument(
+        "--backends", nargs="+", default=["numba", "jax"], choices=["numba", "jax"], help="simulator backends"
+    )
     parser.add_argument("--evogym-steps", type=int, default=800, help="env steps per EvoGym process")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="EvoGym processes")
     args = parser.parse_args()
@@ -108,10 +114,11 @@ def main() -> None:
     base = evogym_throughput(args.processes, args.evogym_steps)
     print(f"EvoGym Walker-v0, 1 process:            {one:10.0f} env-steps/s")
     print(f"EvoGym Walker-v0, {args.processes} processes (baseline): {base:10.0f} env-steps/s")
-    print(f"{'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
-    for size in args.sizes:
-        rate, compile_s = jax_throughput(size, args.steps)
-        print(f"{size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True)
+    print(f"{'backend':>8} {'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
+    for backend in args.backends:
+        for size in args.sizes:
+            rate, compile_s = sim_throughput(size, args.steps, backend)
+            print(f"{backend:>8} {size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True)
 
 
 if __name__ == "__main__":
