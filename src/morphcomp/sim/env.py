@@ -1,4 +1,8 @@
-"""The three tasks on the JAX physics: a pure functional API, batched over bodies and environments.
+"""The three tasks on the batched physics: a pure functional API, batched over bodies and environments.
+
+The physics of ``step`` is :mod:`morphcomp.sim.batched` (JAX, any device) or
+:mod:`morphcomp.sim.kernel_numba` (a compiled CPU kernel behind ``jax.pure_callback``); see
+:class:`BatchedTask`'s ``backend``.
 
 ``reset(key, params) -> (state, obs)`` and ``step(state, action) -> (state, obs, reward, done, info)``
 are pure and jittable; ``vmap`` them over bodies and environments (or use :class:`BatchedTask`,
