@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import shutil
 import subprocess
 import sys
@@ -51,8 +52,9 @@ class BuildError(RuntimeError):
 
 
 def run(cmd: list[str], cwd: Path | None = None) -> None:
-    print("+", " ".join(cmd), flush=True)
-    if subprocess.call(cmd, cwd=cwd) != 0:
+    """Runs a build step with its output on stderr: stdout carries only the wheel's path."""
+    print("+", " ".join(cmd), file=sys.stderr, flush=True)
+    if subprocess.call(cmd, cwd=cwd, stdout=sys.stderr) != 0:
         raise BuildError(f"command failed: {' '.join(cmd)}")
 
 
@@ -95,6 +97,8 @@ def patch_source(src: Path) -> None:
 
 
 def build(out: Path) -> Path:
+    """Builds the wheel in a temporary folder and moves it into ``out`` in one rename, so an
+    interrupted build never leaves a truncated wheel that a later set-up would take as cached."""
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="evogym-build-") as tmp:
         workdir = Path(tmp)
@@ -103,23 +107,17 @@ def build(out: Path) -> Path:
             tar.extractall(workdir, filter="data")
         src = workdir / f"evogym-{EVOGYM_VERSION}"
         patch_source(src)
-        run(
-            [
-                sys.executable,
-                "-m",
-                "pip",
-                "wheel",
-                "--no-deps",
-                "--no-build-isolation",
-                "-w",
-                str(out),
-                str(src),
-            ]
-        )
-    wheels = sorted(out.glob(f"evogym-{EVOGYM_VERSION}-*.whl"))
-    if not wheels:
-        raise BuildError(f"pip wheel produced no evogym wheel in {out}")
-    return wheels[-1]
+        wheel_dir = workdir / "wheel"
+        run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+             "-w", str(wheel_dir), str(src)])  # fmt: skip
+        wheels = sorted(wheel_dir.glob(f"evogym-{EVOGYM_VERSION}-*.whl"))
+        if not wheels:
+            raise BuildError(f"pip wheel produced no evogym wheel in {wheel_dir}")
+        staged = out / f".{wheels[-1].name}.partial"
+        shutil.copyfile(wheels[-1], staged)
+        target = out / wheels[-1].name
+        os.replace(staged, target)
+    return target
 
 
 def main() -> int:

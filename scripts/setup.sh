@@ -40,12 +40,17 @@ install_system_packages() {
 
 create_venv() {
   if [ -x "$VENV/bin/python" ]; then
-    "$VENV/bin/python" -c 'import sys; assert sys.version_info[:2] == (3, 11)' \
-      || fail ".venv is not Python 3.11; remove it (rm -rf .venv) and run again"
+    "$VENV/bin/python" -c 'import sys; assert (3, 11, 4) <= sys.version_info[:3] < (3, 12)' \
+      || fail ".venv is not Python 3.11.4 or later 3.11; remove it (rm -rf .venv) and run again"
     return 0
   fi
   command -v "$PYTHON" >/dev/null || fail "$PYTHON not found; install Python 3.11 or set PYTHON=/path/to/python3.11"
-  "$PYTHON" -c 'import sys; assert sys.version_info[:2] == (3, 11)' || fail "$PYTHON is not Python 3.11"
+  # 3.11.4 brought tarfile's extraction filters, which the EvoGym build and the study store use.
+  "$PYTHON" -c 'import sys; assert (3, 11, 4) <= sys.version_info[:3] < (3, 12)' \
+    || fail "$PYTHON is not Python 3.11.4 or later 3.11; install one or set PYTHON=/path/to/python3.11"
+  # A Python built without these (pyenv only warns) breaks the study store and the workers.
+  "$PYTHON" -c 'import sqlite3, ctypes, lzma, bz2, ssl' 2>/dev/null \
+    || fail "$PYTHON lacks sqlite3, ctypes, lzma, bz2 or ssl; rebuild it with libsqlite3-dev libffi-dev liblzma-dev libbz2-dev libssl-dev installed"
   step "creating .venv with $("$PYTHON" --version)"
   "$PYTHON" -m venv "$VENV" || fail "python -m venv failed"
 }
@@ -61,7 +66,8 @@ install_evogym() {
   wheel="$(ls "$WHEEL_CACHE"/evogym-2.0.0-*.whl 2>/dev/null | head -n1 || true)"
   if [ -z "$wheel" ]; then
     step "building EvoGym 2.0.0 from its sdist (about 2 minutes on 2 cores)"
-    wheel="$("$VENV/bin/python" scripts/build_evogym.py --out "$WHEEL_CACHE" | tail -n1)" \
+    # The build's own output goes to stderr, so it shows; stdout is only the wheel's path.
+    wheel="$("$VENV/bin/python" scripts/build_evogym.py --out "$WHEEL_CACHE")" \
       || fail "building EvoGym failed (see the output above)"
   fi
   step "installing $(basename "$wheel")"
