@@ -196,6 +196,7 @@ def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) ->
     assert pixels[:120].min() < 64  # the title
 
 
+
 def test_an_existing_folder_that_is_not_a_report_is_never_replaced(tmp_path) -> None:
     runs, _ = synthetic_study(n_bodies=10, tasks=("Walker-v0",))
     runs.to_csv(tmp_path / "study.csv", index=False)
@@ -382,3 +383,42 @@ def test_replacing_a_report_exchanges_the_folders_in_one_step(tmp_path) -> None:
     assert (tmp_path / "a" / "x").read_text() == "b" and (tmp_path / "b" / "x").read_text() == "a"
     with pytest.raises(FileNotFoundError):
         _exchange(tmp_path / "a", tmp_path / "missing")
+
+
+def _one_task_study(tmp_path: Path) -> tuple[ReportInputs, Path]:
+    runs, _ = synthetic_study(n_bodies=12, tasks=("Walker-v0",))
+    study = tmp_path / "study"
+    run_dir = study / "runs" / runs.loc[runs["fitness"].idxmax(), "run_key"]
+    run_dir.mkdir(parents=True)
+    inputs = ReportInputs(dataset=prepare_dataset(runs, source="t"), title="t", study_dir=study)
+    return inputs, run_dir
+
+
+def test_a_renderer_that_fails_costs_the_gif_not_the_report(tmp_path) -> None:
+    # The real renderer, in its child process, on a run folder without the run's files.
+    inputs, run_dir = _one_task_study(tmp_path)
+    (run_dir / "run.json").write_text("{not json")
+    files = write_report(inputs, tmp_path / "report")
+    reason = (
+        f"Walker-v0: no GIF: rendering failed (MorphcompError: {run_dir / 'run.json'}: unreadable run.json ("
+    )
+    assert [note for note in files.notes if "GIF" in note] == [
+        note for note in files.notes if note.startswith(reason)
+    ]
+    assert len([note for note in files.notes if "GIF" in note]) == 1
+    assert reason in files.markdown.read_text()
+
+
+def test_a_renderer_killed_by_a_signal_costs_the_gif_not_the_report(tmp_path, monkeypatch) -> None:
+    import morphcomp.report
+
+    inputs, _ = _one_task_study(tmp_path)
+    # A stand-in for a native crash in the renderer (EvoGym's viewer segfaults on a broken display):
+    # the child process really dies of SIGSEGV; the report's handling of that is what is tested.
+    monkeypatch.setattr(
+        morphcomp.report, "_GIF_CHILD", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
+    )
+    files = write_report(inputs, tmp_path / "report")
+    assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV" in files.notes
+    assert files.html.is_file()
+    assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV." in files.markdown.read_text()

@@ -17,10 +17,14 @@ import ctypes
 import errno
 import html
 import importlib.metadata
+import importlib.util
+import json
 import os
 import platform
 import re
 import shutil
+import signal
+import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -67,6 +71,20 @@ VERSION_PACKAGES = (
     "ray",
 )
 CURVE_COLUMNS = ("run_key", "task", "controller", "timestep", "mean_return")
+# Run by the report in a child process: renders one run's GIF and prints its episode return as JSON
+# (exactly, as JSON keeps a float's digits); a Python error is one line on stderr and exit status 1.
+_GIF_CHILD = """
+import json, sys
+from pathlib import Path
+try:
+    from morphcomp.control.render import render_gif
+    rendered = render_gif(Path(sys.argv[1]), Path(sys.argv[2]))
+except Exception as err:
+    print(f"{type(err).__name__}: {err}".splitlines()[0], file=sys.stderr)
+    sys.exit(1)
+print(json.dumps({"total_return": rendered.total_return}))
+"""
+_GIF_TIMEOUT_S = 900
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -352,17 +370,35 @@ def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> 
     run_dir = study_dir / "runs" / run_key
     if not run_dir.is_dir():
         return f"no GIF: the run folder {run_dir} is missing", ""
+    if importlib.util.find_spec("morphcomp.control.render") is None:
+        return "no GIF: the renderer morphcomp.control.render is not available", ""
+    # The renderer runs in its own process: a crash in native code (OpenGL, X) then costs one GIF,
+    # not the whole report.
     try:
-        from morphcomp.control.render import render_gif
-    except ImportError as err:
-        return f"no GIF: the renderer morphcomp.control.render is not available ({err})", ""
-    try:
-        rendered = render_gif(run_dir, out_path)
-    except Exception as err:  # a renderer failure must not cost the whole report; it is reported instead
-        return f"no GIF: rendering failed ({type(err).__name__}: {err})", ""
+        child = subprocess.run(
+            [sys.executable, "-c", _GIF_CHILD, str(run_dir), str(out_path)],
+            capture_output=True,
+            text=True,
+            timeout=_GIF_TIMEOUT_S,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        return f"no GIF: the renderer took over {_GIF_TIMEOUT_S} s and was stopped", ""
+    if child.returncode < 0:
+        try:
+            name = signal.Signals(-child.returncode).name
+        except ValueError:
+            name = str(-child.returncode)
+        return f"no GIF: the renderer died with signal {name}", ""
+    if child.returncode != 0:
+        lines = child.stderr.strip().splitlines()
+        return f"no GIF: rendering failed ({lines[-1] if lines else f'exit status {child.returncode}'})", ""
     if not out_path.is_file() or out_path.stat().st_size == 0:
         return "no GIF: the renderer wrote no file", ""
-    total = getattr(rendered, "total_return", None)
+    try:
+        total = json.loads(child.stdout.strip().splitlines()[-1])["total_return"]
+    except (IndexError, ValueError, KeyError, TypeError):
+        total = None
     episode = f" (return {total:.4g})" if isinstance(total, float) else ""
     return None, f"one deterministic episode of the best policy{episode}"
 
