@@ -4,6 +4,7 @@ images, with the table beside the paper's, the figures, the caveats, and a real 
 from __future__ import annotations
 
 import base64
+import html as html_module
 import io
 import json
 import os
@@ -48,6 +49,37 @@ window.addEventListener("load", () => {
   document.body.dataset.broken = String(broken.length);
 });
 </script>"""
+
+
+# Appended to a copy of the page: after load, writes what Chromium laid out as JSON into <pre id="probe">:
+# the cells of the first table under the regression heading, and every image's alt text, decoded
+# size and box on the page.
+LAYOUT_PROBE = """<script>
+window.addEventListener("load", () => {
+  let node = document.getElementById("regression");
+  while (node && node.tagName !== "TABLE") node = node.nextElementSibling;
+  const rows = node ? Array.from(node.rows, (row) => Array.from(row.cells, (cell) => cell.textContent)) : [];
+  const images = Array.from(document.images, (img) => {
+    const box = img.getBoundingClientRect();
+    return {alt: img.alt, natural: [img.naturalWidth, img.naturalHeight],
+            box: [box.left + window.scrollX, box.top + window.scrollY, box.width, box.height]};
+  });
+  const out = document.createElement("pre");
+  out.id = "probe";
+  out.textContent = JSON.stringify({table: rows, tableHeight: node ? node.offsetHeight : 0, images});
+  document.body.appendChild(out);
+});
+</script>"""
+
+
+def page_layout(page: Path, tmp_path: Path, window: str) -> dict:
+    """What Chromium lays out for ``page`` in a window of ``window`` (``W,H``): see LAYOUT_PROBE."""
+    probe = tmp_path / f"layout-{page.stem}.html"
+    probe.write_text(page.read_text().replace("</body>", LAYOUT_PROBE + "</body>"))
+    result = chromium("--virtual-time-budget=15000", f"--window-size={window}", "--dump-dom", probe.as_uri())
+    found = re.search(r'<pre id="probe">(.*?)</pre>', result.stdout, re.S)
+    assert found, result.stdout[:500] + result.stderr[-2000:]
+    return json.loads(html_module.unescape(found.group(1)))
 
 
 def chromium(*args: str) -> subprocess.CompletedProcess[str]:
@@ -195,6 +227,38 @@ def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) ->
     assert (pixels < 128).mean() > 0.01  # text, tables and the first figure are drawn
     assert pixels[:120].min() < 64  # the title
 
+    # The regression table, beside the paper's, as Chromium lays it out.
+    layout = page_layout(page, tmp_path, "1280,2400")
+    analysis = analyze(load_csv_dataset(folder / "study.csv"))
+    table = layout["table"]
+    assert layout["tableHeight"] > 0 and table[0][:2] == ["Task", "source"]
+    for task, fit in analysis.regression.items():
+        ours = [task, "this study", *(f"{v:.6f}" for v in fit.params), f"{fit.r2:.6f}", f"{fit.r2_adj:.6f}"]
+        paper = PAPER_REGRESSION[task.split("-")[0]]
+        theirs = [task, "paper", *(f"{v:.6f}" for v in (paper.beta0, paper.beta1, paper.beta2, paper.r2))]
+        row = table.index([*ours, str(fit.n)])
+        assert table[row + 1] == [*theirs, "-", "-"]
+    # Each task's trade-off and box-plot figure is on the page, decoded at the size of its PNG.
+    images = {image["alt"]: image for image in layout["images"]}
+    for task in analysis.regression:
+        for alt, name in (
+            (f"{task}: trade-off scatter over the fitted plane", f"tradeoff-{task}.png"),
+            (f"{task}: log2 FLOPs and fitness by metric level", f"sensitivity-{task}.png"),
+        ):
+            assert images[alt]["natural"] == list(Image.open(folder / "out" / "figures" / name).size)
+            assert images[alt]["box"][2] > 300 and images[alt]["box"][3] > 100
+    # And the first trade-off figure is painted: its box in a screenshot tall enough to hold it is in colour.
+    left, top, width, height = images[
+        f"{next(iter(analysis.regression))}: trade-off scatter over the fitted plane"
+    ]["box"]
+    bottom = int(top + height) + 20
+    shot = tmp_path / "tradeoff.png"
+    chromium(f"--screenshot={shot}", f"--window-size=1280,{bottom}", page.as_uri())
+    box = np.asarray(Image.open(shot).convert("RGB"), dtype=float)[
+        int(top) + 2 : int(top + height) - 2, int(left) + 2 : int(left + width) - 2
+    ]
+    colourful = (box.max(axis=2) - box.min(axis=2)) > 60  # viridis points and contour, not grey text
+    assert colourful.mean() > 0.10
 
 
 def test_an_existing_folder_that_is_not_a_report_is_never_replaced(tmp_path) -> None:
