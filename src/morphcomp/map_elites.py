@@ -29,7 +29,7 @@ from scipy import ndimage
 from morphcomp import __version__
 from morphcomp.body import ACTUATORS, Body
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text
+from morphcomp.fileio import atomic_write_text, replace_folder
 from morphcomp.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics, normalized_matrix
 
 BinMode = Literal["quantile", "range", "fixed"]
@@ -489,19 +489,7 @@ class Archive:
             plot_gallery(self, staging / "gallery.png")
             atomic_write_text(staging / _ARCHIVE_FILE, json.dumps(self.to_json(), indent=1) + "\n")
             os.chmod(staging, 0o755)
-            if target.exists():
-                retired = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
-                os.replace(target, retired / "archive")
-                try:
-                    os.replace(staging, target)
-                except OSError:
-                    os.replace(retired / "archive", target)  # put the previous archive back
-                    raise
-                finally:
-                    if target.exists():
-                        shutil.rmtree(retired, ignore_errors=True)
-            else:
-                os.replace(staging, target)
+            replace_folder(staging, target)
         finally:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import fsync_dir, fsync_tree
+from morphcomp.fileio import fsync_dir, fsync_tree, replace_folder
 from morphcomp.metrics import METRIC_NAMES
 
 STATUSES = ("pending", "running", "done", "failed")
@@ -357,15 +357,7 @@ class StudyStore:
             tar.extractall(staging, filter="data")
         # The transaction that follows is durable (synchronous=FULL); the files must be too.
         fsync_tree(staging)
-        # A rename cannot replace a non-empty folder: move an older attempt aside first.
-        if final.exists():
-            old = self.runs_dir / f".{run_key}.old"
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-            staging.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            staging.rename(final)
+        replace_folder(staging, final)
         fsync_dir(self.runs_dir)
 
     # --- reading ---------------------------------------------------------------------------
