@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from morphcomp import fileio
 from morphcomp.fileio import atomic_write_text, replace_folder
 
@@ -29,7 +31,7 @@ def test_replace_folder_without_a_previous_folder(tmp_path) -> None:
 
 
 def test_the_fallback_without_an_atomic_exchange_gives_the_same_result(tmp_path, monkeypatch) -> None:
-    monkeypatch.setattr(fileio, "_exchange", lambda a, b: False)  # as on a system without renameat2
+    monkeypatch.setattr(fileio, "exchange_paths", lambda a, b: False)  # as on a system without renameat2
     target = _folder(tmp_path / "run", old="1")
     replace_folder(_folder(tmp_path / ".run.new", new="2"), target)
     assert [p.name for p in target.iterdir()] == ["new"]
@@ -39,8 +41,10 @@ def test_the_fallback_without_an_atomic_exchange_gives_the_same_result(tmp_path,
 def test_the_exchange_is_atomic_on_this_system(tmp_path) -> None:
     a = _folder(tmp_path / "a", x="a")
     b = _folder(tmp_path / "b", x="b")
-    assert fileio._exchange(a, b)
+    assert fileio.exchange_paths(a, b)  # Linux with a local file system, as in CI
     assert (a / "x").read_text() == "b" and (b / "x").read_text() == "a"
+    with pytest.raises(FileNotFoundError):
+        fileio.exchange_paths(a, tmp_path / "missing")
 
 
 def test_atomic_write_leaves_no_temporary_file(tmp_path) -> None:

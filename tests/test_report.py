@@ -436,19 +436,6 @@ def test_a_report_stranded_by_a_kill_between_the_two_renames_is_restored(tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
 
 
-def test_replacing_a_report_exchanges_the_folders_in_one_step(tmp_path) -> None:
-    from morphcomp.report import _exchange
-
-    (tmp_path / "a").mkdir()
-    (tmp_path / "a" / "x").write_text("a")
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "x").write_text("b")
-    assert _exchange(tmp_path / "a", tmp_path / "b")  # Linux with a local file system, as in CI
-    assert (tmp_path / "a" / "x").read_text() == "b" and (tmp_path / "b" / "x").read_text() == "a"
-    with pytest.raises(FileNotFoundError):
-        _exchange(tmp_path / "a", tmp_path / "missing")
-
-
 def _one_task_study(tmp_path: Path) -> tuple[ReportInputs, Path]:
     runs, _ = synthetic_study(n_bodies=12, tasks=("Walker-v0",))
     study = tmp_path / "study"

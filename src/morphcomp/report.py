@@ -13,8 +13,6 @@ two-rename fallback).
 from __future__ import annotations
 
 import base64
-import ctypes
-import errno
 import html
 import importlib.metadata
 import importlib.util
@@ -54,7 +52,7 @@ from morphcomp.analysis import (
     study_store,
 )
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text
+from morphcomp.fileio import atomic_write_text, exchange_paths
 
 MARKER = ".morphcomp-report"
 VERSION_PACKAGES = (
@@ -559,37 +557,10 @@ def _prepare_out_dir(out_dir: Path) -> list[str]:
     return notes
 
 
-_AT_FDCWD = -100
-_RENAME_EXCHANGE = 2
-
-
-def _exchange(first: Path, second: Path) -> bool:
-    """Swaps two existing paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``).
-
-    Returns:
-        False where the system or file system cannot (not Linux, an old libc or kernel, or a file
-        system without the flag); the caller then falls back to two renames.
-    """
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
-    except (OSError, AttributeError):
-        return False
-    renameat2.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint)
-    renameat2.restype = ctypes.c_int
-    if renameat2(_AT_FDCWD, os.fsencode(first), _AT_FDCWD, os.fsencode(second), _RENAME_EXCHANGE) == 0:
-        return True
-    code = ctypes.get_errno()
-    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
-        return False
-    raise OSError(code, os.strerror(code), str(second))
-
-
 def _swap_into_place(tmp: Path, out_dir: Path) -> None:
     if not out_dir.exists():
         os.replace(tmp, out_dir)
-    elif _exchange(tmp, out_dir):
+    elif exchange_paths(tmp, out_dir):
         shutil.rmtree(tmp)  # it now holds the previous report
     else:
         # Two renames: a kill between them strands the old report, which _recover_stranded puts back.
