@@ -156,12 +156,15 @@ def _short(tmp_path: Path, name: str, **kwargs) -> RunResult:
     return train(out_dir=tmp_path / name, progress=False, **kwargs)
 
 
-def test_best_policy_is_saved_at_the_best_of_several_evaluations(tmp_path) -> None:
+def test_best_policy_is_saved_at_the_best_of_several_evaluations(tmp_path, small_run) -> None:
     result = _short(tmp_path, "run", timesteps=512, overrides={"eval_interval": "128"})
     steps = [t for t, _ in result.evals]
     returns = [r for _, r in result.evals]
     # Every 128 steps, the last one on the final policy after learn() returns.
     assert steps == [128, 256, 384, 512]
+    # The evaluation at 128 sees the policy after the first rollout's update, which is the final
+    # policy of a 128-step run with the same seed (small_run); SB3 calls _on_step before that update.
+    assert returns[0] == json.loads((small_run / "run.json").read_text())["final_return"]
     assert result.fitness == max(returns)
     assert result.best_timestep == steps[returns.index(max(returns))]
     assert result.final_return == returns[-1]
@@ -266,8 +269,14 @@ def test_a_nan_observation_at_the_first_reset_fails_the_run_with_a_reason(tmp_pa
 
 @pytest.mark.parametrize("algo", ["sac", "td3"])
 def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
-    result = _short(tmp_path, algo, algo=algo, preset="paper", timesteps=300, hidden=(64, 64))
+    common = {"algo": algo, "preset": "paper", "hidden": (64, 64)}
+    result = _short(tmp_path, algo, timesteps=300, overrides={"eval_interval": "150"}, **common)
     assert result.status == "done" and result.timesteps == 300
+    # The evaluation at 150 sees the policy after every update on the first 150 steps: that of a
+    # 150-step run at its end (SB3 trains after each step's collection, learning_starts 100).
+    shorter = _short(tmp_path, f"{algo}-150", timesteps=150, **common)
+    assert [t for t, _ in result.evals] == [150, 300]
+    assert result.evals[0] == (150, shorter.final_return)
     assert result.hyperparameters["buffer_size"] == 300  # capped at the run's length
     assert result.flops == 2 * (result.obs_dim * 64 + 64 * 64 + 64 * result.act_dim)
     assert result.flops_detailed == result.flops + (64 + 64 + result.act_dim) + (128 + result.act_dim)

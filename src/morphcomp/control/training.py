@@ -241,13 +241,17 @@ def _make_callback(
             if self.model.num_timesteps - self.shown >= 100:
                 self.bar.update(self.model.num_timesteps - self.shown)
                 self.shown = self.model.num_timesteps
-            # The evaluation at the end of training is made after learn() returns, on the final
-            # policy: here the last rollout's update is still to come.
-            if self.next_eval <= self.model.num_timesteps < settings.timesteps:
+            return True
+
+        def _on_rollout_start(self) -> None:
+            # SB3 updates the policy after each rollout (PPO: n_steps steps; SAC/TD3: train_freq), so
+            # at a rollout's start the policy has had every update on the first num_timesteps steps;
+            # in _on_step it would still lack the current rollout's. learn() ends after its last
+            # update: the evaluation at the end is made once it returns.
+            if self.next_eval <= self.model.num_timesteps:
                 self.evaluate()
                 while self.next_eval <= self.model.num_timesteps:
                     self.next_eval += settings.eval_interval
-            return True
 
         def close(self) -> None:
             # self.num_timesteps follows the model's on every step and is 0 before learn() starts.
