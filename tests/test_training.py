@@ -176,19 +176,27 @@ def test_best_policy_is_saved_at_the_best_of_several_evaluations(tmp_path, small
 
 
 def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
-    # BidirectionalWalker: its goals come from Python's random in EvoGym, seeded here.
+    # BidirectionalWalker: its goals come from Python's random in EvoGym, seeded here. 1024 steps
+    # complete one 1000-step training episode and give an evaluation mid-training (512) and at the end.
     common = {
         "task": "BidirectionalWalker-v0",
         "body": Body.from_text("3434/1243"),
-        "timesteps": 256,
+        "timesteps": 1024,
+        "overrides": {"eval_interval": "512"},
     }
     first, again = _short(tmp_path, "a", seed=5, **common), _short(tmp_path, "b", seed=5, **common)
     other = _short(tmp_path, "c", seed=6, **common)
-    assert first.evals == again.evals and len(first.evals) == 1
+    assert first.evals == again.evals and [t for t, _ in first.evals] == [512, 1024]
+    assert first.train_episodes == again.train_episodes == 1
     for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "b"), strict=True):
         np.testing.assert_array_equal(x, y)
-    for name in ("evals.csv", "train_episodes.csv"):
-        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    for x, y in zip(_params(tmp_path / "a", "best"), _params(tmp_path / "b", "best"), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # Identical files with rows in them, not only their headers.
+    for name, rows in (("evals.csv", 2), ("train_episodes.csv", 1)):
+        text = (tmp_path / "a" / name).read_text()
+        assert text == (tmp_path / "b" / name).read_text()
+        assert len(text.splitlines()) == 1 + rows
     assert any(
         not np.array_equal(x, y)
         for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "c"), strict=True)
