@@ -148,6 +148,14 @@ def test_flops_equals_flop_counter_mode_on_the_sb3_actor(task, text, hidden, alg
         assert module_flops(actor_network(model)) == expected
         # The critic is not counted: the policy holds more linear layers than the actor.
         assert module_flops(model.policy) > expected
+        # Every hidden layer of the actor is followed by the spec's activation, tanh, and by no other.
+        spec = ControllerSpec(hidden=hidden)
+        assert spec.activation == "tanh" and spec.activation_fn is torch.nn.Tanh
+        layers = list(actor_network(model).modules())
+        activations = [m for m in layers if not isinstance(m, torch.nn.Linear | torch.nn.Sequential)]
+        squash = 0 if algo == "ppo" else 1
+        assert len(activations) == len(hidden) + squash
+        assert all(isinstance(m, torch.nn.Tanh) for m in activations)
     finally:
         env.close()
 

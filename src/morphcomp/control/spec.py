@@ -24,6 +24,9 @@ from dataclasses import dataclass
 from morphcomp.errors import MorphcompError
 
 ACTIVATION = "tanh"
+"""The activation of every hidden layer, by its name in :data:`TORCH_ACTIVATIONS`."""
+TORCH_ACTIVATIONS = {"tanh": "Tanh"}
+"""The ``torch.nn`` module class of each activation name."""
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -72,14 +75,19 @@ class ControllerSpec:
         """The hidden sizes as text, e.g. ``256x256`` (``linear`` without hidden layers)."""
         return "x".join(str(size) for size in self.hidden) or "linear"
 
-    def policy_kwargs(self, algo: str) -> dict[str, object]:
-        """Stable-Baselines3 ``policy_kwargs``: separate actor and critic nets, tanh activations."""
+    @property
+    def activation_fn(self) -> type:
+        """The ``torch.nn`` module class of :attr:`activation`."""
         import torch
 
+        return getattr(torch.nn, TORCH_ACTIVATIONS[self.activation])
+
+    def policy_kwargs(self, algo: str) -> dict[str, object]:
+        """Stable-Baselines3 ``policy_kwargs``: separate actor and critic nets, :attr:`activation_fn`."""
         critic = "vf" if algo == "ppo" else "qf"
         return {
             "net_arch": {"pi": list(self.hidden), critic: list(self.hidden)},
-            "activation_fn": torch.nn.Tanh,
+            "activation_fn": self.activation_fn,
         }
 
 
