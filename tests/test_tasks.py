@@ -41,6 +41,9 @@ def test_unknown_task_lists_the_known_ones() -> None:
     assert "unknown task 'Walker-v9'" in message
     assert "Walker-v0, BidirectionalWalker-v0, ObstacleTraverser-v1" in message
     assert "Climber-v0" in message
+    # What each of the paper's tasks asks of the robot.
+    assert "Walker-v0: walk right on flat ground; BidirectionalWalker-v0: walk to a sequence" in message
+    assert "ObstacleTraverser-v1: walk right over bumpy terrain" in message
     with pytest.raises(MorphcompError, match="unknown task"):
         make_env("CartPole-v1", Body.from_text("33"), seed=0)
 

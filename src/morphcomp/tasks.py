@@ -40,7 +40,7 @@ class Task:
     Args:
         task_id: the gymnasium id EvoGym registers.
         episode_steps: EvoGym's ``max_episode_steps`` for it.
-        description: one line on what the robot must do.
+        description: one line on what the robot must do (shown when a task id is unknown).
     """
 
     task_id: str
@@ -89,8 +89,9 @@ def resolve_task(task_id: str) -> Task:
     known = _evogym_ids()
     if task_id not in known:
         others = [name for name in known if name not in TASKS]
+        described = "; ".join(f"{task.task_id}: {task.description}" for task in TASKS.values())
         raise MorphcompError(
-            f"unknown task {task_id!r}: use one of the paper's tasks {', '.join(TASKS)}, "
+            f"unknown task {task_id!r}: use one of the paper's tasks {', '.join(TASKS)} ({described}), "
             f"or another EvoGym id ({', '.join(others)})"
         )
     spec = gym.spec(task_id)
