@@ -309,6 +309,7 @@ def test_train_and_evaluate_commands(tmp_path) -> None:
     assert evaluated.returncode == 0, evaluated.stderr
     data = json.loads(evaluated.stdout)
     assert data["returns"] == [run["fitness"]] and data["fitness"] == run["fitness"]
+    assert data["equals_run_json"] is True
 
 
 @pytest.mark.parametrize(
@@ -438,3 +439,28 @@ def test_evaluate_of_a_policy_with_nan_weights_is_one_line(small_run, tmp_path, 
     model.save(broken / "policy_best.zip")
     rc, _, err = _cli(capsys, "evaluate", str(broken))
     _assert_one_line(rc, err, "the policy has non-finite weights")
+
+
+def test_evaluate_says_whether_the_reevaluation_equals_run_json_exactly(small_run, tmp_path, capsys) -> None:
+    import shutil
+
+    fitness = json.loads((small_run / "run.json").read_text())["fitness"]
+    rc, out, _ = _cli(capsys, "evaluate", str(small_run))
+    assert rc == 0
+    assert out.splitlines()[-1] == (
+        f"mean return {fitness:.6g} over 1 episode(s) of the best policy; "
+        f"run.json fitness {fitness:.6g} (equal exactly)"
+    )
+    # One unit in the last place apart: the same six digits, but not equal.
+    tampered = tmp_path / "run"
+    shutil.copytree(small_run, tampered)
+    run = json.loads((tampered / "run.json").read_text())
+    run["fitness"] = math.nextafter(fitness, math.inf)
+    (tampered / "run.json").write_text(json.dumps(run))
+    rc, out, _ = _cli(capsys, "evaluate", str(tampered))
+    assert rc == 0
+    assert out.splitlines()[-1].endswith(
+        f"run.json fitness {fitness:.6g} (differs by {fitness - run['fitness']:.3g})"
+    )
+    rc, out, _ = _cli(capsys, "evaluate", str(tampered), "--json")
+    assert json.loads(out)["equals_run_json"] is False

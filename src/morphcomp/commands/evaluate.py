@@ -28,15 +28,24 @@ def run(args: argparse.Namespace) -> int:
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"
     recorded = load_run(Path(args.run_dir)).get(recorded_key)
+    # Six digits can hide a difference: say whether the numbers are bitwise equal.
+    equal = recorded is not None and mean == recorded
     if args.json:
         data = {"run_dir": args.run_dir, "which": args.which, "returns": returns, "mean_return": mean}
         data[recorded_key] = recorded
+        data["equals_run_json"] = equal
         print(json.dumps(data, indent=2))
         return 0
     for k, value in enumerate(returns, start=1):
         print(f"episode {k}: return {value:.6g}")
+    if recorded is None:
+        comparison = "none"
+    elif equal:
+        comparison = f"{recorded:.6g} (equal exactly)"
+    else:
+        comparison = f"{recorded:.6g} (differs by {mean - recorded:.3g})"
     print(
         f"mean return {mean:.6g} over {len(returns)} episode(s) of the {args.which} policy; "
-        f"run.json {recorded_key} {'none' if recorded is None else f'{recorded:.6g}'}"
+        f"run.json {recorded_key} {comparison}"
     )
     return 0
