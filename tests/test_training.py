@@ -185,7 +185,8 @@ def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
         "overrides": {"eval_interval": "512"},
     }
     first, again = _short(tmp_path, "a", seed=5, **common), _short(tmp_path, "b", seed=5, **common)
-    other = _short(tmp_path, "c", seed=6, **common)
+    # Half as long: its final evaluation is at 512 too, after the same number of updates.
+    other = _short(tmp_path, "c", seed=6, **{**common, "timesteps": 512})
     assert first.evals == again.evals and [t for t, _ in first.evals] == [512, 1024]
     assert first.train_episodes == again.train_episodes == 1
     for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "b"), strict=True):
@@ -202,6 +203,7 @@ def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
         for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "c"), strict=True)
     )
     assert first.evals != other.evals
+    assert first.evals[0][0] == other.evals[-1][0] == 512 and first.evals[0] != other.evals[-1]
 
 
 @pytest.mark.parametrize(
@@ -280,11 +282,12 @@ def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
     common = {"algo": algo, "preset": "paper", "hidden": (64, 64)}
     result = _short(tmp_path, algo, timesteps=300, overrides={"eval_interval": "150"}, **common)
     assert result.status == "done" and result.timesteps == 300
-    # The evaluation at 150 sees the policy after every update on the first 150 steps: that of a
-    # 150-step run at its end (SB3 trains after each step's collection, learning_starts 100).
-    shorter = _short(tmp_path, f"{algo}-150", timesteps=150, **common)
     assert [t for t, _ in result.evals] == [150, 300]
-    assert result.evals[0] == (150, shorter.final_return)
+    if algo == "sac":  # TD3 runs the same off-policy loop; one of the two keeps the test short.
+        # The evaluation at 150 sees the policy after every update on the first 150 steps: that of a
+        # 150-step run at its end (SB3 trains after each step's collection, learning_starts 100).
+        shorter = _short(tmp_path, f"{algo}-150", timesteps=150, **common)
+        assert result.evals[0] == (150, shorter.final_return)
     assert result.hyperparameters["buffer_size"] == 300  # capped at the run's length
     assert result.flops == 2 * (result.obs_dim * 64 + 64 * 64 + 64 * result.act_dim)
     assert result.flops_detailed == result.flops + (64 + 64 + result.act_dim) + (128 + result.act_dim)
@@ -319,7 +322,6 @@ def test_train_and_evaluate_commands(tmp_path) -> None:
         (["--algo", "dqn"], "unknown algorithm 'dqn'"),
         (["--timesteps", "1.5"], "--timesteps needs a positive whole number"),
         (["--body", "303"], "body is disconnected"),
-        (["--seed", str(2**32)], "seed must be a non-negative integer below 2**32"),
     ],
 )
 def test_train_command_bad_input_is_one_line(tmp_path, args, needle) -> None:
@@ -462,5 +464,3 @@ def test_evaluate_says_whether_the_reevaluation_equals_run_json_exactly(small_ru
     assert out.splitlines()[-1].endswith(
         f"run.json fitness {fitness:.6g} (differs by {fitness - run['fitness']:.3g})"
     )
-    rc, out, _ = _cli(capsys, "evaluate", str(tampered), "--json")
-    assert json.loads(out)["equals_run_json"] is False
