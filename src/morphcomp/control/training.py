@@ -100,6 +100,9 @@ class RunResult:
         started_at: UTC start time, ISO 8601.
         finished_at: UTC end time, ISO 8601.
         run_dir: where the outputs are.
+        backend: where the controller was trained: ``evogym`` (Stable-Baselines3 on real EvoGym,
+            policies ``policy_*.zip``) or ``fast`` (JAX PPO on :mod:`morphcomp.sim`, policies
+            ``policy_*.npz``); a run.json without it is an ``evogym`` run.
     """
 
     status: str
@@ -137,6 +140,7 @@ class RunResult:
     started_at: str = ""
     finished_at: str = ""
     run_dir: str = ""
+    backend: str = "evogym"
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-serialisable dict (evals as lists of two)."""
