@@ -1,9 +1,16 @@
-"""``morphcomp evaluate RUN_DIR [--episodes K]``: re-evaluate a trained policy deterministically."""
+"""``morphcomp evaluate RUN_DIR [--episodes K] [--backend evogym|fast]``: re-evaluate a trained policy.
+
+In the simulator the run was trained on (the default), the mean return is compared with run.json
+for bitwise equality. In the other one it is a transfer check: the line says how large a fraction
+of the recorded fitness the policy keeps there.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+
+from morphcomp.control.evaluation import BACKENDS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -15,6 +22,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--which", choices=("best", "final"), default="best", help="policy at the best evaluation or the end"
     )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="simulator to evaluate in: evogym (real EvoGym) or fast (morphcomp.sim); "
+        "default: the one the run was trained on",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(run=run)
 
@@ -22,24 +36,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from morphcomp.control.evaluation import evaluate_run, load_run
+    from morphcomp.control.evaluation import evaluate_run, load_run, run_backend
 
-    returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which)
+    trained = run_backend(load_run(Path(args.run_dir)))
+    backend = args.backend or trained
+    returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which, simulator=backend)
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"
     recorded = load_run(Path(args.run_dir)).get(recorded_key)
     # Six digits can hide a difference: say whether the numbers are bitwise equal.
     equal = recorded is not None and mean == recorded
+    # A fraction kept only reads as one against a positive fitness.
+    ratio = mean / recorded if recorded is not None and recorded > 0 else None
     if args.json:
         data = {"run_dir": args.run_dir, "which": args.which, "returns": returns, "mean_return": mean}
         data[recorded_key] = recorded
         data["equals_run_json"] = equal
+        data["backend"] = backend
+        data["trained_backend"] = trained
+        data["ratio"] = ratio
         print(json.dumps(data, indent=2))
         return 0
     for k, value in enumerate(returns, start=1):
         print(f"episode {k}: return {value:.6g}")
     if recorded is None:
         comparison = "none"
+    elif backend != trained:
+        kept = f"{ratio:.3g} of it" if ratio is not None else f"differs by {mean - recorded:.3g}"
+        comparison = f"{recorded:.6g} (trained on {trained}; evaluated in {backend}: {kept})"
     elif equal:
         comparison = f"{recorded:.6g} (equal exactly)"
     else:

@@ -8,12 +8,25 @@ Episode ``k`` of every evaluation starts with ``reset(seed=eval_seed + k)``. The
 deterministic, so for most tasks this only matters for BidirectionalWalker-v0, whose goal sequence
 it fixes: every evaluation of a run sees the same goals, and a re-evaluation of a saved policy
 reproduces the evaluation made during training exactly.
+
+A run is trained on one of two backends, named by run.json's ``backend`` (``evogym`` when absent,
+as in runs written before the field existed): ``evogym`` (Stable-Baselines3 on real EvoGym, policies
+``policy_best.zip`` / ``policy_final.zip``) or ``fast`` (JAX PPO on :mod:`morphcomp.sim`, policies
+``policy_best.npz`` / ``policy_final.npz``, :class:`~morphcomp.control.portable.PortablePolicy`
+files). Either can be evaluated in either simulator; in the other one it is a transfer check.
+
+On BidirectionalWalker-v0 the two simulators draw the goal sequence from different generators
+(Python's ``random`` in EvoGym, a JAX key in :mod:`morphcomp.sim`), so the same reset seed gives
+different goals there.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +39,11 @@ from morphcomp.errors import MorphcompError
 
 RUN_JSON = "run.json"
 POLICY_FILES = {"best": "policy_best.zip", "final": "policy_final.zip"}
+"""The SB3 policy files of an ``evogym`` run."""
+PORTABLE_POLICY_FILES = {"best": "policy_best.npz", "final": "policy_final.npz"}
+"""The :class:`~morphcomp.control.portable.PortablePolicy` files of a ``fast`` run."""
+BACKENDS = ("evogym", "fast")
+"""Where a run is trained, and the simulators a policy can be evaluated in."""
 EVAL_SEED_OFFSET = 1_000_000
 # What replaying a run's policy reads from its run.json.
 _REPLAY_KEYS = ("task", "algo", "body", "eval_seed", "settings")
@@ -52,22 +70,54 @@ class FiniteCheck(gym.Wrapper):
 
 
 def build_env(
-    task: str, body: Body, *, seed: int, rescale_actions: bool, render_mode: str | None = None
+    task: str,
+    body: Body,
+    *,
+    seed: int,
+    rescale_actions: bool,
+    render_mode: str | None = None,
+    simulator: str = "evogym",
 ) -> gym.Env:
     """The environment a policy of this run acts in: the task, optionally with actions in [-1, 1].
 
     Args:
         task: an EvoGym task id.
         body: the robot.
-        seed: passed to :func:`morphcomp.tasks.make_env`.
+        seed: passed to :func:`morphcomp.tasks.make_env` (``evogym``); seeds the action space.
         rescale_actions: map the policy's [-1, 1] linearly onto EvoGym's [0.6, 1.6].
-        render_mode: EvoGym's render mode, or None.
+        render_mode: EvoGym's render mode, or None (the fast simulator does not render).
+        simulator: ``evogym`` (real EvoGym) or ``fast`` (``morphcomp/<task>``, the
+            :class:`~morphcomp.sim.gym.FastEnv` of :mod:`morphcomp.sim`).
     """
-    from morphcomp.tasks import make_env
+    if simulator == "evogym":
+        from morphcomp.tasks import make_env
 
-    env = FiniteCheck(make_env(task, body, seed=seed, render_mode=render_mode))
+        inner = make_env(task, body, seed=seed, render_mode=render_mode)
+    elif simulator == "fast":
+        inner = _make_fast_env(task, body, seed=seed, render_mode=render_mode)
+    else:
+        raise MorphcompError(f"unknown simulator {simulator!r}: use one of {', '.join(BACKENDS)}")
+    env = FiniteCheck(inner)
     if rescale_actions:
         env = gym.wrappers.RescaleAction(env, min_action=-1.0, max_action=1.0)
+    return env
+
+
+def _make_fast_env(task: str, body: Body, *, seed: int, render_mode: str | None) -> gym.Env:
+    from morphcomp.sim.tasks import TASKS as FAST_TASKS
+
+    if render_mode is not None:
+        raise MorphcompError("the fast simulator cannot render: render in EvoGym (simulator evogym)")
+    if task not in FAST_TASKS:
+        raise MorphcompError(
+            f"the fast simulator has no task {task!r} (it has {', '.join(FAST_TASKS)}): use simulator evogym"
+        )
+    if not isinstance(body, Body):
+        raise MorphcompError(f"the fast simulator needs a morphcomp Body, got {type(body).__name__}")
+    import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
+
+    env = gym.make(f"morphcomp/{task}", body=body.grid)
+    env.action_space.seed(seed)
     return env
 
 
@@ -131,27 +181,51 @@ def load_run(run_dir: Path) -> dict[str, Any]:
             f"{path}: run.json lacks {', '.join(missing)}, needed to replay the policy; "
             "it was not written by morphcomp train (train the run again)"
         )
+    if run.get("backend", "evogym") not in BACKENDS:
+        raise MorphcompError(
+            f"{path}: unknown backend {run['backend']!r} in run.json (expected one of {', '.join(BACKENDS)}); "
+            "it was written by another morphcomp version"
+        )
     return run
 
 
-def run_env(run: dict[str, Any], *, render_mode: str | None = None) -> gym.Env:
-    """The evaluation environment of a run read by :func:`load_run` (its task, body and eval seed)."""
+def run_backend(run: dict[str, Any]) -> str:
+    """The backend a run read by :func:`load_run` was trained on (``evogym`` for runs that predate it)."""
+    return run.get("backend", "evogym")
+
+
+def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: str = "evogym") -> gym.Env:
+    """The evaluation environment of a run read by :func:`load_run` (its task, body and eval seed).
+
+    Args:
+        run: from :func:`load_run`.
+        render_mode: EvoGym's render mode, or None.
+        simulator: ``evogym`` or ``fast``, whichever backend the run was trained on.
+    """
     return build_env(
         run["task"],
         Body.from_json(run["body"]),
         seed=run["eval_seed"],
         rescale_actions=run["settings"]["rescale_actions"],
         render_mode=render_mode,
+        simulator=simulator,
     )
 
 
 def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
-    """Loads the policy saved at the best evaluation (``best``) or at the end (``final``)."""
-    from morphcomp.control.presets import algo_class
+    """Loads the policy saved at the best evaluation (``best``) or at the end (``final``).
 
+    Returns an SB3 model for an ``evogym`` run, a
+    :class:`~morphcomp.control.portable.PortablePolicy` for a ``fast`` one; both have SB3's
+    ``predict(obs, deterministic=True)``.
+    """
     if which not in POLICY_FILES:
         raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_FILES)}")
+    if run_backend(run) == "fast":
+        return _load_portable(Path(run_dir), run, which)
     import torch
+
+    from morphcomp.control.presets import algo_class
 
     path = Path(run_dir) / POLICY_FILES[which]
     if not path.is_file():
@@ -163,31 +237,65 @@ def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
     return model
 
 
-def evaluate_run(run_dir: Path, *, episodes: int = 1, which: str = "best") -> list[float]:
+def _load_portable(run_dir: Path, run: dict[str, Any], which: str) -> Any:
+    from morphcomp.control.portable import PortablePolicy
+
+    path = run_dir / PORTABLE_POLICY_FILES[which]
+    if not path.is_file():
+        raise MorphcompError(
+            f"{run_dir}: no {which} policy ({PORTABLE_POLICY_FILES[which]}); the run saved none"
+        )
+    policy = PortablePolicy.load(path)
+    if policy.rescale_actions != run["settings"]["rescale_actions"]:
+        raise MorphcompError(
+            f"{path}: the policy has rescale_actions={policy.rescale_actions}, run.json "
+            f"{run['settings']['rescale_actions']}: the folder mixes two runs; train the run again"
+        )
+    return policy
+
+
+def evaluate_run(
+    run_dir: Path, *, episodes: int = 1, which: str = "best", simulator: str | None = None
+) -> list[float]:
     """Re-evaluates a saved policy: the returns of ``episodes`` deterministic full episodes.
 
-    With ``episodes`` equal to the run's ``eval_episodes``, the mean of the ``best`` policy's
-    returns equals the run's ``fitness`` exactly, and the ``final`` policy's its ``final_return``.
+    With ``episodes`` equal to the run's ``eval_episodes`` and the simulator the run was trained
+    on, the mean of the ``best`` policy's returns equals the run's ``fitness`` exactly, and the
+    ``final`` policy's its ``final_return``. In the other simulator it is a transfer check.
 
     Args:
-        run_dir: a folder written by :func:`morphcomp.control.train`.
+        run_dir: a folder written by :func:`morphcomp.control.train` or the fast backend.
         episodes: number of episodes (episode ``k`` uses the same reset seed as in training).
         which: ``best`` or ``final``.
+        simulator: ``evogym``, ``fast``, or None for the run's own backend.
     """
-    import torch
-
     if episodes < 1:
         raise MorphcompError(f"episodes must be at least 1, got {episodes}")
+    if simulator is not None and simulator not in BACKENDS:
+        raise MorphcompError(f"unknown simulator {simulator!r}: use one of {', '.join(BACKENDS)}")
     run = load_run(Path(run_dir))
     model = load_policy(Path(run_dir), run, which)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    env = run_env(run)
+    env = run_env(run, simulator=simulator or run_backend(run))
     try:
-        played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
+        with _one_torch_thread():
+            played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
     except NonFiniteObservation as err:
         raise MorphcompError(f"{run_dir}: re-evaluating the {which} policy failed: {err}") from None
     finally:
         env.close()
-        torch.set_num_threads(threads)
     return [episode.total_return for episode in played]
+
+
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """Torch on one thread (an SB3 policy at batch 1 only loses to thread overhead), if torch is loaded."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
