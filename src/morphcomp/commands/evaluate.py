@@ -38,16 +38,16 @@ def run(args: argparse.Namespace) -> int:
 
     from morphcomp.control.evaluation import evaluate_run, load_run, run_backend
 
-    trained = run_backend(load_run(Path(args.run_dir)))
+    recorded_run = load_run(Path(args.run_dir))
+    trained = run_backend(recorded_run)
     backend = args.backend or trained
     returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which, simulator=backend)
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"
-    recorded = load_run(Path(args.run_dir)).get(recorded_key)
+    recorded = recorded_run.get(recorded_key)
     # Six digits can hide a difference: say whether the numbers are bitwise equal.
     equal = recorded is not None and mean == recorded
-    # A fraction kept only reads as one against a positive fitness.
-    ratio = mean / recorded if recorded is not None and recorded > 0 else None
+    ratio = transfer_ratio(mean, recorded)
     if args.json:
         data = {"run_dir": args.run_dir, "which": args.which, "returns": returns, "mean_return": mean}
         data[recorded_key] = recorded
@@ -59,17 +59,34 @@ def run(args: argparse.Namespace) -> int:
         return 0
     for k, value in enumerate(returns, start=1):
         print(f"episode {k}: return {value:.6g}")
-    if recorded is None:
-        comparison = "none"
-    elif backend != trained:
-        kept = f"{ratio:.3g} of it" if ratio is not None else f"differs by {mean - recorded:.3g}"
-        comparison = f"{recorded:.6g} (trained on {trained}; evaluated in {backend}: {kept})"
-    elif equal:
-        comparison = f"{recorded:.6g} (equal exactly)"
-    else:
-        comparison = f"{recorded:.6g} (differs by {mean - recorded:.3g})"
     print(
         f"mean return {mean:.6g} over {len(returns)} episode(s) of the {args.which} policy; "
-        f"run.json {recorded_key} {comparison}"
+        f"run.json {recorded_key} {comparison(mean, recorded, backend=backend, trained=trained)}"
     )
     return 0
+
+
+def transfer_ratio(mean: float, recorded: float | None) -> float | None:
+    """``mean / recorded``, the fraction of the recorded return kept; None unless ``recorded > 0``.
+
+    A fraction kept only reads as one against a positive return.
+    """
+    return mean / recorded if recorded is not None and recorded > 0 else None
+
+
+def comparison(mean: float, recorded: float | None, *, backend: str, trained: str) -> str:
+    """How the re-evaluated ``mean`` compares with run.json's ``recorded`` value, as printed.
+
+    In the training simulator: bitwise equality or the difference. In the other simulator (a
+    transfer check): the fraction kept (:func:`transfer_ratio`), or the difference when run.json's
+    value is not positive.
+    """
+    if recorded is None:
+        return "none"
+    if backend != trained:
+        ratio = transfer_ratio(mean, recorded)
+        kept = f"{ratio:.3g} of it" if ratio is not None else f"differs by {mean - recorded:.3g}"
+        return f"{recorded:.6g} (trained on {trained}; evaluated in {backend}: {kept})"
+    if mean == recorded:
+        return f"{recorded:.6g} (equal exactly)"
+    return f"{recorded:.6g} (differs by {mean - recorded:.3g})"
