@@ -96,8 +96,6 @@ class PPOConfig:
                 f"n_steps * n_envs = {self.rollout_size} is not a multiple of batch_size "
                 f"{self.batch_size}: the fast backend needs whole minibatches; change batch_size"
             )
-        if self.rollout_size < 2:
-            raise MorphcompError("n_steps * n_envs must be at least 2 (advantages are normalised)")
 
     @property
     def rollout_size(self) -> int:
@@ -283,14 +281,19 @@ def to_env_action(config: PPOConfig, action: jax.Array) -> jax.Array:
     return action.astype(jnp.float64)
 
 
+def make_optimiser(config: PPOConfig) -> optax.GradientTransformation:
+    """Adam after a global-norm gradient clip, as SB3's PPO."""
+    return optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=_ADAM_EPS)
+    )
+
+
 # ---- one lane ---------------------------------------------------------------------------------
 
 
 def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
     """The pure per-lane functions (see :class:`LaneFunctions`)."""
-    optimiser = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=_ADAM_EPS)
-    )
+    optimiser = make_optimiser(config)
     n_envs, n_steps = config.n_envs, config.n_steps
     n_minibatches = config.rollout_size // config.batch_size
     dtype = config.dtype
@@ -353,7 +356,8 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
 
     def loss_fn(params: Params, act_mask: jax.Array, batch: tuple) -> tuple[jax.Array, jax.Array]:
         obs, action, old_log_prob, advantage, returns = batch
-        advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
+        if config.batch_size > 1:  # SB3 skips the normalisation of a single sample
+            advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
         mean = _mlp(params.actor, obs)
         value = _mlp(params.critic, obs)[:, 0]
         ratio = jnp.exp(_log_prob(mean, params.log_std, action, act_mask) - old_log_prob)

@@ -1,0 +1,228 @@
+"""The JAX PPO against Stable-Baselines3's, padding equivalence, and a jitted end-to-end run.
+
+The SB3 comparison feeds one rollout buffer to both implementations, from the same weights and
+with the same minibatch orders, in float32 as SB3 trains (its policy casts observations to float32),
+and compares the weights after ``n_epochs`` of minibatch updates. It checks the GAE, the flattening order, the advantage
+normalisation, the three loss terms, the gradient clip and Adam in one go.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from morphcomp.body import Body
+from morphcomp.control.ppo_jax import (
+    Layer,
+    Params,
+    PPOConfig,
+    Rollout,
+    lane_keys,
+    make_lane_functions,
+    make_optimiser,
+    make_train,
+)
+from morphcomp.control.presets import resolve_config
+from morphcomp.errors import MorphcompError
+from morphcomp.sim.env import BatchedTask
+from morphcomp.sim.gym import FastEnv
+
+SMALL = "3/3"  # 2 actuators
+# SB3 trains in float32: weights agree to its rounding (~3e-8 measured), updates are ~1e-3.
+ATOL_FLOAT32 = 1e-6
+LARGE = "333/343/333"
+
+
+def _sim(texts: list[str], task: str = "Walker-v0") -> BatchedTask:
+    return BatchedTask.build(task, [Body.from_text(t).grid for t in texts], backend="numba")
+
+
+def _sb3_params(model: PPO) -> Params:
+    policy = model.policy
+
+    def layers(modules: list[torch.nn.Linear]) -> tuple[Layer, ...]:
+        return tuple(
+            Layer(jnp.asarray(m.weight.detach().numpy().T), jnp.asarray(m.bias.detach().numpy()))
+            for m in modules
+        )
+
+    pi = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [policy.action_net]
+    vf = [m for m in policy.mlp_extractor.value_net if isinstance(m, torch.nn.Linear)] + [policy.value_net]
+    return Params(actor=layers(pi), critic=layers(vf), log_std=jnp.asarray(policy.log_std.detach().numpy()))
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
+    config = PPOConfig(hidden=(16, 16), n_envs=n_envs, n_steps=16, batch_size=8, n_epochs=3)
+    env = DummyVecEnv(
+        [lambda: gym.wrappers.RescaleAction(FastEnv("Walker-v0", Body.from_text(SMALL)), -1.0, 1.0)] * n_envs
+    )
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        learning_rate=config.learning_rate,
+        clip_range=config.clip_range,
+        ent_coef=config.ent_coef,
+        vf_coef=config.vf_coef,
+        max_grad_norm=config.max_grad_norm,
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        policy_kwargs={"net_arch": {"pi": [16, 16], "vf": [16, 16]}, "activation_fn": torch.nn.Tanh},
+        seed=0,
+        device="cpu",
+    )
+    model.set_logger(configure(None, []))
+    params = _sb3_params(model)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+    # A rollout with episode ends, a noticeably changed log-std and actions beyond the box.
+    rng = np.random.default_rng(7)
+    with torch.no_grad():
+        model.policy.log_std.add_(0.3)
+    params = params._replace(log_std=jnp.asarray(model.policy.log_std.detach().numpy()))
+    steps, envs = config.n_steps, n_envs
+    obs = rng.normal(size=(steps, envs, obs_dim)).astype(np.float32)
+    action = rng.normal(scale=1.5, size=(steps, envs, act_dim)).astype(np.float32)
+    reward = rng.normal(size=(steps, envs)).astype(np.float32)
+    done = rng.random((steps, envs)) < 0.15
+    with torch.no_grad():
+        value, log_prob, _ = model.policy.evaluate_actions(
+            torch.as_tensor(obs.reshape(-1, obs_dim)), torch.as_tensor(action.reshape(-1, act_dim))
+        )
+    value = value.numpy().reshape(steps, envs)
+    log_prob = log_prob.numpy().reshape(steps, envs)
+    last_value = rng.normal(size=envs).astype(np.float32)
+
+    buffer = model.rollout_buffer
+    buffer.reset()
+    episode_start = np.concatenate([np.zeros((1, envs), bool), done[:-1]])
+    for t in range(steps):
+        buffer.add(
+            obs[t],
+            action[t],
+            reward[t],
+            episode_start[t],
+            torch.as_tensor(value[t]),
+            torch.as_tensor(log_prob[t]),
+        )
+    buffer.compute_returns_and_advantage(last_values=torch.as_tensor(last_value), dones=done[-1])
+
+    np.random.seed(11)
+    orders = np.stack([np.random.permutation(steps * envs) for _ in range(config.n_epochs)])
+    np.random.seed(11)  # SB3's buffer draws one permutation per epoch from NumPy's global state
+    model.train()
+
+    sim = _sim([SMALL])
+    functions = make_lane_functions(config, sim)
+    lane = make_train(config, sim, np.array([0])).lanes
+    lane = jax.tree.map(lambda x: x[0], lane)
+    optimiser = make_optimiser(config)
+    data = Rollout(
+        obs=jnp.asarray(obs),
+        action=jnp.asarray(action),
+        log_prob=jnp.asarray(log_prob),
+        value=jnp.asarray(value),
+        reward=jnp.asarray(reward),
+        done=jnp.asarray(done, jnp.float32),
+        last_value=jnp.asarray(last_value),
+    )
+    new, _, _ = jax.jit(functions.learn)(lane, params, optimiser.init(params), data, jnp.asarray(orders))
+    expected = _sb3_params(model)
+    moved = max(
+        float(jnp.max(jnp.abs(a - b)))
+        for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(params), strict=True)
+    )
+    assert moved > 1e-4  # the update did something measurable
+    for ours, theirs in zip(jax.tree.leaves(new), jax.tree.leaves(expected), strict=True):
+        # float32 as in SB3; torch's clip also adds 1e-6 to the norm, optax does not
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=0, atol=ATOL_FLOAT32)
+
+
+def _one_update(texts: list[str], lane_body: int, seed: int) -> tuple:
+    config = PPOConfig(hidden=(8,), n_envs=2, n_steps=8, batch_size=4, n_epochs=2, dtype=jnp.float64)
+    trainer = make_train(config, _sim(texts), np.array([lane_body]))
+    seeds = np.array([seed])
+    states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    states, stats, _ = trainer.update(states)
+    return trainer, states, stats
+
+
+def test_a_padded_lane_gives_the_same_update_as_the_body_alone() -> None:
+    alone, state_alone, stats_alone = _one_update([SMALL], 0, seed=3)
+    padded, state_padded, stats_padded = _one_update([LARGE, SMALL], 1, seed=3)
+    obs_dim, act_dim = int(alone.sim.obs_dims[0]), int(alone.sim.act_dims[0])
+    assert padded.sim.obs_size > obs_dim and padded.sim.padding.actuators > act_dim
+
+    a, p = state_alone.params, state_padded.params
+    first_alone, first_padded = a.actor[0].kernel[0], p.actor[0].kernel[0]
+    np.testing.assert_allclose(first_padded[:obs_dim], first_alone, rtol=0, atol=1e-13)
+    assert not np.any(first_padded[obs_dim:])  # padded inputs' rows stay exactly zero
+    np.testing.assert_allclose(p.critic[0].kernel[0][:obs_dim], a.critic[0].kernel[0], rtol=0, atol=1e-13)
+    assert not np.any(p.critic[0].kernel[0][obs_dim:])
+    last_alone, last_padded = a.actor[-1], p.actor[-1]
+    np.testing.assert_allclose(last_padded.kernel[0][:, :act_dim], last_alone.kernel[0], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(last_padded.bias[0][:act_dim], last_alone.bias[0], rtol=0, atol=1e-13)
+    assert not np.any(last_padded.kernel[0][:, act_dim:]) and not np.any(last_padded.bias[0][act_dim:])
+    np.testing.assert_allclose(p.log_std[0][:act_dim], a.log_std[0], rtol=0, atol=1e-13)
+    assert not np.any(p.log_std[0][act_dim:])
+    for name in ("actor", "critic"):
+        for x, y in zip(getattr(a, name)[1:-1], getattr(p, name)[1:-1], strict=True):
+            np.testing.assert_allclose(y.kernel, x.kernel, rtol=0, atol=1e-13)
+    # the environments saw the same actions: the same episode returns so far
+    np.testing.assert_allclose(stats_padded.episode_return, stats_alone.episode_return, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(state_padded.obs[0][:, :obs_dim], state_alone.obs[0], rtol=0, atol=1e-13)
+
+
+def test_jitted_training_is_deterministic_and_equals_step_by_step_updates() -> None:
+    config = PPOConfig(hidden=(8, 8), n_envs=2, n_steps=16, batch_size=8, n_epochs=2)
+    trainer = make_train(config, _sim([LARGE, SMALL], "BidirectionalWalker-v0"), np.array([0, 1, 1]))
+    seeds = np.array([0, 0, 1])
+    start = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    scanned = trainer.train(start, 3)
+    again = trainer.train(start, 3)
+    looped = start
+    for _ in range(3):
+        looped = trainer.update(looped)[0]
+    for x, y, z in zip(
+        jax.tree.leaves(scanned.params),
+        jax.tree.leaves(again.params),
+        jax.tree.leaves(looped.params),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_allclose(x, z, rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(scanned.timesteps) == 3 * config.rollout_size)
+    leaves = jax.tree.leaves(scanned.params)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    # lanes 1 and 2 train the same body from different seeds: different weights
+    assert not np.array_equal(scanned.params.actor[0].kernel[1], scanned.params.actor[0].kernel[2])
+    returns = trainer.evaluate(scanned.params, jnp.stack([jax.random.key(9)[None]] * 3))
+    assert returns.shape == (3, 1) and bool(jnp.all(jnp.isfinite(returns)))
+    # the same body, params and goal key evaluate the same way
+    same = trainer.evaluate(scanned.params, jnp.stack([jax.random.key(9)[None]] * 3))
+    np.testing.assert_array_equal(returns, same)
+
+
+def test_from_train_config_reads_the_ppo_presets_and_refuses_what_it_lacks() -> None:
+    sane = PPOConfig.from_train_config(resolve_config("ppo", "sane"), hidden=(64, 64))
+    assert (sane.batch_size, sane.n_steps, sane.n_epochs, sane.clip_range) == (32, 128, 4, 0.1)
+    assert (
+        sane.rescale_actions
+        and not PPOConfig.from_train_config(resolve_config("ppo", "paper"), hidden=()).rescale_actions
+    )
+    with pytest.raises(MorphcompError, match="PPO only"):
+        PPOConfig.from_train_config(resolve_config("sac", "sane"), hidden=(8,))
+    with pytest.raises(MorphcompError, match="target_kl"):
+        PPOConfig.from_train_config(resolve_config("ppo", "sane", overrides={"target_kl": 0.02}), hidden=(8,))
+    with pytest.raises(MorphcompError, match="multiple of batch_size"):
+        PPOConfig(hidden=(8,), n_steps=10, batch_size=4)
