@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the parity tests' bodies and gait
 
-from tests.sim_helpers import (  # noqa: E402
+from tests.sim_helpers import (
     TASK_IDS,
     action_sequence,
     evogym_goals,
@@ -101,7 +101,9 @@ def fast_episodes(
     for i, drawn in enumerate(goals):
         if drawn:
             goal_arr[i, : len(drawn)], n_goals[i] = drawn, len(drawn)
-    state, _ = jax.jit(jax.vmap(sim.reset_with_goals))(sim.params, jnp.asarray(goal_arr), jnp.asarray(n_goals))
+    state, _ = jax.jit(jax.vmap(sim.reset_with_goals))(
+        sim.params, jnp.asarray(goal_arr), jnp.asarray(n_goals)
+    )
     step = jax.jit(jax.vmap(sim.step))
     steps = sim.spec.max_steps
     padded = np.zeros((steps, count, sim.padding.actuators))
