@@ -277,3 +277,15 @@ def test_build_env_refuses_what_the_fast_simulator_cannot_do(kwargs, needle) -> 
 def test_evaluate_run_refuses_an_unknown_simulator(runs) -> None:
     with pytest.raises(MorphcompError, match="unknown simulator 'gpu'"):
         evaluate_run(runs.fast, simulator="gpu")
+
+
+def test_render_draws_a_fast_run_in_evogym(runs, tmp_path) -> None:
+    # render_gif takes its environment and policy from run_env and load_policy: a fast run's
+    # portable policy is drawn by EvoGym's renderer, and the episode is its EvoGym evaluation.
+    # (Here rather than in tests/test_render.py because it needs this module's fast run.)
+    from morphcomp.control.render import render_gif
+
+    rendered = render_gif(runs.fast, tmp_path / "fast.gif", every=50, width=64, height=32)
+    assert (rendered.steps, rendered.frames) == (500, 11)
+    assert rendered.total_return == runs.evogym_return
+    assert rendered.path.stat().st_size > 0
