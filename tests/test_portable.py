@@ -182,6 +182,8 @@ def test_the_policy_is_frozen_and_owns_its_arrays() -> None:
         policy.kernels[0][0, 0] = 2.0
     with pytest.raises(AttributeError):
         policy.rescale_actions = False  # type: ignore[misc]
+    # Comparison and hashing by identity (field-wise == of arrays would raise).
+    assert policy == policy and policy != _hand_policy() and len({policy, policy}) == 1
 
 
 @pytest.mark.parametrize(
@@ -281,6 +283,7 @@ def _metadata(path: Path, **changes) -> np.ndarray:
         ("other format", "not a morphcomp portable policy"),
         ("version", "format version 99, this morphcomp reads version 1"),
         ("missing layer", "do not match its 2 layers"),
+        ("bad layer count", "do not match its [2] layers"),
         ("wrong shape", "layer 1: kernel of shape (4, 1), expected (3, out)"),
         ("nan", "the policy has non-finite weights (its training diverged)"),
         ("inf", "the policy has non-finite weights (its training diverged)"),
@@ -304,6 +307,8 @@ def test_a_damaged_file_is_a_one_line_error(tmp_path, damage, needle) -> None:
         _rewrite(path, metadata=_metadata(path, format="something else"))
     elif damage == "version":
         _rewrite(path, metadata=_metadata(path, version=99))
+    elif damage == "bad layer count":
+        _rewrite(path, metadata=_metadata(path, layers=[2]))
     elif damage == "missing layer":
         _rewrite(path, **{"actor.1.bias": None})
     elif damage == "wrong shape":

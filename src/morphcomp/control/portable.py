@@ -41,7 +41,8 @@ def _frozen(array: Any, name: str) -> np.ndarray:
     return out
 
 
-@dataclass(frozen=True, kw_only=True)
+# eq=False: field-wise == of NumPy arrays has no truth value; policies compare (and hash) by identity.
+@dataclass(frozen=True, kw_only=True, eq=False)
 class PortablePolicy:
     """A PPO actor MLP as float64 arrays; duck-types Stable-Baselines3's deterministic ``predict``.
 
@@ -205,9 +206,8 @@ class PortablePolicy:
                 f"version {FORMAT_VERSION}: use the morphcomp that wrote it, or train the run again"
             )
         layers = metadata.get("layers")
-        expected = {"log_std"} | {
-            f"actor.{i}.{p}" for i in range(int(layers or 0)) for p in ("kernel", "bias")
-        }
+        count = layers if isinstance(layers, int) else 0
+        expected = {"log_std"} | {f"actor.{i}.{p}" for i in range(count) for p in ("kernel", "bias")}
         if not isinstance(layers, int) or set(arrays) != expected:
             raise MorphcompError(
                 f"{path}: policy arrays {sorted(arrays)} do not match its {layers!r} layers; train the run again"
