@@ -66,7 +66,7 @@ CRITERIA = {
     ("BidirectionalWalker-v0", "ring with a pinch"): "ensemble",
     ("ObstacleTraverser-v1", "ring with a pinch"): "ensemble",
 }
-ENSEMBLE = 8
+ENSEMBLE = 4  # benchmarks/sim_divergence.py runs 8; 4 already shows both points and halves the cost
 SHIFT = 1e-15
 ENSEMBLE_WIDENING = 0.5  # of the ensemble's range, on each side
 
