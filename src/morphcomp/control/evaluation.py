@@ -77,6 +77,7 @@ def build_env(
     rescale_actions: bool,
     render_mode: str | None = None,
     simulator: str = "evogym",
+    sim_padding: dict[str, int] | None = None,
 ) -> gym.Env:
     """The environment a policy of this run acts in: the task, optionally with actions in [-1, 1].
 
@@ -88,13 +89,15 @@ def build_env(
         render_mode: EvoGym's render mode, or None (the fast simulator does not render).
         simulator: ``evogym`` (real EvoGym) or ``fast`` (``morphcomp/<task>``, the
             :class:`~morphcomp.sim.gym.FastEnv` of :mod:`morphcomp.sim`).
+        sim_padding: the fast simulator's array sizes (a fast run's ``sim_padding``), so that it
+            runs the arithmetic the run was evaluated with; None fits the body.
     """
     if simulator == "evogym":
         from morphcomp.tasks import make_env
 
         inner = make_env(task, body, seed=seed, render_mode=render_mode)
     elif simulator == "fast":
-        inner = _make_fast_env(task, body, seed=seed, render_mode=render_mode)
+        inner = _make_fast_env(task, body, seed=seed, render_mode=render_mode, sim_padding=sim_padding)
     else:
         raise MorphcompError(f"unknown simulator {simulator!r}: use one of {', '.join(BACKENDS)}")
     env = FiniteCheck(inner)
@@ -103,7 +106,9 @@ def build_env(
     return env
 
 
-def _make_fast_env(task: str, body: Body, *, seed: int, render_mode: str | None) -> gym.Env:
+def _make_fast_env(
+    task: str, body: Body, *, seed: int, render_mode: str | None, sim_padding: dict[str, int] | None
+) -> gym.Env:
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
 
     if render_mode is not None:
@@ -115,8 +120,17 @@ def _make_fast_env(task: str, body: Body, *, seed: int, render_mode: str | None)
     if not isinstance(body, Body):
         raise MorphcompError(f"the fast simulator needs a morphcomp Body, got {type(body).__name__}")
     import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
+    from morphcomp.sim.batched import Padding
 
-    env = gym.make(f"morphcomp/{task}", body=body.grid)
+    padding = None
+    if sim_padding is not None:
+        try:
+            padding = Padding(**{name: int(sim_padding[name]) for name in Padding._fields})
+        except (KeyError, TypeError, ValueError):
+            raise MorphcompError(
+                f"sim_padding {sim_padding!r} is not a padding (it needs {', '.join(Padding._fields)})"
+            ) from None
+    env = gym.make(f"morphcomp/{task}", body=body.grid, padding=padding)
     env.action_space.seed(seed)
     return env
 
@@ -209,6 +223,7 @@ def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: s
         rescale_actions=run["settings"]["rescale_actions"],
         render_mode=render_mode,
         simulator=simulator,
+        sim_padding=run.get("sim_padding") if simulator == "fast" else None,
     )
 
 

@@ -103,6 +103,8 @@ class RunResult:
         backend: where the controller was trained: ``evogym`` (Stable-Baselines3 on real EvoGym,
             policies ``policy_*.zip``) or ``fast`` (JAX PPO on :mod:`morphcomp.sim`, policies
             ``policy_*.npz``); a run.json without it is an ``evogym`` run.
+        sim_padding: fast runs: the batched simulator's array sizes during training, with which
+            a re-evaluation in the fast simulator reproduces the fitness bit for bit.
     """
 
     status: str
@@ -141,6 +143,7 @@ class RunResult:
     finished_at: str = ""
     run_dir: str = ""
     backend: str = "evogym"
+    sim_padding: dict[str, int] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-serialisable dict (evals as lists of two)."""

@@ -171,12 +171,18 @@ class BatchedTask:
         window: int = 10,
         dtype: type = np.float64,
         backend: str = "auto",
+        padding: bt.Padding | None = None,
     ) -> BatchedTask:
         """Builds the padded parameters of every body in the task's world.
 
         ``dtype=np.float32`` trades parity for speed; float64 (the default) turns on
         ``jax_enable_x64`` process-wide, as JAX has no narrower switch. ``backend="auto"`` picks
         ``"numba"`` for float64 when JAX runs on the CPU, else ``"jax"``.
+
+        ``padding`` fixes the array sizes instead of the batch's smallest. XLA's CPU code fuses
+        multiply-adds differently for different shapes, so the last bits of observations and
+        rewards depend on the padding; a body re-simulated with the padding it was trained with
+        runs the same arithmetic (the fast backend's exact re-evaluation relies on it).
         """
         float64 = np.dtype(dtype) == np.float64
         if backend == "auto":
@@ -192,6 +198,15 @@ class BatchedTask:
         spec = task_spec(task)
         worlds = [task_world(task, np.asarray(g)) for g in grids]
         pad = bt.padding_for(worlds)
+        if padding is not None:
+            padding = bt.Padding(*(int(size) for size in padding))
+            small = [f for f, need, have in zip(pad._fields, pad, padding, strict=True) if have < need]
+            if small:
+                raise MorphcompError(
+                    f"padding {padding._asdict()} is too small for these bodies ({', '.join(small)}: "
+                    f"need {pad._asdict()}); pass a larger padding or none"
+                )
+            pad = padding
         body = bt.stack([bt.body_params(w, pad, dtype) for w in worlds])
         n_points = np.array([w.robot.n_points for w in worlds])
         n_act = np.array([w.robot.actuator_voxels.size for w in worlds])

@@ -20,6 +20,7 @@ from gymnasium.vector.utils import batch_space
 
 from morphcomp.body import Body
 from morphcomp.sim import constants as c
+from morphcomp.sim.batched import Padding
 from morphcomp.sim.env import BatchedTask
 
 
@@ -37,19 +38,30 @@ def _padded(sim: BatchedTask, action: np.ndarray) -> jax.Array:
     return jnp.asarray(out)
 
 
+def next_reset_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(next key, key of this reset)``; ``reset(seed=s)`` starts from ``jax.random.key(s)``.
+
+    The fast backend's evaluations draw their goals the same way, so that a re-evaluation in
+    :class:`FastEnv` sees the goals the evaluation during training saw.
+    """
+    following, this = jax.random.split(key)
+    return following, this
+
+
 class FastEnv(gym.Env):
     """One EvoGym task for one body on the JAX simulator.
 
     Args:
         task: EvoGym id (Walker-v0, BidirectionalWalker-v0, ObstacleTraverser-v1).
         body: the robot (a :class:`~morphcomp.body.Body` or anything ``Body.from_grid`` accepts).
+        padding: the simulator's array sizes (see :meth:`BatchedTask.build`); None fits the body.
     """
 
     metadata = {"render_modes": ()}  # noqa: RUF012  (gymnasium reads a plain class attribute)
 
-    def __init__(self, task: str, body: Any) -> None:
+    def __init__(self, task: str, body: Any, padding: Padding | None = None) -> None:
         grid = body.grid if isinstance(body, Body) else Body.from_grid(np.asarray(body)).grid
-        self._sim = BatchedTask.build(task, [grid])
+        self._sim = BatchedTask.build(task, [grid], padding=padding)
         self._params = self._sim.body(0)
         self.observation_space, self.action_space = _spaces(self._sim)
         self._obs_dim = int(self._sim.obs_dims[0])
@@ -63,7 +75,7 @@ class FastEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.key(seed)
-        self._key, key = jax.random.split(self._key)
+        self._key, key = next_reset_key(self._key)
         self._state, obs = self._reset(key, self._params)
         return np.asarray(obs[: self._obs_dim]), {}
 

@@ -1,0 +1,458 @@
+"""Train many controllers at once on the batched simulator (the ``fast`` backend).
+
+:func:`train_fast` trains one run per :class:`FastRun` (a body, a seed and a run folder) for one
+task, algorithm, preset and architecture, as lanes of one vmapped JAX PPO program
+(:mod:`morphcomp.control.ppo_jax`). It keeps :func:`morphcomp.control.train`'s contract: inputs
+validated first, the same evaluation schedule and protocol (deterministic full episodes, episode
+``k`` reset with ``eval_seed + k``, every reward summed, an evaluation at the end), and each run
+folder written in a temporary sibling and renamed into place once complete:
+
+- ``policy_best.npz`` / ``policy_final.npz``: :class:`~morphcomp.control.portable.PortablePolicy`
+  files (the actor as float64 arrays at the body's true sizes);
+- ``run.json`` (a :class:`RunResult` with ``backend = "fast"``), ``evals.csv``,
+  ``train_episodes.csv``, ``learning_curve.png``, ``body.json``.
+
+Evaluations run the saved policy's own NumPy forward pass (``PortablePolicy.predict``) against the
+batched simulator, all lanes in one vmapped step, so ``morphcomp evaluate RUN_DIR`` (``FastEnv``,
+one body) reproduces a run's fitness exactly. A lane whose observations or rewards stop being
+finite fails alone, with its reason; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from morphcomp.body import Body
+from morphcomp.control.evaluation import EVAL_SEED_OFFSET, PORTABLE_POLICY_FILES, Episode
+from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.presets import TrainConfig, resolve_config
+from morphcomp.control.spec import ControllerSpec, flops, flops_detailed, log2_flops
+from morphcomp.control.training import (
+    RunResult,
+    _check_out_dir,
+    _jsonable,
+    _now,
+    _Record,
+    _versions,
+    _write_outputs,
+)
+from morphcomp.errors import MorphcompError
+
+_DIVERGED = "non-finite observation or reward: the simulation diverged"
+
+
+@dataclass(frozen=True, kw_only=True)
+class FastRun:
+    """One training run of a batch: a body, a seed and the folder its outputs go to."""
+
+    body: Body
+    seed: int
+    out_dir: Path
+
+
+@dataclass
+class _Lane:
+    """What the driver tracks for one run while the batch trains."""
+
+    run: FastRun
+    eval_seed: int
+    obs_dim: int
+    act_dim: int
+    record: _Record = dataclasses.field(default_factory=_Record)
+    best_policy: PortablePolicy | None = None
+    error: str | None = None
+
+
+def _check_runs(runs: list[FastRun]) -> None:
+    if not runs:
+        raise MorphcompError("train_fast needs at least one run")
+    folders = [Path(run.out_dir).resolve() for run in runs]
+    if len(set(folders)) != len(folders):
+        raise MorphcompError("two runs of the batch write to the same folder: give each run its own out_dir")
+    for run in runs:
+        if not isinstance(run.body, Body):
+            raise MorphcompError(f"train_fast needs morphcomp Bodies, got {type(run.body).__name__}")
+        if isinstance(run.seed, bool) or not isinstance(run.seed, int) or not 0 <= run.seed < 2**32:
+            raise MorphcompError(f"seed must be a non-negative integer below 2**32, got {run.seed!r}")
+        _check_out_dir(Path(run.out_dir))
+
+
+def portable_policy(params: Any, lane: int, *, obs_dim: int, act_dim: int, rescale: bool) -> PortablePolicy:
+    """Lane ``lane``'s actor cut to its body's true sizes, as float64 arrays."""
+    layers = params.actor
+    kernels = [np.asarray(layer.kernel[lane], dtype=np.float64) for layer in layers]
+    biases = [np.asarray(layer.bias[lane], dtype=np.float64) for layer in layers]
+    kernels[0] = kernels[0][:obs_dim]
+    kernels[-1] = kernels[-1][:, :act_dim]
+    biases[-1] = biases[-1][:act_dim]
+    log_std = np.asarray(params.log_std[lane], dtype=np.float64)[:act_dim]
+    return PortablePolicy(
+        kernels=tuple(kernels), biases=tuple(biases), log_std=log_std, rescale_actions=rescale
+    )
+
+
+class _Evaluator:
+    """Deterministic episodes of a lane's policy: its NumPy forward pass, the batched simulator.
+
+    Each lane is stepped on its own (a batch of one): XLA vectorises the observation and reward
+    code across a batch, which moves their last bits, and a chaotic gait amplifies last bits into
+    a different return. A batch of one is bit-identical to :class:`~morphcomp.sim.gym.FastEnv`,
+    whatever the padding, so a re-evaluation reproduces the fitness exactly.
+    """
+
+    def __init__(self, sim: Any, body_index: np.ndarray) -> None:
+        import jax
+
+        from morphcomp.sim.gym import next_reset_key
+
+        self._sim = sim
+        self._params = [jax.tree.map(lambda x, b=b: x[b : b + 1], sim.params) for b in body_index]
+        self._reset = jax.jit(jax.vmap(sim.reset))
+        self._step = jax.jit(jax.vmap(sim.step))
+        self._next_reset_key = next_reset_key
+
+    def run(self, lane: int, policy: PortablePolicy, seed: int) -> Episode | None:
+        """One episode of lane ``lane`` reset with ``seed``; None if its simulation diverged."""
+        import jax
+        import jax.numpy as jnp
+        from gymnasium.spaces import Box
+        from gymnasium.wrappers.utils import rescale_box
+
+        from morphcomp.sim import constants as c
+
+        to_env = None
+        if policy.rescale_actions:
+            box = Box(c.ACTION_LOW, c.ACTION_HIGH, shape=(policy.act_dim,), dtype=np.float64)
+            to_env = rescale_box(box, -1.0, 1.0)[2]  # the function gymnasium's RescaleAction applies
+        key = self._next_reset_key(jax.random.key(seed))[1]
+        state, obs = self._reset(key[None], self._params[lane])
+        actions = np.zeros((1, self._sim.padding.actuators))
+        total, length, unstable = 0.0, 0, False
+        while True:
+            action, _ = policy.predict(np.asarray(obs)[0, : policy.obs_dim], deterministic=True)
+            actions[0, : policy.act_dim] = action if to_env is None else to_env(action)
+            state, obs, reward, _, info = self._step(state, jnp.asarray(actions))
+            reward = float(np.asarray(reward)[0])
+            if not (np.all(np.isfinite(np.asarray(obs)[0, : policy.obs_dim])) and math.isfinite(reward)):
+                return None
+            total += reward
+            length += 1
+            unstable = unstable or bool(info["unstable"][0])
+            if bool(info["terminated"][0]) or bool(info["truncated"][0]):
+                return Episode(total_return=total, length=length, unstable=unstable)
+
+
+def train_fast(
+    *,
+    runs: list[FastRun],
+    task: str,
+    algo: str = "ppo",
+    preset: str = "sane",
+    hidden: tuple[int, ...] = (256, 256),
+    timesteps: int | None = None,
+    overrides: dict[str, object] | None = None,
+    n_envs: int = 1,
+    progress: bool = True,
+) -> list[RunResult]:
+    """Trains every run of ``runs`` at once on the batched simulator; writes each run's folder.
+
+    Args:
+        runs: the batch: each a body, a seed and a run folder (which must not exist or be empty).
+        task: Walker-v0, BidirectionalWalker-v0 or ObstacleTraverser-v1.
+        algo: ``ppo`` (the fast backend trains PPO only).
+        preset: ``paper`` or ``sane``.
+        hidden: hidden sizes of the actor and the critic.
+        timesteps: the budget of each run; None keeps the preset's (1e6).
+        overrides: ``--set`` values, as for :func:`morphcomp.control.train`.
+        n_envs: environments per run.
+        progress: show a progress bar (aggregate env-steps/s) on stderr.
+
+    Returns:
+        One :class:`RunResult` per run, in order; each is also its folder's run.json.
+
+    Raises:
+        MorphcompError: bad input, before anything is trained.
+    """
+    from morphcomp.sim.tasks import TASKS as FAST_TASKS
+    from morphcomp.tasks import resolve_task
+
+    started, started_at = time.perf_counter(), _now()
+    config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
+    task = resolve_task(task).task_id
+    if task not in FAST_TASKS:
+        raise MorphcompError(
+            f"the fast backend has no task {task!r} (it has {', '.join(FAST_TASKS)}): use --backend evogym"
+        )
+    spec = ControllerSpec(hidden=tuple(hidden))
+    if spec.activation != "tanh":
+        raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
+    from morphcomp.control.ppo_jax import PPOConfig
+
+    ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
+    _check_runs(runs)
+
+    from morphcomp.control.ppo_jax import make_train
+    from morphcomp.sim.env import BatchedTask
+
+    grids: dict[str, int] = {}
+    for run in runs:
+        grids.setdefault(run.body.key, len(grids))
+    bodies = {run.body.key: run.body for run in runs}
+    sim = BatchedTask.build(task, [bodies[key].grid for key in grids])
+    body_index = np.array([grids[run.body.key] for run in runs])
+    trainer = make_train(ppo, sim, body_index)
+    evaluator = _Evaluator(sim, body_index)
+    lanes = [
+        _Lane(
+            run=run,
+            eval_seed=run.seed + EVAL_SEED_OFFSET,
+            obs_dim=int(sim.obs_dims[b]),
+            act_dim=int(sim.act_dims[b]),
+        )
+        for run, b in zip(runs, body_index, strict=True)
+    ]
+    seeds = np.array([run.seed for run in runs])
+    settings = config.settings
+    n_updates = math.ceil(settings.timesteps / ppo.rollout_size)
+    return _train_lanes(
+        trainer=trainer,
+        evaluator=evaluator,
+        lanes=lanes,
+        seeds=seeds,
+        config=config,
+        spec=spec,
+        n_updates=n_updates,
+        progress=progress,
+        started=started,
+        started_at=started_at,
+        task=task,
+    )
+
+
+def _policies(states: Any, lanes: list[_Lane], rescale: bool) -> list[PortablePolicy]:
+    params = states.params
+    return [
+        portable_policy(params, i, obs_dim=lane.obs_dim, act_dim=lane.act_dim, rescale=rescale)
+        for i, lane in enumerate(lanes)
+    ]
+
+
+def _train_lanes(
+    *,
+    trainer: Any,
+    evaluator: _Evaluator,
+    lanes: list[_Lane],
+    seeds: np.ndarray,
+    config: TrainConfig,
+    spec: ControllerSpec,
+    n_updates: int,
+    progress: bool,
+    started: float,
+    started_at: str,
+    task: str,
+) -> list[RunResult]:
+    import jax
+    from tqdm import tqdm
+
+    from morphcomp.control.ppo_jax import lane_keys
+
+    settings = config.settings
+    rescale = settings.rescale_actions
+    rollout = trainer.config.rollout_size
+    n_envs = trainer.config.n_envs
+    states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    eval_time = 0.0
+
+    def evaluate(timestep: int) -> None:
+        nonlocal eval_time
+        start = time.perf_counter()
+        policies = _policies(states, lanes, rescale)
+        for i, lane in enumerate(lanes):
+            if lane.error:
+                continue
+            episodes = [
+                evaluator.run(i, policies[i], lane.eval_seed + k) for k in range(settings.eval_episodes)
+            ]
+            if any(episode is None for episode in episodes):
+                lane.error = f"{_DIVERGED} (evaluation at timestep {timestep})"
+                continue
+            returns = [episode.total_return for episode in episodes]
+            mean = float(sum(returns) / len(returns))
+            record = lane.record
+            record.eval_unstable_count += sum(episode.unstable for episode in episodes)
+            record.evals.append(
+                {
+                    "timestep": timestep,
+                    "mean_return": mean,
+                    "returns": returns,
+                    "lengths": [episode.length for episode in episodes],
+                    "unstable": sum(episode.unstable for episode in episodes),
+                }
+            )
+            if record.best is None or mean > record.best:
+                record.best, record.best_timestep = mean, timestep
+                lane.best_policy = policies[i]
+        eval_time += time.perf_counter() - start
+
+    bar = tqdm(
+        total=n_updates * rollout * len(lanes),
+        unit="step",
+        desc=f"fast {config.algo} {config.preset} ×{len(lanes)}",
+        disable=not progress,
+        mininterval=1.0,
+        dynamic_ncols=True,
+    )
+    next_eval = settings.eval_interval
+    learn_start = time.perf_counter()
+    try:
+        for update in range(1, n_updates + 1):
+            states, stats, _ = trainer.update(states)
+            _record_rollout(
+                lanes, jax.device_get(stats), first_timestep=(update - 1) * rollout, n_envs=n_envs
+            )
+            timestep = update * rollout
+            bar.update(rollout * len(lanes))
+            # As on the SB3 path: an evaluation is due at a rollout's start, and one is made at the end.
+            if update < n_updates and next_eval <= timestep:
+                evaluate(timestep)
+                while next_eval <= timestep:
+                    next_eval += settings.eval_interval
+                best = [lane.record.best for lane in lanes if lane.record.best is not None]
+                if best:
+                    bar.set_postfix(best=f"{max(best):.3f}", refresh=False)
+        evaluate(n_updates * rollout)
+    finally:
+        bar.close()
+    train_time = max(time.perf_counter() - learn_start - eval_time, 1e-9)
+    final = _policies(states, lanes, rescale)
+    results = []
+    for lane, final_policy in zip(lanes, final, strict=True):
+        results.append(
+            _write_run(
+                lane,
+                final_policy=final_policy,
+                config=config,
+                spec=spec,
+                task=task,
+                timesteps=n_updates * rollout,
+                train_time=train_time,
+                started=started,
+                started_at=started_at,
+                sim_padding={k: int(v) for k, v in trainer.sim.padding._asdict().items()},
+            )
+        )
+    return results
+
+
+def _record_rollout(lanes: list[_Lane], stats: Any, *, first_timestep: int, n_envs: int) -> None:
+    """Adds one rollout's finished episodes, instabilities and divergences to each lane's record."""
+    done = np.asarray(stats.episode_done)  # (lanes, n_steps, n_envs)
+    for i, lane in enumerate(lanes):
+        if lane.error:
+            continue
+        finite = np.asarray(stats.finite[i])
+        if not finite.all():
+            step = int(np.argwhere(~finite)[0][0])
+            lane.error = f"{_DIVERGED} (at timestep {first_timestep + (step + 1) * n_envs})"
+            continue
+        record = lane.record
+        record.unstable_count += int(np.asarray(stats.unstable[i]).sum())
+        for step, env in np.argwhere(done[i]):
+            record.episodes.append(
+                (
+                    first_timestep + (int(step) + 1) * n_envs,
+                    float(stats.episode_return[i][step, env]),
+                    int(stats.episode_length[i][step, env]),
+                    bool(stats.unstable[i][step, env]),
+                )
+            )
+
+
+def _write_run(
+    lane: _Lane,
+    *,
+    final_policy: PortablePolicy,
+    config: TrainConfig,
+    spec: ControllerSpec,
+    task: str,
+    timesteps: int,
+    train_time: float,
+    started: float,
+    started_at: str,
+    sim_padding: dict[str, int],
+) -> RunResult:
+    run, record = lane.run, lane.record
+    out_dir = Path(run.out_dir)
+    obs_dim, act_dim = lane.obs_dim, lane.act_dim
+    if final_policy.flops != flops(obs_dim, act_dim, spec.hidden):
+        raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
+    status = "failed" if lane.error else "done"
+    versions = _versions()
+    for name in ("jax", "optax"):
+        versions[name] = metadata.version(name)
+    result = RunResult(
+        status=status,
+        error=lane.error,
+        task=task,
+        algo=config.algo,
+        preset=config.preset,
+        seed=run.seed,
+        eval_seed=lane.eval_seed,
+        body=run.body.to_json(),
+        body_text=run.body.text,
+        body_key=run.body.key,
+        controller=spec.name,
+        hidden=list(spec.hidden),
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        flops=flops(obs_dim, act_dim, spec.hidden),
+        log2_flops=log2_flops(obs_dim, act_dim, spec.hidden),
+        flops_detailed=flops_detailed(obs_dim, act_dim, spec.hidden, squash_output=False),
+        fitness=record.best,
+        best_timestep=record.best_timestep,
+        final_return=record.evals[-1]["mean_return"] if status == "done" and record.evals else None,
+        timesteps=timesteps,
+        timesteps_requested=config.settings.timesteps,
+        wall_time_s=0.0,
+        train_time_s=train_time,
+        env_steps_per_s=timesteps / train_time,
+        unstable_count=record.unstable_count,
+        eval_unstable_count=record.eval_unstable_count,
+        train_episodes=len(record.episodes),
+        evals=[(e["timestep"], e["mean_return"]) for e in record.evals],
+        hyperparameters={key: _jsonable(value) for key, value in config.hyperparameters.items()},
+        settings=dataclasses.asdict(config.settings),
+        versions=versions,
+        started_at=started_at,
+        run_dir=str(out_dir),
+        backend="fast",
+        sim_padding=sim_padding,
+    )
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    work_dir = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        if lane.best_policy is not None:
+            lane.best_policy.save(work_dir / PORTABLE_POLICY_FILES["best"])
+        if final_policy.finite:
+            final_policy.save(work_dir / PORTABLE_POLICY_FILES["final"])
+        result.finished_at = _now()
+        result.wall_time_s = time.perf_counter() - started
+        _write_outputs(work_dir, result, record)
+        if out_dir.exists():
+            out_dir.rmdir()  # empty, checked before training
+        os.replace(work_dir, out_dir)
+    except BaseException:
+        shutil.rmtree(work_dir, ignore_errors=True)
+        raise
+    return result
