@@ -180,7 +180,7 @@ def test_evaluate_text_says_trained_on_and_evaluated_in(runs, capsys) -> None:
     assert capsys.readouterr().out.splitlines() == [
         f"episode 1: return {mean:.6g}",
         f"mean return {mean:.6g} over 1 episode(s) of the best policy; run.json fitness {fitness:.6g} "
-        f"(trained on fast; evaluated in evogym: {mean / fitness:.3g} of it)",
+        f"(trained on fast; evaluated in evogym: keeps {100 * mean / fitness:.1f}% of it)",
     ]
 
 
@@ -201,7 +201,7 @@ def test_an_sb3_run_evaluates_in_the_fast_simulator(runs, capsys) -> None:
     [
         (0.5, 0.5, "evogym", "0.5 (equal exactly)", 1.0),
         (0.25, 0.5, "evogym", "0.5 (differs by -0.25)", 0.5),
-        (0.25, 0.5, "fast", "0.5 (trained on evogym; evaluated in fast: 0.5 of it)", 0.5),
+        (0.25, 0.5, "fast", "0.5 (trained on evogym; evaluated in fast: keeps 50.0% of it)", 0.5),
         (-0.25, -0.5, "fast", "-0.5 (trained on evogym; evaluated in fast: differs by 0.25)", None),
         (0.25, 0.0, "fast", "0 (trained on evogym; evaluated in fast: differs by 0.25)", None),
         (0.25, None, "fast", "none", None),

@@ -85,7 +85,7 @@ def comparison(mean: float, recorded: float | None, *, backend: str, trained: st
         return "none"
     if backend != trained:
         ratio = transfer_ratio(mean, recorded)
-        kept = f"{ratio:.3g} of it" if ratio is not None else f"differs by {mean - recorded:.3g}"
+        kept = f"keeps {100 * ratio:.1f}% of it" if ratio is not None else f"differs by {mean - recorded:.3g}"
         return f"{recorded:.6g} (trained on {trained}; evaluated in {backend}: {kept})"
     if mean == recorded:
         return f"{recorded:.6g} (equal exactly)"

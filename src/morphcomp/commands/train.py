@@ -1,4 +1,8 @@
-"""``morphcomp train --task T --body B --out RUN_DIR ...``: train one controller and write its run folder."""
+"""``morphcomp train --task T --body B --out RUN_DIR [--backend evogym|fast] ...``: train one controller.
+
+The run folder is the same for both backends except the policy files (SB3 ``.zip`` or portable
+``.npz``); ``morphcomp evaluate --backend evogym`` replays a fast-trained policy in real EvoGym.
+"""
 
 from __future__ import annotations
 
@@ -25,6 +29,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="override a hyperparameter or run setting, e.g. --set batch_size=32 (repeatable)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("evogym", "fast"),
+        default="evogym",
+        help="evogym: Stable-Baselines3 on real EvoGym (default); fast: the JAX PPO on morphcomp.sim",
+    )
+    parser.add_argument(
+        "--n-envs", type=int, default=1, help="environments per run, fast backend only (default 1, as SB3's)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(run=run)
@@ -56,19 +69,32 @@ def run(args: argparse.Namespace) -> int:
         if not float(args.timesteps).is_integer() or args.timesteps < 1:
             raise MorphcompError(f"--timesteps needs a positive whole number, got {args.timesteps:g}")
         timesteps = int(args.timesteps)
-    result = train(
-        body=Body.parse(args.body),
-        task=args.task,
-        out_dir=Path(args.out),
-        algo=args.algo,
-        preset=args.preset,
-        hidden=parse_hidden(args.hidden),
-        timesteps=timesteps,
-        seed=args.seed,
-        overrides=parse_overrides(args.overrides),
-        progress=not args.no_progress,
+    common = {
+        "task": args.task,
+        "algo": args.algo,
+        "preset": args.preset,
+        "hidden": parse_hidden(args.hidden),
+        "timesteps": timesteps,
+        "overrides": parse_overrides(args.overrides),
+        "progress": not args.no_progress,
+    }
+    body = Body.parse(args.body)
+    if args.backend == "fast":
+        from morphcomp.control.fast_training import FastRun, train_fast
+
+        if args.n_envs < 1:
+            raise MorphcompError(f"--n-envs needs a positive number, got {args.n_envs}")
+        (result,) = train_fast(
+            runs=[FastRun(body=body, seed=args.seed, out_dir=Path(args.out))], n_envs=args.n_envs, **common
+        )
+    else:
+        if args.n_envs != 1:
+            raise MorphcompError("--n-envs is for --backend fast; the EvoGym backend trains on 1 env")
+        result = train(body=body, out_dir=Path(args.out), seed=args.seed, **common)
+    head = (
+        f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed} "
+        f"({result.backend} backend)"
     )
-    head = f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed}"
     fitness = "none" if result.fitness is None else f"{result.fitness:.6g} (at step {result.best_timestep})"
     final = "none" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{result.status}  {head}: fitness {fitness}, final return {final}")

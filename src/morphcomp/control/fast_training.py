@@ -272,6 +272,8 @@ def _train_lanes(
     rollout = trainer.config.rollout_size
     n_envs = trainer.config.n_envs
     states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    # Compiled ahead, so that the training rate excludes XLA's compilation (tens of seconds).
+    update = trainer.update.lower(states).compile()
     eval_time = 0.0
 
     def evaluate(timestep: int) -> None:
@@ -316,15 +318,13 @@ def _train_lanes(
     next_eval = settings.eval_interval
     learn_start = time.perf_counter()
     try:
-        for update in range(1, n_updates + 1):
-            states, stats, _ = trainer.update(states)
-            _record_rollout(
-                lanes, jax.device_get(stats), first_timestep=(update - 1) * rollout, n_envs=n_envs
-            )
-            timestep = update * rollout
+        for done_updates in range(1, n_updates + 1):
+            states, stats, _ = update(states)
+            timestep = done_updates * rollout
+            _record_rollout(lanes, jax.device_get(stats), first_timestep=timestep - rollout, n_envs=n_envs)
             bar.update(rollout * len(lanes))
             # As on the SB3 path: an evaluation is due at a rollout's start, and one is made at the end.
-            if update < n_updates and next_eval <= timestep:
+            if done_updates < n_updates and next_eval <= timestep:
                 evaluate(timestep)
                 while next_eval <= timestep:
                     next_eval += settings.eval_interval

@@ -1,0 +1,158 @@
+"""Transfer of fast-trained controllers to real EvoGym (issue 8's recorded experiment).
+
+MAP-Elites bodies (the default archive, spread over the composite complexity) on Walker-v0, preset
+sane, several seeds each, trained twice: by the JAX PPO on the batched simulator (one batch, every
+run a lane) and by Stable-Baselines3 on real EvoGym (one process per run, ``--workers`` at once).
+Each fast-trained best policy is then re-evaluated in EvoGym. Printed per run and summarised:
+
+- ``keep``: EvoGym return of the fast-trained policy / its fast-sim fitness (target >= 0.8);
+- the mean over bodies of the fast-trained policies' EvoGym returns against the mean of the
+  EvoGym-trained fitness values (target: within 10 %).
+
+    .venv/bin/python benchmarks/transfer.py [--bodies 8] [--seeds 3] [--timesteps 2e5] [--out DIR]
+
+Everything is written under ``--out`` (run folders and ``transfer.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from morphcomp.body import Body
+from morphcomp.control import train
+from morphcomp.control.evaluation import evaluate_run
+from morphcomp.control.fast_training import FastRun, train_fast
+from morphcomp.map_elites import MapElitesConfig, run_map_elites
+from morphcomp.metrics import compute_metrics
+from morphcomp.study import StudyBody, spread_subset
+
+TASK = "Walker-v0"
+
+
+def _train_evogym(job: tuple[list[list[int]], int, str, int, tuple[int, ...]]) -> dict:
+    grid, seed, out, timesteps, hidden = job
+    result = train(
+        body=Body.from_grid(grid),
+        task=TASK,
+        out_dir=Path(out),
+        preset="sane",
+        hidden=hidden,
+        timesteps=timesteps,
+        seed=seed,
+        progress=False,
+    )
+    return {"fitness": result.fitness, "status": result.status, "steps_per_s": result.env_steps_per_s}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--bodies", type=int, default=8)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--timesteps", type=float, default=2e5)
+    parser.add_argument("--hidden", default="64,64")
+    parser.add_argument("--workers", type=int, default=2, help="EvoGym training processes at once")
+    parser.add_argument("--out", default="benchmarks/out/transfer")
+    args = parser.parse_args()
+    timesteps = int(args.timesteps)
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=False)
+
+    archive = run_map_elites(MapElitesConfig(), progress=False)
+    elites = [StudyBody(elite.body, tuple(elite.cell)) for elite in archive.elites]
+    elites.sort(key=lambda b: (compute_metrics(b.body).composite, b.cell))
+    bodies = [b.body for b in spread_subset(elites, args.bodies)]
+    seeds = list(range(args.seeds))
+    print(
+        f"{len(bodies)} bodies x {len(seeds)} seeds, {TASK}, preset sane, {args.hidden}, {timesteps:,} steps"
+    )
+
+    start = time.perf_counter()
+    fast = train_fast(
+        runs=[
+            FastRun(body=body, seed=seed, out_dir=out / "fast" / f"b{i}-s{seed}")
+            for i, body in enumerate(bodies)
+            for seed in seeds
+        ],
+        task=TASK,
+        preset="sane",
+        hidden=hidden,
+        timesteps=timesteps,
+    )
+    fast_wall = time.perf_counter() - start
+    print(f"fast backend: {len(fast)} runs in {fast_wall:.0f} s")
+
+    jobs = [
+        (body.grid.tolist(), seed, str(out / "evogym" / f"b{i}-s{seed}"), timesteps, hidden)
+        for i, body in enumerate(bodies)
+        for seed in seeds
+    ]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        evogym = list(pool.map(_train_evogym, jobs))
+    evogym_wall = time.perf_counter() - start
+    print(f"EvoGym (SB3): {len(evogym)} runs in {evogym_wall:.0f} s with {args.workers} processes")
+
+    rows = []
+    for k, result in enumerate(fast):
+        transferred = evaluate_run(Path(result.run_dir), simulator="evogym")[0]
+        rows.append(
+            {
+                "body": result.body_text,
+                "seed": result.seed,
+                "fast_fitness": result.fitness,
+                "fast_in_evogym": transferred,
+                "keep": transferred / result.fitness if result.fitness and result.fitness > 0 else None,
+                "evogym_fitness": evogym[k]["fitness"],
+            }
+        )
+    print(f"{'body':<30} seed  fast fit  fast→EvoGym   keep  EvoGym-trained")
+    for row in rows:
+        keep = "   n/a" if row["keep"] is None else f"{row['keep']:6.3f}"
+        print(
+            f"{row['body']:<30} {row['seed']:>4} {row['fast_fitness']:9.4f} {row['fast_in_evogym']:12.4f} "
+            f"{keep} {row['evogym_fitness']:14.4f}"
+        )
+    per_body_fast = [
+        statistics.mean(r["fast_in_evogym"] for r in rows if r["body"] == b.text) for b in bodies
+    ]
+    per_body_evogym = [
+        statistics.mean(r["evogym_fitness"] for r in rows if r["body"] == b.text) for b in bodies
+    ]
+    mean_fast, mean_evogym = statistics.mean(per_body_fast), statistics.mean(per_body_evogym)
+    keeps = [r["keep"] for r in rows if r["keep"] is not None]
+    summary = {
+        "bodies": len(bodies),
+        "seeds": len(seeds),
+        "timesteps": timesteps,
+        "hidden": list(hidden),
+        "mean_fast_trained_in_evogym": mean_fast,
+        "mean_evogym_trained": mean_evogym,
+        "relative_difference": (mean_fast - mean_evogym) / abs(mean_evogym),
+        "min_keep": min(keeps) if keeps else None,
+        "runs_keeping_80_percent": sum(k >= 0.8 for k in keeps),
+        "runs_with_positive_fast_fitness": len(keeps),
+        "fast_wall_s": fast_wall,
+        "evogym_wall_s": evogym_wall,
+    }
+    print(
+        f"mean over bodies: fast-trained in EvoGym {mean_fast:.4f}, EvoGym-trained {mean_evogym:.4f} "
+        f"({100 * summary['relative_difference']:+.1f} %; target within ±10 %)"
+    )
+    print(
+        f"keep >= 0.8: {summary['runs_keeping_80_percent']} of {len(keeps)} runs with a positive fast "
+        f"fitness (min {summary['min_keep']})"
+    )
+    (out / "transfer.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
