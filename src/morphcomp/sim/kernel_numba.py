@@ -172,6 +172,12 @@ def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, cor
             forces[eb, 1] += -weight * (fry / 2)
 
 
+@njit(cache=True, inline="always")
+def _apart(ilo_x, ilo_y, ihi_x, ihi_y, jlo_x, jlo_y, jhi_x, jhi_y):
+    """True when closed boxes i and j do not overlap (scalars: array arguments cost refcount updates)."""
+    return ilo_x > jhi_x or ilo_y > jhi_y or ihi_x < jlo_x or ihi_y < jlo_y
+
+
 @njit(cache=True)
 def _collisions(n_p, n_v, vox_surface, pts, vel, forces, glo, ghi, ga, gb, gsurf, gvp, gve, columns,
                 first_column, corner_sides):  # fmt: skip
@@ -220,11 +226,8 @@ def _collisions(n_p, n_v, vox_surface, pts, vel, forces, glo, ghi, ga, gb, gsurf
                     if j < 0:
                         continue
                     j += n_v
-                if (
-                    glo[i, 0] > ghi[j, 0]
-                    or glo[i, 1] > ghi[j, 1]
-                    or ghi[i, 0] < glo[j, 0]
-                    or ghi[i, 1] < glo[j, 1]
+                if _apart(
+                    glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0], ghi[j, 1]
                 ):
                     continue
                 main, ref = (j, i) if stage == 2 else (i, j)
@@ -258,12 +261,7 @@ def _unstable(glo, ghi, n_v, vox_surface, vox_xy):
         for j in range(n_v):
             if not vox_surface[j]:
                 continue
-            if (
-                glo[i, 0] > ghi[j, 0]
-                or glo[i, 1] > ghi[j, 1]
-                or ghi[i, 0] < glo[j, 0]
-                or ghi[i, 1] < glo[j, 1]
-            ):
+            if _apart(glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0], ghi[j, 1]):
                 continue
             if abs(vox_xy[i, 0] - vox_xy[j, 0]) < 1.001 and abs(vox_xy[i, 1] - vox_xy[j, 1]) < 1.001:
                 continue
