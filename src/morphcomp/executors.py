@@ -67,6 +67,26 @@ class RunOutcome:
     error: str | None
 
 
+@dataclass(frozen=True, kw_only=True)
+class BatchTask:
+    """Runs the fast backend trains together: one task, algorithm, preset, architecture, budget.
+
+    An executor treats a batch as one task (one process, or one Ray task): ``run_key`` is the
+    batch's id, and its worker returns a :class:`BatchOutcome`.
+    """
+
+    run_key: str
+    runs: tuple[RunTask, ...]
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What a batch's worker returns: one :class:`RunOutcome` per run of the batch."""
+
+    run_key: str
+    outcomes: tuple[RunOutcome, ...]
+
+
 Worker = Callable[[RunTask], RunOutcome]
 WORKER_LOG = "worker.log"
 
@@ -132,6 +152,48 @@ def execute_run(task: RunTask) -> RunOutcome:
         artefacts = pack_run_dir(run_dir) if run_dir.exists() else b""
         error = payload.get("error") if payload.get("status") != "done" else None
         return RunOutcome(task.run_key, payload, artefacts, error)
+
+
+def execute_batch(batch: BatchTask) -> BatchOutcome:
+    """Trains a batch's runs at once on the fast backend and packs each run's folder; the batch's
+    output goes to every run's ``worker.log``. Never raises: a failure fails every run of the batch
+    with its reason."""
+    from morphcomp.body import Body
+    from morphcomp.control.fast_training import FastRun, train_fast
+    from morphcomp.store import pack_run_dir
+
+    first = batch.runs[0]
+    with tempfile.TemporaryDirectory(prefix=f"morphcomp-{batch.run_key[:24]}-") as tmp:
+        log_path = Path(tmp) / WORKER_LOG
+        runs = [
+            FastRun(body=Body.from_grid(task.grid), seed=task.seed, out_dir=Path(tmp) / task.run_key)
+            for task in batch.runs
+        ]
+        try:
+            with _output_to(log_path):
+                results = train_fast(
+                    runs=runs,
+                    task=first.task,
+                    algo=first.algo,
+                    preset=first.preset,
+                    hidden=first.hidden,
+                    timesteps=first.timesteps,
+                    overrides=first.overrides,
+                    progress=False,
+                )
+        except Exception as err:  # the batch's failure must not stop the study; the reason is kept
+            last = traceback.extract_tb(err.__traceback__)[-1]
+            error = f"{type(err).__name__}: {err} at {Path(last.filename).name}:{last.lineno}"
+            return BatchOutcome(
+                batch.run_key, tuple(RunOutcome(t.run_key, None, b"", error) for t in batch.runs)
+            )
+        outcomes = []
+        for task, run, result in zip(batch.runs, runs, results, strict=True):
+            payload = result.to_json()
+            shutil.copyfile(log_path, run.out_dir / WORKER_LOG)
+            error = payload.get("error") if payload.get("status") != "done" else None
+            outcomes.append(RunOutcome(task.run_key, payload, pack_run_dir(run.out_dir), error))
+        return BatchOutcome(batch.run_key, tuple(outcomes))
 
 
 def _die_with_parent() -> None:

@@ -33,6 +33,7 @@ The executor section says how to run, not what to run, so it is not part of the 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -45,11 +46,22 @@ from typing import Any, Literal
 from morphcomp import __version__
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.executors import LocalExecutor, RayExecutor, RunOutcome, RunTask, Worker, execute_run
+from morphcomp.executors import (
+    BatchOutcome,
+    BatchTask,
+    LocalExecutor,
+    RayExecutor,
+    RunOutcome,
+    RunTask,
+    Worker,
+    execute_batch,
+    execute_run,
+)
 from morphcomp.fileio import atomic_write_bytes
 from morphcomp.metrics import compute_metrics
 from morphcomp.store import StudyStore, load_dataset
 
+BACKENDS = ("evogym", "fast")
 ExecutorKind = Literal["local", "ray"]
 EXECUTOR_KINDS: tuple[ExecutorKind, ...] = ("local", "ray")
 TOP_LEVEL_KEYS = {
@@ -324,10 +336,24 @@ def _check_training_fields(spec: StudySpec) -> None:
         resolve_config(spec.algo, spec.preset, timesteps=spec.timesteps, overrides=spec.overrides)
     except MorphcompError as err:
         raise SpecError(f"training options: {err}") from None
-    if spec.backend != "evogym":
-        raise SpecError(
-            f'field "backend" must be "evogym" (the fast backend is not built yet), got {spec.backend!r}'
-        )
+    if spec.backend not in BACKENDS:
+        raise SpecError(f'field "backend" must be one of {list(BACKENDS)}, got {spec.backend!r}')
+    if spec.backend == "fast":
+        from morphcomp.control.ppo_jax import PPOConfig
+        from morphcomp.sim.tasks import TASKS as FAST_TASKS
+
+        missing = [task for task in spec.tasks if task not in FAST_TASKS]
+        if missing:
+            raise SpecError(
+                f'field "tasks": the fast backend has no {", ".join(missing)} (it has {", ".join(FAST_TASKS)}); '
+                'use backend = "evogym"'
+            )
+        config = resolve_config(spec.algo, spec.preset, timesteps=spec.timesteps, overrides=spec.overrides)
+        try:
+            for hidden in spec.controllers:
+                PPOConfig.from_train_config(config, hidden=hidden)
+        except MorphcompError as err:
+            raise SpecError(f'backend "fast": {err}') from None
 
 
 # --- running a study ------------------------------------------------------------------------
@@ -434,6 +460,19 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
     return store
 
 
+def batch_runs(tasks: list[RunTask]) -> list[BatchTask]:
+    """The fast backend's batches: one per task and architecture, every body and seed a lane."""
+    groups: dict[tuple[str, tuple[int, ...]], list[RunTask]] = {}
+    for task in tasks:
+        groups.setdefault((task.task, task.hidden), []).append(task)
+    batches = []
+    for (task, hidden), runs in groups.items():
+        digest = hashlib.sha256("\n".join(r.run_key for r in runs).encode()).hexdigest()[:12]
+        key = f"batch-{task}-{runs[0].algo}-{controller_name(hidden)}-{len(runs)}runs-{digest}"
+        batches.append(BatchTask(run_key=key, runs=tuple(runs)))
+    return batches
+
+
 def make_executor(spec: ExecutorSpec, worker: Worker = execute_run) -> LocalExecutor | RayExecutor:
     """The executor an :class:`ExecutorSpec` names."""
     if spec.kind == "ray":
@@ -448,7 +487,7 @@ def run_study(
     *,
     executor: ExecutorSpec | None = None,
     progress: bool = True,
-    worker: Worker = execute_run,
+    worker: Worker | None = None,
 ) -> dict[str, int]:
     """Runs (or resumes) a study until every run is done or out of attempts; returns status counts.
 
@@ -458,11 +497,19 @@ def run_study(
         study_dir: the study folder; an existing one resumes if its spec is the same.
         executor: how to run; default the spec's own executor section.
         progress: show a progress bar of runs.
-        worker: the function each worker runs (tests substitute one that crashes).
+        worker: the function each worker runs (tests substitute one that crashes); default
+            :func:`~morphcomp.executors.execute_run`, or :func:`~morphcomp.executors.execute_batch`
+            for the fast backend, whose unit of work is a batch (:func:`batch_runs`).
     """
     from tqdm import tqdm
 
     executor = executor or spec.executor
+    fast = spec.backend == "fast"
+    if worker is None:
+        worker = execute_batch if fast else execute_run
+    if fast and executor.kind == "local" and executor.workers is None:
+        # A batch already uses every core (the simulator's kernel runs its robots in parallel).
+        executor = dataclasses.replace(executor, workers=1)
     study_dir = Path(study_dir)
     with open_study(spec, spec_text, study_dir, progress=progress) as store:
         store.recover_interrupted()
@@ -496,12 +543,30 @@ def run_study(
                 bar.write(f"run {outcome.run_key} failed: {outcome.error}")
             bar.set_postfix_str(_postfix(store), refresh=True)
 
+        def on_batch_start(batch: BatchTask) -> None:
+            for task in batch.runs:
+                on_start(task)
+
+        def on_batch_outcome(outcome: BatchOutcome | RunOutcome) -> None:
+            if isinstance(outcome, BatchOutcome):
+                for run in outcome.outcomes:
+                    on_outcome(run)
+                return
+            for task in batches[outcome.run_key].runs:  # the batch's process died: every run fails
+                on_outcome(RunOutcome(task.run_key, None, b"", outcome.error))
+
         try:
             while True:
                 todo = [by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts)]
                 if not todo:
                     break
-                make_executor(executor, worker).run(todo, on_start=on_start, on_outcome=on_outcome)
+                if fast:
+                    batches = {batch.run_key: batch for batch in batch_runs(todo)}
+                    make_executor(executor, worker).run(
+                        list(batches.values()), on_start=on_batch_start, on_outcome=on_batch_outcome
+                    )
+                else:
+                    make_executor(executor, worker).run(todo, on_start=on_start, on_outcome=on_outcome)
         finally:
             bar.close()
         return store.counts()
