@@ -59,6 +59,26 @@ def _sb3_rate(job: tuple[list[list[int]], str, str, int, tuple[int, ...]]) -> fl
     return result.env_steps_per_s
 
 
+def _fast_simulator_rate(bodies: list[Body], steps: int) -> float:
+    """The fast backend's bound: the batched simulator alone, random actions, one step per call."""
+    import jax
+    import jax.numpy as jnp
+
+    from morphcomp.sim.env import BatchedTask
+
+    sim = BatchedTask.build(TASK, [b.grid for b in bodies])
+    state, _ = jax.jit(jax.vmap(sim.reset))(jax.random.split(jax.random.key(0), len(bodies)), sim.params)
+    step = jax.jit(jax.vmap(sim.step))
+    actions = np.random.default_rng(0).uniform(0.6, 1.6, (steps, len(bodies), sim.padding.actuators))
+    state = step(state, jnp.asarray(actions[0]))[0]  # compiles
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    for action in actions:
+        state = step(state, jnp.asarray(action))[0]
+    jax.block_until_ready(state)
+    return steps * len(bodies) / (time.perf_counter() - start)
+
+
 def fast_against_sb3(args: argparse.Namespace) -> None:
     """Aggregate training env-steps/s: the fast backend's batch against SB3 on every core."""
     from morphcomp.control.fast_training import FastRun, train_fast
@@ -92,6 +112,7 @@ def fast_against_sb3(args: argparse.Namespace) -> None:
         )
         wall = time.perf_counter() - start
     fast = sum(r.timesteps for r in results) / results[0].train_time_s
+    bound = _fast_simulator_rate(bodies, steps=256)
     paper_scale = 81 * 3 * 1_000_000
     print(
         f"{TASK}, preset {args.preset}, {args.hidden}; {cores} cores; "
@@ -102,6 +123,7 @@ def fast_against_sb3(args: argparse.Namespace) -> None:
     for name, rate in (
         (f"SB3 on EvoGym, {cores} processes (baseline)", sb3),
         (f"fast, {len(bodies)} lanes", fast),
+        (f"fast simulator alone, {len(bodies)} robots", bound),
     ):
         print(f"{name:<40} {rate:>12.0f} {rate / sb3:>7.2f} {paper_scale / rate / 3600:>16.1f} h")
     print(

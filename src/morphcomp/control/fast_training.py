@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from importlib import metadata
@@ -37,16 +35,18 @@ from morphcomp.body import Body
 from morphcomp.control.evaluation import EVAL_SEED_OFFSET, PORTABLE_POLICY_FILES, Episode
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.presets import TrainConfig, resolve_config
-from morphcomp.control.spec import ControllerSpec, flops, flops_detailed, log2_flops
-from morphcomp.control.training import (
-    RunResult,
-    _check_out_dir,
-    _jsonable,
-    _now,
-    _Record,
-    _versions,
-    _write_outputs,
+from morphcomp.control.run_outputs import (
+    RunRecord,
+    check_out_dir,
+    jsonable,
+    new_work_dir,
+    package_versions,
+    publish_run_folder,
+    utc_now,
+    write_run_outputs,
 )
+from morphcomp.control.spec import ControllerSpec, flops, flops_detailed, log2_flops
+from morphcomp.control.training import RunResult
 from morphcomp.errors import MorphcompError
 
 _DIVERGED = "non-finite observation or reward: the simulation diverged"
@@ -69,7 +69,7 @@ class _Lane:
     eval_seed: int
     obs_dim: int
     act_dim: int
-    record: _Record = dataclasses.field(default_factory=_Record)
+    record: RunRecord = dataclasses.field(default_factory=RunRecord)
     best_policy: PortablePolicy | None = None
     error: str | None = None
 
@@ -85,7 +85,7 @@ def _check_runs(runs: list[FastRun]) -> None:
             raise MorphcompError(f"train_fast needs morphcomp Bodies, got {type(run.body).__name__}")
         if isinstance(run.seed, bool) or not isinstance(run.seed, int) or not 0 <= run.seed < 2**32:
             raise MorphcompError(f"seed must be a non-negative integer below 2**32, got {run.seed!r}")
-        _check_out_dir(Path(run.out_dir))
+        check_out_dir(Path(run.out_dir))
 
 
 def portable_policy(params: Any, lane: int, *, obs_dim: int, act_dim: int, rescale: bool) -> PortablePolicy:
@@ -187,7 +187,7 @@ def train_fast(
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
     from morphcomp.tasks import resolve_task
 
-    started, started_at = time.perf_counter(), _now()
+    started, started_at = time.perf_counter(), utc_now()
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
     if task not in FAST_TASKS:
@@ -398,7 +398,7 @@ def _write_run(
     if final_policy.flops != flops(obs_dim, act_dim, spec.hidden):
         raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
     status = "failed" if lane.error else "done"
-    versions = _versions()
+    versions = package_versions()
     for name in ("jax", "optax"):
         versions[name] = metadata.version(name)
     result = RunResult(
@@ -431,7 +431,7 @@ def _write_run(
         eval_unstable_count=record.eval_unstable_count,
         train_episodes=len(record.episodes),
         evals=[(e["timestep"], e["mean_return"]) for e in record.evals],
-        hyperparameters={key: _jsonable(value) for key, value in config.hyperparameters.items()},
+        hyperparameters={key: jsonable(value) for key, value in config.hyperparameters.items()},
         settings=dataclasses.asdict(config.settings),
         versions=versions,
         started_at=started_at,
@@ -439,19 +439,16 @@ def _write_run(
         backend="fast",
         sim_padding=sim_padding,
     )
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work_dir = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    work_dir = new_work_dir(out_dir)
     try:
         if lane.best_policy is not None:
             lane.best_policy.save(work_dir / PORTABLE_POLICY_FILES["best"])
         if final_policy.finite:
             final_policy.save(work_dir / PORTABLE_POLICY_FILES["final"])
-        result.finished_at = _now()
+        result.finished_at = utc_now()
         result.wall_time_s = time.perf_counter() - started
-        _write_outputs(work_dir, result, record)
-        if out_dir.exists():
-            out_dir.rmdir()  # empty, checked before training
-        os.replace(work_dir, out_dir)
+        write_run_outputs(work_dir, result, record)
+        publish_run_folder(work_dir, out_dir)
     except BaseException:
         shutil.rmtree(work_dir, ignore_errors=True)
         raise

@@ -18,20 +18,12 @@ the run with status ``failed`` and a reason; the outputs up to that point are st
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import math
-import os
-import platform
 import random
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +31,21 @@ from morphcomp.body import Body
 from morphcomp.control.evaluation import (
     EVAL_SEED_OFFSET,
     POLICY_FILES,
-    RUN_JSON,
     NonFiniteObservation,
     build_env,
     evaluate_policy,
 )
 from morphcomp.control.presets import TrainConfig, algo_class, resolve_config
+from morphcomp.control.run_outputs import (
+    RunRecord,
+    check_out_dir,
+    jsonable,
+    new_work_dir,
+    package_versions,
+    publish_run_folder,
+    utc_now,
+    write_run_outputs,
+)
 from morphcomp.control.spec import (
     ControllerSpec,
     actor_network,
@@ -54,9 +55,6 @@ from morphcomp.control.spec import (
     module_flops,
 )
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text
-
-_VERSIONED = ("morphcomp", "evogym", "stable-baselines3", "torch", "gymnasium", "numpy")
 
 
 @dataclass(kw_only=True)
@@ -160,35 +158,8 @@ class RunResult:
         return cls(**values)
 
 
-def _versions() -> dict[str, str]:
-    versions = {"python": platform.python_version()}
-    for name in _VERSIONED:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
-
-
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
-@dataclass
-class _Record:
-    """What the training callback collects."""
-
-    evals: list[dict[str, Any]] = field(default_factory=list)
-    episodes: list[tuple[int, float, int, bool]] = field(default_factory=list)
-    best: float | None = None
-    best_timestep: int | None = None
-    eval_time_s: float = 0.0
-    unstable_count: int = 0
-    eval_unstable_count: int = 0
-
-
 def _make_callback(
-    *, eval_env: Any, config: TrainConfig, eval_seed: int, work_dir: Path, record: _Record, progress: bool
+    *, eval_env: Any, config: TrainConfig, eval_seed: int, work_dir: Path, record: RunRecord, progress: bool
 ):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
@@ -300,89 +271,6 @@ def _build_model(config: TrainConfig, spec: ControllerSpec, env: Any, seed: int,
         raise MorphcompError(f"invalid {config.algo} hyperparameters {kwargs}: {err}") from None
 
 
-def _check_out_dir(out_dir: Path) -> None:
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise MorphcompError(f"{out_dir} already exists and is not empty: remove it or choose another --out")
-
-
-def _write_csv(path: Path, header: list[str], rows: list[list[Any]]) -> None:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
-    atomic_write_text(path, buffer.getvalue())
-
-
-def _floats(values: list[float]) -> str:
-    # repr keeps every digit, so a re-evaluation can be compared exactly.
-    return ";".join(repr(float(value)) for value in values)
-
-
-def _learning_curve(path: Path, record: _Record, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from morphcomp.plots import save_figure
-
-    figure, axes = plt.subplots(figsize=(7, 4))
-    if record.episodes:
-        axes.plot(
-            [e[0] for e in record.episodes],
-            [e[1] for e in record.episodes],
-            ".",
-            color="0.7",
-            markersize=5,
-            label="training episode return",
-        )
-    if record.evals:
-        axes.plot(
-            [e["timestep"] for e in record.evals],
-            [e["mean_return"] for e in record.evals],
-            "o-",
-            color="tab:blue",
-            label="evaluation (deterministic)",
-        )
-        axes.plot(
-            [record.best_timestep], [record.best], "*", color="tab:red", markersize=14, label="best = fitness"
-        )
-    axes.set_xlabel("env steps")
-    axes.set_ylabel("episode return")
-    axes.set_title(title, fontsize=9)
-    axes.grid(alpha=0.3)
-    if record.episodes or record.evals:
-        axes.legend(fontsize=8)
-    save_figure(figure, path, formats=("png",))
-    plt.close(figure)
-
-
-def _write_outputs(work_dir: Path, result: RunResult, record: _Record) -> None:
-    _write_csv(
-        work_dir / "evals.csv",
-        ["timestep", "mean_return", "returns", "lengths", "unstable_episodes"],
-        [
-            [
-                e["timestep"],
-                repr(e["mean_return"]),
-                _floats(e["returns"]),
-                ";".join(map(str, e["lengths"])),
-                e["unstable"],
-            ]
-            for e in record.evals
-        ],
-    )
-    _write_csv(
-        work_dir / "train_episodes.csv",
-        ["timestep", "return", "length", "unstable"],
-        [[t, repr(r), n, int(u)] for t, r, n, u in record.episodes],
-    )
-    title = f"{result.task}  {result.algo}/{result.preset}  {result.controller}  body {result.body_text}"
-    _learning_curve(work_dir / "learning_curve.png", record, title)
-    atomic_write_text(work_dir / "body.json", json.dumps(result.body) + "\n")
-    atomic_write_text(work_dir / RUN_JSON, json.dumps(result.to_json(), indent=2) + "\n")
-
-
 def train(
     *,
     body: Body,
@@ -418,14 +306,14 @@ def train(
     """
     from morphcomp.tasks import resolve_task
 
-    started, started_at = time.perf_counter(), _now()
+    started, started_at = time.perf_counter(), utc_now()
     if not isinstance(body, Body):
         raise MorphcompError(f"train needs a morphcomp Body, got {type(body).__name__}: use Body.parse")
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
     spec = ControllerSpec(hidden=tuple(hidden))
     out_dir = Path(out_dir)
-    _check_out_dir(out_dir)
+    check_out_dir(out_dir)
     # NumPy's legacy global seed (np.random.seed), which SB3 sets, takes 32 bits only.
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise MorphcompError(
@@ -449,8 +337,7 @@ def train(
     train_env = build_env(task, body, seed=seed, rescale_actions=rescale)
     eval_env = build_env(task, body, seed=eval_seed, rescale_actions=rescale)
     obs_dim, act_dim = int(train_env.observation_space.shape[0]), int(train_env.action_space.shape[0])
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work_dir = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    work_dir = new_work_dir(out_dir)
     try:
         vec_env = DummyVecEnv([lambda: Monitor(train_env)])
         model = _build_model(config, spec, vec_env, seed, act_dim)
@@ -461,7 +348,7 @@ def train(
                 f"actor has {counted} FLOPs, the formula says {flops(obs_dim, act_dim, spec.hidden)}"
             )
 
-        record = _Record()
+        record = RunRecord()
         callback = _make_callback(
             eval_env=eval_env,
             config=config,
@@ -520,18 +407,16 @@ def train(
             eval_unstable_count=record.eval_unstable_count,
             train_episodes=len(record.episodes),
             evals=[(e["timestep"], e["mean_return"]) for e in record.evals],
-            hyperparameters={key: _jsonable(value) for key, value in config.hyperparameters.items()},
+            hyperparameters={key: jsonable(value) for key, value in config.hyperparameters.items()},
             settings=dataclasses.asdict(config.settings),
-            versions=_versions(),
+            versions=package_versions(),
             started_at=started_at,
             run_dir=str(out_dir),
         )
-        result.finished_at = _now()
+        result.finished_at = utc_now()
         result.wall_time_s = time.perf_counter() - started
-        _write_outputs(work_dir, result, record)
-        if out_dir.exists():
-            out_dir.rmdir()  # empty, checked above; rename cannot replace a directory on every OS
-        os.replace(work_dir, out_dir)
+        write_run_outputs(work_dir, result, record)
+        publish_run_folder(work_dir, out_dir)
     except BaseException:
         shutil.rmtree(work_dir, ignore_errors=True)
         raise
@@ -540,11 +425,3 @@ def train(
         eval_env.close()
         torch.set_num_threads(threads)
     return result
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, bool | int | str) or value is None:
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else str(value)
-    return str(value)
