@@ -91,10 +91,9 @@ def run(args: argparse.Namespace) -> int:
         if args.n_envs != 1:
             raise MorphcompError("--n-envs is for --backend fast; the EvoGym backend trains on 1 env")
         result = train(body=body, out_dir=Path(args.out), seed=args.seed, **common)
-    head = (
-        f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed} "
-        f"({result.backend} backend)"
-    )
+    head = f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed}"
+    if result.backend == "fast":
+        head += " (fast backend)"
     fitness = "none" if result.fitness is None else f"{result.fitness:.6g} (at step {result.best_timestep})"
     final = "none" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{result.status}  {head}: fitness {fitness}, final return {final}")

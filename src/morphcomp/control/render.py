@@ -5,6 +5,10 @@ EvoGym renders with OpenGL through GLFW, which needs an X display even for off-s
 opens ``$DISPLAY`` with Xlib to check that it works; when it is unset or cannot be opened (a stale
 SSH forwarding, a display that has gone), it starts an Xvfb server for the duration of the rendering. EvoGym's viewer
 also sleeps to hold 50 renders per second; the throttle is switched off here.
+
+A run trained on the fast backend is drawn in EvoGym too (the fast simulator has no renderer), so
+the return the GIF reports is EvoGym's, which for a chaotic gait can differ from run.json's
+fitness, measured in the fast simulator.
 """
 
 from __future__ import annotations
