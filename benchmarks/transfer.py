@@ -9,7 +9,8 @@ Each fast-trained best policy is then re-evaluated in EvoGym. Printed per run an
 - the mean over bodies of the fast-trained policies' EvoGym returns against the mean of the
   EvoGym-trained fitness values (target: within 10 %).
 
-    .venv/bin/python benchmarks/transfer.py [--bodies 8] [--seeds 3] [--timesteps 2e5] [--out DIR]
+    .venv/bin/python benchmarks/transfer.py [--bodies 8] [--seeds 3] [--first-seed 0] [--timesteps 2e5] [--out DIR]
+    .venv/bin/python benchmarks/transfer.py --combine DIR [DIR ...]   # one summary over several runs
 
 Everything is written under ``--out`` (run folders and ``transfer.json``).
 """
@@ -56,11 +57,24 @@ def main() -> None:
     )
     parser.add_argument("--bodies", type=int, default=8)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed + 1, ...")
+    parser.add_argument(
+        "--combine", nargs="+", metavar="DIR", help="summarise earlier --out folders together"
+    )
     parser.add_argument("--timesteps", type=float, default=2e5)
     parser.add_argument("--hidden", default="64,64")
     parser.add_argument("--workers", type=int, default=2, help="EvoGym training processes at once")
     parser.add_argument("--out", default="benchmarks/out/transfer")
     args = parser.parse_args()
+    if args.combine:
+        summarise(
+            [
+                row
+                for folder in args.combine
+                for row in json.loads((Path(folder) / "transfer.json").read_text())["runs"]
+            ]
+        )
+        return
     timesteps = int(args.timesteps)
     hidden = tuple(int(h) for h in args.hidden.split(","))
     out = Path(args.out)
@@ -70,7 +84,7 @@ def main() -> None:
     elites = [StudyBody(elite.body, tuple(elite.cell)) for elite in archive.elites]
     elites.sort(key=lambda b: (compute_metrics(b.body).composite, b.cell))
     bodies = [b.body for b in spread_subset(elites, args.bodies)]
-    seeds = list(range(args.seeds))
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     print(
         f"{len(bodies)} bodies x {len(seeds)} seeds, {TASK}, preset sane, {args.hidden}, {timesteps:,} steps"
     )
@@ -114,6 +128,14 @@ def main() -> None:
                 "evogym_fitness": evogym[k]["fitness"],
             }
         )
+    (out / "transfer.json").write_text(
+        json.dumps({"fast_wall_s": fast_wall, "evogym_wall_s": evogym_wall, "runs": rows}, indent=2) + "\n"
+    )
+    summarise(rows)
+
+
+def summarise(rows: list[dict]) -> None:
+    """Prints every run and the two transfer criteria."""
     print(f"{'body':<30} seed  fast fit  fast→EvoGym   keep  EvoGym-trained")
     for row in rows:
         keep = "   n/a" if row["keep"] is None else f"{row['keep']:6.3f}"
@@ -121,37 +143,21 @@ def main() -> None:
             f"{row['body']:<30} {row['seed']:>4} {row['fast_fitness']:9.4f} {row['fast_in_evogym']:12.4f} "
             f"{keep} {row['evogym_fitness']:14.4f}"
         )
-    per_body_fast = [
-        statistics.mean(r["fast_in_evogym"] for r in rows if r["body"] == b.text) for b in bodies
-    ]
-    per_body_evogym = [
-        statistics.mean(r["evogym_fitness"] for r in rows if r["body"] == b.text) for b in bodies
-    ]
+    bodies = sorted({r["body"] for r in rows})
+    per_body_fast = [statistics.mean(r["fast_in_evogym"] for r in rows if r["body"] == b) for b in bodies]
+    per_body_evogym = [statistics.mean(r["evogym_fitness"] for r in rows if r["body"] == b) for b in bodies]
     mean_fast, mean_evogym = statistics.mean(per_body_fast), statistics.mean(per_body_evogym)
     keeps = [r["keep"] for r in rows if r["keep"] is not None]
-    summary = {
-        "bodies": len(bodies),
-        "seeds": len(seeds),
-        "timesteps": timesteps,
-        "hidden": list(hidden),
-        "mean_fast_trained_in_evogym": mean_fast,
-        "mean_evogym_trained": mean_evogym,
-        "relative_difference": (mean_fast - mean_evogym) / abs(mean_evogym),
-        "min_keep": min(keeps) if keeps else None,
-        "runs_keeping_80_percent": sum(k >= 0.8 for k in keeps),
-        "runs_with_positive_fast_fitness": len(keeps),
-        "fast_wall_s": fast_wall,
-        "evogym_wall_s": evogym_wall,
-    }
+    seeds = sorted({r["seed"] for r in rows})
     print(
-        f"mean over bodies: fast-trained in EvoGym {mean_fast:.4f}, EvoGym-trained {mean_evogym:.4f} "
-        f"({100 * summary['relative_difference']:+.1f} %; target within ±10 %)"
+        f"{len(bodies)} bodies x {len(seeds)} seeds; mean over bodies: fast-trained in EvoGym {mean_fast:.4f}, "
+        f"EvoGym-trained {mean_evogym:.4f} ({100 * (mean_fast - mean_evogym) / abs(mean_evogym):+.1f} %; "
+        "target within ±10 %)"
     )
     print(
-        f"keep >= 0.8: {summary['runs_keeping_80_percent']} of {len(keeps)} runs with a positive fast "
-        f"fitness (min {summary['min_keep']})"
+        f"keep >= 0.8: {sum(k >= 0.8 for k in keeps)} of {len(keeps)} runs with a positive fast fitness "
+        f"(min {min(keeps) if keeps else None})"
     )
-    (out / "transfer.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
