@@ -22,7 +22,8 @@ from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.study_workers import crash_batch_with_width_8
 
 BODIES = ("333/343", "34", "40404/43434")
-BUDGET = {"timesteps": 256, "overrides": {"eval_interval": 128}}
+# 4 rollouts of 128 steps; an interval that is not a multiple of them: evaluations at 256 and 512
+BUDGET = {"timesteps": 512, "overrides": {"eval_interval": 200}}
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +50,7 @@ def test_each_run_of_a_batch_writes_a_complete_run_folder(batch) -> None:
         assert (policy.obs_dim, policy.act_dim, policy.hidden) == (run["obs_dim"], run["act_dim"], (8, 8))
         assert run["flops"] == policy.flops == flops(run["obs_dim"], run["act_dim"], (8, 8))
         assert run["fitness"] == max(r for _, r in run["evals"])
-        assert run["timesteps"] == 256 and run["sim_padding"]["points"] >= (run["obs_dim"] - 2) // 2
+        assert run["timesteps"] == 512 and run["sim_padding"]["points"] >= (run["obs_dim"] - 2) // 2
 
 
 def test_seeds_give_different_controllers_of_the_same_body(batch) -> None:
@@ -61,7 +62,7 @@ def test_a_fast_run_reevaluates_to_its_fitness_exactly_and_transfers_to_evogym(b
     for result in batch:
         assert evaluate_run(Path(result.run_dir)) == [result.fitness]
         assert evaluate_run(Path(result.run_dir), which="final") == [result.final_return]
-    # A controller trained 256 steps barely moves its body: a slow, non-chaotic gait, on which the
+    # A controller trained 512 steps barely moves its body: a slow, non-chaotic gait, on which the
     # two simulators agree to ~1e-13 m (see tests/test_evaluation.py for the tolerance's reasoning).
     transferred = evaluate_run(Path(batch[0].run_dir), simulator="evogym")[0]
     assert abs(transferred - batch[0].fitness) <= 1e-9
@@ -72,7 +73,7 @@ def test_the_evaluation_schedule_is_the_sb3_paths(batch, tmp_path) -> None:
         body=Body.from_text(BODIES[0]), task="Walker-v0", out_dir=tmp_path / "sb3", preset="sane",
         hidden=(8, 8), progress=False, **BUDGET,
     )  # fmt: skip
-    assert [t for t, _ in batch[0].evals] == [t for t, _ in sb3.evals] == [128, 256]
+    assert [t for t, _ in batch[0].evals] == [t for t, _ in sb3.evals] == [256, 512]
 
 
 def test_bad_batches_are_refused_before_training(tmp_path) -> None:

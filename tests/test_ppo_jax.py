@@ -8,6 +8,8 @@ normalisation, the three loss terms, the gradient clip and Adam in one go.
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -28,6 +30,8 @@ from morphcomp.control.ppo_jax import (
     make_lane_functions,
     make_optimiser,
     make_train,
+    mlp,
+    to_env_action,
 )
 from morphcomp.control.presets import resolve_config
 from morphcomp.errors import MorphcompError
@@ -60,7 +64,8 @@ def _sb3_params(model: PPO) -> Params:
 
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
-    config = PPOConfig(hidden=(16, 16), n_envs=n_envs, n_steps=16, batch_size=8, n_epochs=3)
+    # A small clip range, so that the clipped branch of the surrogate is taken (asserted below).
+    config = PPOConfig(hidden=(16, 16), n_envs=n_envs, n_steps=16, batch_size=8, n_epochs=3, clip_range=0.01)
     env = DummyVecEnv(
         [lambda: gym.wrappers.RescaleAction(FastEnv("Walker-v0", Body.from_text(SMALL)), -1.0, 1.0)] * n_envs
     )
@@ -121,6 +126,7 @@ def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
     orders = np.stack([np.random.permutation(steps * envs) for _ in range(config.n_epochs)])
     np.random.seed(11)  # SB3's buffer draws one permutation per epoch from NumPy's global state
     model.train()
+    assert model.logger.name_to_value["train/clip_fraction"] > 0
 
     sim = _sim([SMALL])
     functions = make_lane_functions(config, sim)
@@ -149,7 +155,7 @@ def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
 
 
 def _one_update(texts: list[str], lane_body: int, seed: int) -> tuple:
-    config = PPOConfig(hidden=(8,), n_envs=2, n_steps=8, batch_size=4, n_epochs=2, dtype=jnp.float64)
+    config = PPOConfig(hidden=(8, 8), n_envs=2, n_steps=8, batch_size=4, n_epochs=2, dtype=jnp.float64)
     trainer = make_train(config, _sim(texts), np.array([lane_body]))
     seeds = np.array([seed])
     states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
@@ -162,25 +168,71 @@ def test_a_padded_lane_gives_the_same_update_as_the_body_alone() -> None:
     padded, state_padded, stats_padded = _one_update([LARGE, SMALL], 1, seed=3)
     obs_dim, act_dim = int(alone.sim.obs_dims[0]), int(alone.sim.act_dims[0])
     assert padded.sim.obs_size > obs_dim and padded.sim.padding.actuators > act_dim
-
-    a, p = state_alone.params, state_padded.params
-    first_alone, first_padded = a.actor[0].kernel[0], p.actor[0].kernel[0]
-    np.testing.assert_allclose(first_padded[:obs_dim], first_alone, rtol=0, atol=1e-13)
-    assert not np.any(first_padded[obs_dim:])  # padded inputs' rows stay exactly zero
-    np.testing.assert_allclose(p.critic[0].kernel[0][:obs_dim], a.critic[0].kernel[0], rtol=0, atol=1e-13)
-    assert not np.any(p.critic[0].kernel[0][obs_dim:])
-    last_alone, last_padded = a.actor[-1], p.actor[-1]
-    np.testing.assert_allclose(last_padded.kernel[0][:, :act_dim], last_alone.kernel[0], rtol=0, atol=1e-13)
-    np.testing.assert_allclose(last_padded.bias[0][:act_dim], last_alone.bias[0], rtol=0, atol=1e-13)
-    assert not np.any(last_padded.kernel[0][:, act_dim:]) and not np.any(last_padded.bias[0][act_dim:])
-    np.testing.assert_allclose(p.log_std[0][:act_dim], a.log_std[0], rtol=0, atol=1e-13)
-    assert not np.any(p.log_std[0][act_dim:])
-    for name in ("actor", "critic"):
-        for x, y in zip(getattr(a, name)[1:-1], getattr(p, name)[1:-1], strict=True):
-            np.testing.assert_allclose(y.kernel, x.kernel, rtol=0, atol=1e-13)
-    # the environments saw the same actions: the same episode returns so far
+    # Every weight and Adam moment: the body's own entries equal the unpadded run's, and every
+    # padded entry (inputs beyond obs_dim, actions beyond act_dim) is exactly zero.
+    pairs = zip(
+        jax.tree.leaves((state_alone.params, state_alone.opt_state)),
+        jax.tree.leaves((state_padded.params, state_padded.opt_state)),
+        strict=True,
+    )
+    for ours, padded_leaf in pairs:
+        ours, padded_leaf = np.asarray(ours), np.array(padded_leaf)
+        own = tuple(slice(0, n) for n in ours.shape)
+        np.testing.assert_allclose(padded_leaf[own], ours, rtol=0, atol=1e-13)
+        padded_leaf[own] = 0
+        assert not np.any(padded_leaf)
+    # the environments saw the same actions: the same returns so far, the same observations
     np.testing.assert_allclose(stats_padded.episode_return, stats_alone.episode_return, rtol=0, atol=1e-13)
     np.testing.assert_allclose(state_padded.obs[0][:, :obs_dim], state_alone.obs[0], rtol=0, atol=1e-13)
+    assert not np.any(state_padded.obs[0][:, obs_dim:])
+
+
+def test_episode_ends_reset_the_env_and_truncations_bootstrap_the_value() -> None:
+    config = PPOConfig(hidden=(4,), n_envs=2, n_steps=8, batch_size=4, n_epochs=1, dtype=jnp.float64)
+    sim = _sim([SMALL])
+    sim = dataclasses.replace(sim, spec=dataclasses.replace(sim.spec, max_steps=3))  # episodes of 3 steps
+    trainer = make_train(config, sim, np.array([0]))
+    functions = make_lane_functions(config, sim)
+    seeds = np.array([0])
+    state = jax.tree.map(lambda x: x[0], trainer.init(trainer.initial_params(seeds), lane_keys(seeds)))
+    lane = jax.tree.map(lambda x: x[0], trainer.lanes)
+    _, rollout, stats = jax.jit(functions.rollout)(lane, state)
+    done = np.asarray(rollout.done).astype(bool)
+    assert done[:, 0].tolist() == [False, False, True, False, False, True, False, False]
+    assert np.asarray(stats.episode_length)[done].tolist() == [3, 3, 3, 3]
+    # Replay: SB3 adds gamma * V(final observation) to a truncated step's reward, and the next
+    # observation is the reset one.
+    env, obs = state.env, state.obs
+    for t in range(config.n_steps):
+        # (last bits differ: XLA compiles the step alone differently than inside the rollout's scan)
+        np.testing.assert_allclose(rollout.obs[t], obs, rtol=0, atol=1e-12)
+        env, obs_after, reward, finished, info = jax.vmap(sim.step)(
+            env, to_env_action(config, rollout.action[t])
+        )
+        bootstrap = config.gamma * np.asarray(mlp(state.params.critic, obs_after))[:, 0]
+        expected = np.asarray(reward) + np.where(np.asarray(info["truncated"]), bootstrap, 0.0)
+        np.testing.assert_allclose(rollout.reward[t], expected, rtol=0, atol=1e-12)
+        if t + 1 < config.n_steps:
+            fresh, fresh_obs = jax.vmap(sim.reset)(jax.random.split(jax.random.key(0), 2), lane.env_params)
+            env = jax.tree.map(
+                lambda a, b, done=finished: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
+                fresh,
+                env,
+            )
+            obs = np.where(np.asarray(finished)[:, None], np.asarray(fresh_obs), np.asarray(obs_after))
+
+
+def test_a_diverging_lane_leaves_the_other_lanes_untouched() -> None:
+    config = PPOConfig(hidden=(4,), n_steps=8, batch_size=4, n_epochs=1)
+    trainer = make_train(config, _sim([SMALL, "33/34"]), np.array([0, 1]))
+    seeds = np.array([0, 1])
+    start = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    healthy, _, _ = trainer.update(start)
+    poisoned = start._replace(params=start.params._replace(log_std=start.params.log_std.at[1].set(jnp.nan)))
+    after, stats, _ = trainer.update(poisoned)
+    for x, y in zip(jax.tree.leaves(healthy.params), jax.tree.leaves(after.params), strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+    assert not np.asarray(stats.finite[1]).any() and np.asarray(stats.finite[0]).all()
 
 
 def test_jitted_training_is_deterministic_and_equals_step_by_step_updates() -> None:

@@ -72,11 +72,13 @@ class BatchTask:
     """Runs the fast backend trains together: one task, algorithm, preset, architecture, budget.
 
     An executor treats a batch as one task (one process, or one Ray task): ``run_key`` is the
-    batch's id, and its worker returns a :class:`BatchOutcome`.
+    batch's id, and its worker returns a :class:`BatchOutcome`. ``padding`` fixes the simulator's
+    array sizes (those of the whole planned group, so a retrained batch computes the same).
     """
 
     run_key: str
     runs: tuple[RunTask, ...]
+    padding: dict[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +181,7 @@ def execute_batch(batch: BatchTask) -> BatchOutcome:
                     hidden=first.hidden,
                     timesteps=first.timesteps,
                     overrides=first.overrides,
+                    padding=batch.padding,
                     progress=False,
                 )
         except Exception as err:  # the batch's failure must not stop the study; the reason is kept
@@ -190,9 +193,12 @@ def execute_batch(batch: BatchTask) -> BatchOutcome:
         outcomes = []
         for task, run, result in zip(batch.runs, runs, results, strict=True):
             payload = result.to_json()
-            shutil.copyfile(log_path, run.out_dir / WORKER_LOG)
+            artefacts = b""
+            if run.out_dir.exists():  # absent when writing that one folder failed
+                shutil.copyfile(log_path, run.out_dir / WORKER_LOG)
+                artefacts = pack_run_dir(run.out_dir)
             error = payload.get("error") if payload.get("status") != "done" else None
-            outcomes.append(RunOutcome(task.run_key, payload, pack_run_dir(run.out_dir), error))
+            outcomes.append(RunOutcome(task.run_key, payload, artefacts, error))
         return BatchOutcome(batch.run_key, tuple(outcomes))
 
 

@@ -43,6 +43,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from morphcomp import __version__
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
@@ -460,16 +462,22 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
     return store
 
 
-def batch_runs(tasks: list[RunTask]) -> list[BatchTask]:
-    """The fast backend's batches: one per task and architecture, every body and seed a lane."""
+def batch_runs(tasks: list[RunTask], planned: list[RunTask]) -> list[BatchTask]:
+    """The fast backend's batches of ``tasks``: one per task and architecture, every body and seed
+    a lane, padded for every body of the ``planned`` group, so that a batch retrained after an
+    interruption (the same runs) runs the same arithmetic as the first time."""
+    from morphcomp.sim.env import BatchedTask
+
     groups: dict[tuple[str, tuple[int, ...]], list[RunTask]] = {}
     for task in tasks:
         groups.setdefault((task.task, task.hidden), []).append(task)
     batches = []
     for (task, hidden), runs in groups.items():
+        grids = [np.asarray(t.grid) for t in planned if (t.task, t.hidden) == (task, hidden)]
+        padding = {k: int(v) for k, v in BatchedTask.padding_for(task, grids)._asdict().items()}
         digest = hashlib.sha256("\n".join(r.run_key for r in runs).encode()).hexdigest()[:12]
         key = f"batch-{task}-{runs[0].algo}-{controller_name(hidden)}-{len(runs)}runs-{digest}"
-        batches.append(BatchTask(run_key=key, runs=tuple(runs)))
+        batches.append(BatchTask(run_key=key, runs=tuple(runs), padding=padding))
     return batches
 
 
@@ -561,7 +569,7 @@ def run_study(
                 if not todo:
                     break
                 if fast:
-                    batches = {batch.run_key: batch for batch in batch_runs(todo)}
+                    batches = {batch.run_key: batch for batch in batch_runs(todo, list(by_key.values()))}
                     make_executor(executor, worker).run(
                         list(batches.values()), on_start=on_batch_start, on_outcome=on_batch_outcome
                     )

@@ -72,6 +72,7 @@ class _Lane:
     record: RunRecord = dataclasses.field(default_factory=RunRecord)
     best_policy: PortablePolicy | None = None
     error: str | None = None
+    failed_at: int | None = None  # env steps trained when the lane failed
 
 
 def _check_runs(runs: list[FastRun]) -> None:
@@ -163,6 +164,7 @@ def train_fast(
     timesteps: int | None = None,
     overrides: dict[str, object] | None = None,
     n_envs: int = 1,
+    padding: dict[str, int] | None = None,
     progress: bool = True,
 ) -> list[RunResult]:
     """Trains every run of ``runs`` at once on the batched simulator; writes each run's folder.
@@ -176,6 +178,9 @@ def train_fast(
         timesteps: the budget of each run; None keeps the preset's (1e6).
         overrides: ``--set`` values, as for :func:`morphcomp.control.train`.
         n_envs: environments per run.
+        padding: the simulator's array sizes (``morphcomp.sim.batched.Padding`` fields); None fits
+            the batch. A study passes its (task, architecture) group's, so that a batch retrained
+            after an interruption runs the same arithmetic.
         progress: show a progress bar (aggregate env-steps/s) on stderr.
 
     Returns:
@@ -209,7 +214,10 @@ def train_fast(
     for run in runs:
         grids.setdefault(run.body.key, len(grids))
     bodies = {run.body.key: run.body for run in runs}
-    sim = BatchedTask.build(task, [bodies[key].grid for key in grids])
+    from morphcomp.sim.batched import Padding
+
+    fixed = None if padding is None else Padding(**{name: int(padding[name]) for name in Padding._fields})
+    sim = BatchedTask.build(task, [bodies[key].grid for key in grids], padding=fixed)
     body_index = np.array([grids[run.body.key] for run in runs])
     trainer = make_train(ppo, sim, body_index)
     evaluator = _Evaluator(sim, body_index)
@@ -338,37 +346,37 @@ def _train_lanes(
     final = _policies(states, lanes, rescale)
     results = []
     for lane, final_policy in zip(lanes, final, strict=True):
-        results.append(
-            _write_run(
-                lane,
-                final_policy=final_policy,
-                config=config,
-                spec=spec,
-                task=task,
-                timesteps=n_updates * rollout,
-                train_time=train_time,
-                started=started,
-                started_at=started_at,
-                sim_padding={k: int(v) for k, v in trainer.sim.padding._asdict().items()},
-            )
-        )
+        common = {
+            "config": config,
+            "spec": spec,
+            "task": task,
+            "timesteps": n_updates * rollout if lane.failed_at is None else lane.failed_at,
+            "train_time": train_time,
+            "started": started,
+            "started_at": started_at,
+            "sim_padding": {k: int(v) for k, v in trainer.sim.padding._asdict().items()},
+        }
+        try:
+            results.append(_write_run(lane, final_policy=final_policy, **common))
+        except Exception as err:  # one folder that cannot be written must not lose the others
+            lane.error = f"writing the run folder failed: {type(err).__name__}: {err}"
+            results.append(_result(lane, **common))
     return results
 
 
 def _record_rollout(lanes: list[_Lane], stats: Any, *, first_timestep: int, n_envs: int) -> None:
-    """Adds one rollout's finished episodes, instabilities and divergences to each lane's record."""
+    """Adds one rollout's finished episodes and instabilities to each lane's record; a lane whose
+    simulation diverged or overflowed fails, keeping what happened before that step."""
     done = np.asarray(stats.episode_done)  # (lanes, n_steps, n_envs)
     for i, lane in enumerate(lanes):
         if lane.error:
             continue
-        finite = np.asarray(stats.finite[i])
-        if not finite.all():
-            step = int(np.argwhere(~finite)[0][0])
-            lane.error = f"{_DIVERGED} (at timestep {first_timestep + (step + 1) * n_envs})"
-            continue
+        bad = ~np.asarray(stats.finite[i]).all(axis=-1)
+        overflow = np.asarray(stats.overflow[i]).any(axis=-1)
+        stop = int(np.argmax(bad | overflow)) if (bad | overflow).any() else done.shape[1]
         record = lane.record
-        record.unstable_count += int(np.asarray(stats.unstable[i]).sum())
-        for step, env in np.argwhere(done[i]):
+        record.unstable_count += int(np.asarray(stats.unstable[i])[:stop].sum())
+        for step, env in np.argwhere(done[i][:stop]):
             record.episodes.append(
                 (
                     first_timestep + (int(step) + 1) * n_envs,
@@ -377,12 +385,21 @@ def _record_rollout(lanes: list[_Lane], stats: Any, *, first_timestep: int, n_en
                     bool(stats.unstable[i][step, env]),
                 )
             )
+        if stop < done.shape[1]:
+            lane.failed_at = first_timestep + stop * n_envs  # as SB3 counts: the failing step is not
+            if bad[stop]:
+                lane.error = f"{_DIVERGED} (at timestep {lane.failed_at})"
+            else:
+                lane.error = (
+                    f"the simulator's contact buffer or terrain window overflowed at timestep "
+                    f"{lane.failed_at}, so its physics was not exact; use the numba backend (CPU) "
+                    "or a larger max_contacts/window"
+                )
 
 
-def _write_run(
+def _result(
     lane: _Lane,
     *,
-    final_policy: PortablePolicy,
     config: TrainConfig,
     spec: ControllerSpec,
     task: str,
@@ -392,11 +409,9 @@ def _write_run(
     started_at: str,
     sim_padding: dict[str, int],
 ) -> RunResult:
+    """The lane's run.json content."""
     run, record = lane.run, lane.record
-    out_dir = Path(run.out_dir)
     obs_dim, act_dim = lane.obs_dim, lane.act_dim
-    if final_policy.flops != flops(obs_dim, act_dim, spec.hidden):
-        raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
     status = "failed" if lane.error else "done"
     versions = package_versions()
     for name in ("jax", "optax"):
@@ -435,19 +450,28 @@ def _write_run(
         settings=dataclasses.asdict(config.settings),
         versions=versions,
         started_at=started_at,
-        run_dir=str(out_dir),
+        run_dir=str(run.out_dir),
         backend="fast",
         sim_padding=sim_padding,
     )
+    result.finished_at = utc_now()
+    result.wall_time_s = time.perf_counter() - started
+    return result
+
+
+def _write_run(lane: _Lane, *, final_policy: PortablePolicy, **common: Any) -> RunResult:
+    """Writes the lane's run folder (policies, tables, run.json) atomically; returns its result."""
+    if final_policy.flops != flops(lane.obs_dim, lane.act_dim, common["spec"].hidden):
+        raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
+    result = _result(lane, **common)
+    out_dir = Path(lane.run.out_dir)
     work_dir = new_work_dir(out_dir)
     try:
         if lane.best_policy is not None:
             lane.best_policy.save(work_dir / PORTABLE_POLICY_FILES["best"])
         if final_policy.finite:
             final_policy.save(work_dir / PORTABLE_POLICY_FILES["final"])
-        result.finished_at = utc_now()
-        result.wall_time_s = time.perf_counter() - started
-        write_run_outputs(work_dir, result, record)
+        write_run_outputs(work_dir, result, lane.record)
         publish_run_folder(work_dir, out_dir)
     except BaseException:
         shutil.rmtree(work_dir, ignore_errors=True)

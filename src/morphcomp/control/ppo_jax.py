@@ -173,6 +173,7 @@ class RolloutStats(NamedTuple):
     episode_length: jax.Array
     unstable: jax.Array
     finite: jax.Array  # every observation and reward of the step is finite
+    overflow: jax.Array  # the JAX physics' contact slots or terrain window overflowed: not exact
 
 
 class Rollout(NamedTuple):
@@ -213,7 +214,8 @@ class LaneFunctions(NamedTuple):
 # ---- networks ---------------------------------------------------------------------------------
 
 
-def _mlp(layers: tuple[Layer, ...], x: jax.Array) -> jax.Array:
+def mlp(layers: tuple[Layer, ...], x: jax.Array) -> jax.Array:
+    """The forward pass of an actor or critic: tanh hidden layers, a linear output."""
     for layer in layers[:-1]:
         x = jnp.tanh(x @ layer.kernel + layer.bias)
     return x @ layers[-1].kernel + layers[-1].bias
@@ -313,8 +315,8 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         params = carry.params
         key, noise_key, reset_key = jax.random.split(carry.key, 3)
         obs = carry.obs.astype(dtype)
-        mean = _mlp(params.actor, obs)
-        value = _mlp(params.critic, obs)[:, 0]
+        mean = mlp(params.actor, obs)
+        value = mlp(params.critic, obs)[:, 0]
         dims = jnp.arange(mean.shape[-1])
         noise = jax.vmap(lambda d: jax.random.normal(jax.random.fold_in(noise_key, d), (n_envs,), dtype))(
             dims
@@ -323,12 +325,12 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         log_prob = _log_prob(mean, params.log_std, action, lane.act_mask)
         env, next_obs, final_obs, reward, done, info = env_step(lane, carry.env, action, reset_key)
         truncated = info["truncated"]
-        final_value = _mlp(params.critic, final_obs.astype(dtype))[:, 0]
+        final_value = mlp(params.critic, final_obs.astype(dtype))[:, 0]
         train_reward = reward.astype(dtype) + jnp.where(truncated, config.gamma * final_value, 0.0)
         finite = jnp.all(jnp.isfinite(final_obs), axis=-1) & jnp.isfinite(reward)
         episode_return = carry.episode_return + reward
         episode_length = carry.episode_length + 1
-        stats = RolloutStats(done, episode_return, episode_length, info["unstable"], finite)
+        stats = RolloutStats(done, episode_return, episode_length, info["unstable"], finite, info["overflow"])
         new = carry._replace(
             env=env,
             obs=next_obs,
@@ -358,8 +360,8 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         obs, action, old_log_prob, advantage, returns = batch
         if config.batch_size > 1:  # SB3 skips the normalisation of a single sample
             advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
-        mean = _mlp(params.actor, obs)
-        value = _mlp(params.critic, obs)[:, 0]
+        mean = mlp(params.actor, obs)
+        value = mlp(params.critic, obs)[:, 0]
         ratio = jnp.exp(_log_prob(mean, params.log_std, action, act_mask) - old_log_prob)
         clipped = jnp.clip(ratio, 1 - config.clip_range, 1 + config.clip_range)
         policy_loss = -jnp.mean(jnp.minimum(advantage * ratio, advantage * clipped))
@@ -372,7 +374,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
 
     def rollout(lane: Lane, state: LaneState) -> tuple[LaneState, Rollout, RolloutStats]:
         state, (samples, stats) = jax.lax.scan(lambda s, x: rollout_step(lane, s, x), state, None, n_steps)
-        last_value = _mlp(state.params.critic, state.obs.astype(dtype))[:, 0]
+        last_value = mlp(state.params.critic, state.obs.astype(dtype))[:, 0]
         return state, Rollout(*samples, last_value=last_value), stats
 
     def learn(lane: Lane, params: Params, opt_state: Any, data: Rollout, orders: jax.Array) -> tuple:
@@ -412,7 +414,10 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         return state._replace(params=params, opt_state=opt_state, key=key), stats, losses
 
     def evaluate(lane: Lane, params: Params, keys: jax.Array) -> jax.Array:
-        """Returns of deterministic full episodes (every reward, the last one included)."""
+        """Returns of deterministic full episodes (every reward, the last one included), in the
+        networks' dtype, all lanes vectorised: a quick look at learning. A run's fitness is made by
+        :mod:`morphcomp.control.fast_training` instead (the saved policy's float64 forward pass,
+        one lane at a time), which ``morphcomp evaluate`` reproduces bit for bit."""
         env_params = jax.tree.map(lambda x: x[0], lane.env_params)
 
         def episode(key: jax.Array) -> jax.Array:
@@ -420,7 +425,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
 
             def step(carry: tuple, _: None) -> tuple:
                 env, obs, total, done = carry
-                action = to_env_action(config, _mlp(params.actor, obs.astype(dtype)))
+                action = to_env_action(config, mlp(params.actor, obs.astype(dtype)))
                 env, obs, reward, finished, _ = sim.step(env, action)
                 return (env, obs, total + jnp.where(done, 0.0, reward), done | finished), None
 

@@ -227,6 +227,11 @@ class BatchedTask:
             host_terrain=host_terrain,
         )
 
+    @staticmethod
+    def padding_for(task: str, grids: list[np.ndarray]) -> bt.Padding:
+        """The smallest padding that fits every body of ``grids`` in ``task`` (what ``build`` uses)."""
+        return bt.padding_for([task_world(task, np.asarray(g)) for g in grids])
+
     @property
     def obs_size(self) -> int:
         """Padded observation length."""
