@@ -27,102 +27,13 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the parity tests' bodies and gait
 
-from tests.sim_helpers import (
-    TASK_IDS,
-    action_sequence,
-    evogym_goals,
-    evogym_robot_pos,
-    grid_of,
-    make_evogym,
-    random_bodies,
-)
+from tests.sim_helpers import GAIT_BODIES, TASK_IDS, evogym_gait_episode, fast_gait_episodes
 
-BODIES = {
-    "full 5x5": grid_of("33333/33333/33333/33333/33333"),
-    "random 0": random_bodies(1, seed=11)[0],
-    "hollow rigid": grid_of("11111/13331/12221/14441/11111"),
-    "ring with a pinch": grid_of("333/303/330"),
-}
+BODIES = GAIT_BODIES
 REPORT_STEPS = (1, 10, 100, 300, 500, 1000)
-ACTION_SEED = 3
 SHIFT = 1e-15
 #: Zero differences are drawn at this floor on the log-scale figure.
 FLOOR = 1e-17
-
-
-def evogym_episode(task: str, grid: np.ndarray, shift: float = 0.0) -> tuple[np.ndarray, float]:
-    """One EvoGym episode of the gait, first action shifted by ``shift``.
-
-    Returns:
-        (robot point positions after each env step, shape (steps, n, 2), in metres; the return).
-    """
-    from morphcomp.sim.tasks import task_spec, task_world
-
-    steps = task_spec(task).max_steps
-    n = task_world(task, grid).robot.n_points
-    env, _ = make_evogym(task, grid)
-    actions = action_sequence("sinusoid", env.action_space.shape[0], steps, seed=ACTION_SEED)
-    actions[0, 0] += shift
-    positions, total = [], 0.0
-    try:
-        for t in range(steps):
-            _, reward, terminated, truncated, _ = env.step(actions[t].copy())
-            total += reward
-            positions.append(evogym_robot_pos(env, n))
-            if terminated or truncated:
-                break
-    finally:
-        env.close()
-    return np.array(positions), total
-
-
-def evogym_task_goals(task: str, grid: np.ndarray) -> list[int] | None:
-    """BidirectionalWalker's goal sequence as :func:`make_evogym` draws it (None for other tasks)."""
-    env, _ = make_evogym(task, grid)
-    try:
-        return evogym_goals(env)
-    finally:
-        env.close()
-
-
-def fast_episodes(
-    task: str, grids: list[np.ndarray], goals: list[list[int] | None]
-) -> list[tuple[np.ndarray, float]]:
-    """The same episodes on the numba backend, all bodies in one batch; per body as evogym_episode."""
-    import jax
-    import jax.numpy as jnp
-
-    from morphcomp.sim.env import MAX_GOALS, BatchedTask
-
-    sim = BatchedTask.build(task, grids, backend="numba")
-    count = len(grids)
-    goal_arr = np.zeros((count, MAX_GOALS), np.int64)
-    n_goals = np.ones(count, np.int64)
-    for i, drawn in enumerate(goals):
-        if drawn:
-            goal_arr[i, : len(drawn)], n_goals[i] = drawn, len(drawn)
-    state, _ = jax.jit(jax.vmap(sim.reset_with_goals))(
-        sim.params, jnp.asarray(goal_arr), jnp.asarray(n_goals)
-    )
-    step = jax.jit(jax.vmap(sim.step))
-    steps = sim.spec.max_steps
-    padded = np.zeros((steps, count, sim.padding.actuators))
-    for i, k in enumerate(sim.act_dims):
-        padded[:, i, :k] = action_sequence("sinusoid", int(k), steps, seed=ACTION_SEED)
-    n_points = np.asarray(sim.params.n_points)
-    positions: list[list[np.ndarray]] = [[] for _ in grids]
-    returns = np.zeros(count)
-    alive = np.ones(count, bool)
-    for t in range(steps):
-        state, _, reward, done, _ = step(state, jnp.asarray(padded[t]))
-        pos, reward, done = np.asarray(state.phys.pos), np.asarray(reward), np.asarray(done)
-        for i in np.flatnonzero(alive):
-            returns[i] += reward[i]
-            positions[i].append(pos[i, : n_points[i]].copy())
-        alive &= ~done
-        if not alive.any():
-            break
-    return [(np.array(p), float(r)) for p, r in zip(positions, returns, strict=True)]
 
 
 def divergence(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -197,14 +108,13 @@ def main() -> None:
     with tqdm(total=runs, desc="EvoGym episodes", file=sys.stderr) as bar:
         for task in args.tasks:
             grids = list(BODIES.values())
-            goals = [evogym_task_goals(task, g) for g in grids]
-            fast = fast_episodes(task, grids, goals)
+            fast = fast_gait_episodes(task, grids)
             for (name, grid), (fast_pos, fast_return) in zip(BODIES.items(), fast, strict=True):
-                ref_pos, ref_return = evogym_episode(task, grid)
+                ref_pos, ref_return = evogym_gait_episode(task, grid)
                 bar.update()
                 ensemble, first_perturbed = [], None
                 for k in range(1, args.ensemble + 1):
-                    pos, ret = evogym_episode(task, grid, shift=k * SHIFT)
+                    pos, ret = evogym_gait_episode(task, grid, shift=k * SHIFT)
                     ensemble.append(ret)
                     if k == 1:
                         first_perturbed = pos

@@ -82,3 +82,78 @@ def action_sequence(kind: str, n_actuators: int, steps: int, seed: int) -> np.nd
     phase = rng.uniform(0, 2 * np.pi, n_actuators)
     t = np.arange(steps)[:, None]
     return 1.1 + 0.5 * np.sin(2 * np.pi * t / 25 + phase)
+
+
+#: The full-episode parity bodies (tests/test_sim_episodes.py, benchmarks/sim_divergence.py).
+GAIT_BODIES = {
+    "full 5x5": grid_of("33333/33333/33333/33333/33333"),
+    "random 0": random_bodies(1, seed=11)[0],
+    "hollow rigid": grid_of("11111/13331/12221/14441/11111"),
+    "ring with a pinch": grid_of("333/303/330"),
+}
+GAIT_SEED = 3  # the sinusoidal gait of tests/test_sim_env.py and of docs/simulator.md's tables
+
+
+def evogym_gait_episode(task: str, grid: np.ndarray, shift: float = 0.0) -> tuple[np.ndarray, float]:
+    """One real-EvoGym episode of the sinusoidal gait, its first action shifted by ``shift``:
+    robot point positions after each env step (steps, n, 2), in metres, and the return."""
+    from morphcomp.sim.tasks import task_spec, task_world
+
+    steps = task_spec(task).max_steps
+    n = task_world(task, grid).robot.n_points
+    env, _ = make_evogym(task, grid)
+    actions = action_sequence("sinusoid", env.action_space.shape[0], steps, seed=GAIT_SEED)
+    actions[0, 0] += shift
+    positions, total = [], 0.0
+    try:
+        for t in range(steps):
+            _, reward, terminated, truncated, _ = env.step(actions[t].copy())
+            total += reward
+            positions.append(evogym_robot_pos(env, n))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return np.array(positions), total
+
+
+def fast_gait_episodes(task: str, grids: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
+    """The same episodes on the numba backend, all bodies in one batch, BidirectionalWalker's goals
+    taken from the seeded EvoGym; per body as :func:`evogym_gait_episode`."""
+    import jax
+    import jax.numpy as jnp
+
+    from morphcomp.sim.env import MAX_GOALS, BatchedTask
+
+    sim = BatchedTask.build(task, grids, backend="numba")
+    count = len(grids)
+    goals = np.zeros((count, MAX_GOALS), np.int64)
+    n_goals = np.ones(count, np.int64)
+    for i, grid in enumerate(grids):
+        env, _ = make_evogym(task, grid)
+        drawn = evogym_goals(env)
+        env.close()
+        if drawn:
+            goals[i, : len(drawn)], n_goals[i] = drawn, len(drawn)
+    state, _ = jax.jit(jax.vmap(sim.reset_with_goals))(sim.params, jnp.asarray(goals), jnp.asarray(n_goals))
+    step = jax.jit(jax.vmap(sim.step))
+    steps = sim.spec.max_steps
+    actions = np.zeros((steps, count, sim.padding.actuators))
+    for i, k in enumerate(sim.act_dims):
+        actions[:, i, :k] = action_sequence("sinusoid", int(k), steps, seed=GAIT_SEED)
+    n_points = np.asarray(sim.params.n_points)
+    positions: list[list[np.ndarray]] = [[] for _ in grids]
+    totals = np.zeros(count)
+    alive = np.ones(count, bool)
+    for t in range(steps):
+        state, _, reward, done, info = step(state, jnp.asarray(actions[t]))
+        if np.asarray(info["overflow"]).any():
+            raise AssertionError(f"contact overflow at step {t}: the episode is not exact")
+        pos, reward, done = np.asarray(state.phys.pos), np.asarray(reward), np.asarray(done)
+        for i in np.flatnonzero(alive):
+            totals[i] += reward[i]
+            positions[i].append(pos[i, : n_points[i]].copy())
+        alive &= ~done
+        if not alive.any():
+            break
+    return [(np.array(p), float(r)) for p, r in zip(positions, totals, strict=True)]

@@ -22,32 +22,15 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from morphcomp.sim.env import MAX_GOALS, BatchedTask
-from morphcomp.sim.tasks import task_spec, task_world
-from tests.sim_helpers import (
-    TASK_IDS,
-    action_sequence,
-    evogym_goals,
-    evogym_robot_pos,
-    grid_of,
-    make_evogym,
-    random_bodies,
-)
+from morphcomp.sim.tasks import task_spec
+from tests.sim_helpers import GAIT_BODIES, TASK_IDS, evogym_gait_episode, fast_gait_episodes
 
 pytestmark = pytest.mark.slow
 
-BODIES = {
-    "full 5x5": grid_of("33333/33333/33333/33333/33333"),
-    "random 0": random_bodies(1, seed=11)[0],
-    "hollow rigid": grid_of("11111/13331/12221/14441/11111"),
-    "ring with a pinch": grid_of("333/303/330"),
-}
-ACTION_SEED = 3  # the gait of tests/test_sim_env.py and of the docs' table
+BODIES = GAIT_BODIES
 ISSUE_RTOL = 0.05
 TRAJECTORY_ATOL = 1e-6  # metres, every point, every env step
 RETURN_ATOL = 1e-6
@@ -79,57 +62,11 @@ class Episode(NamedTuple):
 
 
 def _evogym_episode(task: str, grid: np.ndarray, shift: float = 0.0) -> Episode:
-    steps = task_spec(task).max_steps
-    n = task_world(task, grid).robot.n_points
-    env, _ = make_evogym(task, grid)
-    actions = action_sequence("sinusoid", env.action_space.shape[0], steps, seed=ACTION_SEED)
-    actions[0, 0] += shift
-    positions, total = [], 0.0
-    try:
-        for t in range(steps):
-            _, reward, terminated, truncated, _ = env.step(actions[t].copy())
-            total += reward
-            positions.append(evogym_robot_pos(env, n))
-            if terminated or truncated:
-                break
-    finally:
-        env.close()
-    return Episode(np.array(positions), total)
+    return Episode(*evogym_gait_episode(task, grid, shift))
 
 
 def _fast_episodes(task: str, grids: list[np.ndarray]) -> list[Episode]:
-    """All bodies of a task in one batch, BidirectionalWalker's goals taken from the seeded EvoGym."""
-    sim = BatchedTask.build(task, grids, backend="numba")
-    count = len(grids)
-    goals = np.zeros((count, MAX_GOALS), np.int64)
-    n_goals = np.ones(count, np.int64)
-    for i, grid in enumerate(grids):
-        env, _ = make_evogym(task, grid)
-        drawn = evogym_goals(env)
-        env.close()
-        if drawn:
-            goals[i, : len(drawn)], n_goals[i] = drawn, len(drawn)
-    state, _ = jax.jit(jax.vmap(sim.reset_with_goals))(sim.params, jnp.asarray(goals), jnp.asarray(n_goals))
-    step = jax.jit(jax.vmap(sim.step))
-    steps = sim.spec.max_steps
-    actions = np.zeros((steps, count, sim.padding.actuators))
-    for i, k in enumerate(sim.act_dims):
-        actions[:, i, :k] = action_sequence("sinusoid", int(k), steps, seed=ACTION_SEED)
-    n_points = np.asarray(sim.params.n_points)
-    positions: list[list[np.ndarray]] = [[] for _ in grids]
-    totals = np.zeros(count)
-    alive = np.ones(count, bool)
-    for t in range(steps):
-        state, _, reward, done, info = step(state, jnp.asarray(actions[t]))
-        assert not np.asarray(info["overflow"]).any()
-        pos, reward, done = np.asarray(state.phys.pos), np.asarray(reward), np.asarray(done)
-        for i in np.flatnonzero(alive):
-            totals[i] += reward[i]
-            positions[i].append(pos[i, : n_points[i]].copy())
-        alive &= ~done
-        if not alive.any():
-            break
-    return [Episode(np.array(p), float(r)) for p, r in zip(positions, totals, strict=True)]
+    return [Episode(*episode) for episode in fast_gait_episodes(task, grids)]
 
 
 @pytest.fixture(scope="module")

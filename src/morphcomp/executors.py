@@ -120,6 +120,12 @@ def _output_to(path: Path) -> Iterator[None]:
             os.close(saved[1])
 
 
+def failure_reason(err: Exception) -> str:
+    """One line for the store: the exception and where it was raised."""
+    last = traceback.extract_tb(err.__traceback__)[-1]
+    return f"{type(err).__name__}: {err} at {Path(last.filename).name}:{last.lineno}"
+
+
 def execute_run(task: RunTask) -> RunOutcome:
     """Trains one run in this process and packs its folder, with the run's output in
     ``worker.log``. Never raises for a run's own failure."""
@@ -145,9 +151,7 @@ def execute_run(task: RunTask) -> RunOutcome:
                     progress=False,
                 )
         except Exception as err:  # a run's failure must not stop the study; the reason is kept
-            last = traceback.extract_tb(err.__traceback__)[-1]
-            where = f" at {Path(last.filename).name}:{last.lineno}"
-            return RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {err}{where}")
+            return RunOutcome(task.run_key, None, b"", failure_reason(err))
         payload = result.to_json()
         if run_dir.exists():
             shutil.copyfile(log_path, run_dir / WORKER_LOG)
@@ -185,8 +189,7 @@ def execute_batch(batch: BatchTask) -> BatchOutcome:
                     progress=False,
                 )
         except Exception as err:  # the batch's failure must not stop the study; the reason is kept
-            last = traceback.extract_tb(err.__traceback__)[-1]
-            error = f"{type(err).__name__}: {err} at {Path(last.filename).name}:{last.lineno}"
+            error = failure_reason(err)
             return BatchOutcome(
                 batch.run_key, tuple(RunOutcome(t.run_key, None, b"", error) for t in batch.runs)
             )
