@@ -17,7 +17,7 @@ from morphcomp.control.fast_training import FastRun, train_fast
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.spec import env_dims, flops
 from morphcomp.errors import MorphcompError
-from morphcomp.study import SpecError, StudySpec, run_study
+from morphcomp.study import SpecError, StudySpec, run_study, study_status
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.study_workers import crash_batch_with_width_8
 
@@ -138,7 +138,7 @@ def _fast_spec(root: Path, max_attempts: int = 2, algo: str = "ppo") -> StudySpe
     return StudySpec.load(path)
 
 
-def test_a_dead_batch_fails_each_of_its_runs(tmp_path) -> None:
+def test_a_fast_study_trains_batches_and_a_dead_batch_fails_each_of_its_runs(tmp_path) -> None:
     spec = _fast_spec(tmp_path, max_attempts=2)
     counts = run_study(spec, "", tmp_path / "study", progress=False, worker=crash_batch_with_width_8)
     assert counts == {"pending": 0, "running": 0, "done": 4, "failed": 4}
@@ -147,6 +147,16 @@ def test_a_dead_batch_fails_each_of_its_runs(tmp_path) -> None:
             "SELECT controller, attempts, error FROM runs WHERE status = 'failed'"
         ).fetchall()
     assert failed == [("8", 2, "worker died from signal SIGKILL")] * 4
+    runs = sorted((tmp_path / "study" / "runs").iterdir())
+    assert len(runs) == 4  # 2 bodies x 2 seeds of the 16-wide batch
+    for folder in runs:
+        run = json.loads((folder / "run.json").read_text())
+        assert (run["backend"], run["hidden"]) == ("fast", [16])
+        assert evaluate_run(folder) == [run["fitness"]]
+    # The spec text was not stored ("" above), so status assumes the default 3 attempts: the
+    # 8-wide runs (2 attempts) may start once more, as one batch, which takes one batch's time.
+    status = study_status(tmp_path / "study")
+    assert status.workers == 1 and status.eta_s == pytest.approx(status.mean_run_s)
 
 
 def test_a_fast_spec_is_checked_against_what_the_fast_backend_can_do(tmp_path) -> None:

@@ -593,7 +593,8 @@ class StudyStatus:
         name: the study's name.
         counts: runs per status.
         mean_run_s: mean wall time of done runs (None before the first).
-        eta_s: remaining runs × mean_run_s / workers (None before the first done run).
+        eta_s: remaining runs × mean_run_s / workers (fast backend: remaining batches, one per task
+            and architecture; None before the first done run).
         workers: the worker count the ETA assumes.
         failures: (run_key, attempts, error) of failed runs.
     """
@@ -614,10 +615,17 @@ def study_status(study_dir: Path) -> StudyStatus:
         counts = store.counts()
         walls = [row["wall_time_s"] for row in store.done_rows() if row["wall_time_s"] is not None]
         failures = [(r.run_key, r.attempts, r.error) for r in store.runs("failed")]
-        retryable = len(store.runs_to_start(executor.max_attempts)) - counts["pending"]
-    workers = executor.workers or os.cpu_count() or 1
+        to_start = store.runs_to_start(executor.max_attempts)
+        retryable = len(to_start) - counts["pending"]
+        running = store.runs("running")
     mean = sum(walls) / len(walls) if walls else None
-    remaining = counts["pending"] + counts["running"] + retryable
+    if spec_json.get("backend") == "fast":
+        # A batch's runs train together, each taking the batch's whole wall time.
+        workers = executor.workers or 1
+        remaining = len({(r.task, r.controller) for r in [*to_start, *running]})
+    else:
+        workers = executor.workers or os.cpu_count() or 1
+        remaining = counts["pending"] + counts["running"] + retryable
     eta = None if mean is None else remaining * mean / workers
     return StudyStatus(spec_json.get("name", "?"), counts, mean, eta, workers, failures)
 
