@@ -11,6 +11,7 @@ Each fast-trained best policy is then re-evaluated in EvoGym. Printed per run an
 
     .venv/bin/python benchmarks/transfer.py [--bodies 8] [--seeds 3] [--first-seed 0] [--timesteps 2e5] [--out DIR]
     .venv/bin/python benchmarks/transfer.py --combine DIR [DIR ...]   # one summary over several runs
+                                                                   # (a stopped one: its finished pairs)
 
 Everything is written under ``--out`` (run folders and ``transfer.json``).
 """
@@ -67,13 +68,7 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/out/transfer")
     args = parser.parse_args()
     if args.combine:
-        summarise(
-            [
-                row
-                for folder in args.combine
-                for row in json.loads((Path(folder) / "transfer.json").read_text())["runs"]
-            ]
-        )
+        summarise([row for folder in args.combine for row in recorded_rows(Path(folder))])
         return
     timesteps = int(args.timesteps)
     hidden = tuple(int(h) for h in args.hidden.split(","))
@@ -132,6 +127,33 @@ def main() -> None:
         json.dumps({"fast_wall_s": fast_wall, "evogym_wall_s": evogym_wall, "runs": rows}, indent=2) + "\n"
     )
     summarise(rows)
+
+
+def recorded_rows(folder: Path) -> list[dict]:
+    """The rows of an earlier ``--out`` folder: its transfer.json, or, for a run stopped before
+    the end, every (body, seed) whose fast and EvoGym runs both finished, evaluated now."""
+    summary = folder / "transfer.json"
+    if summary.exists():
+        return json.loads(summary.read_text())["runs"]
+    rows = []
+    for fast_dir in sorted((folder / "fast").iterdir()):
+        evogym_json = folder / "evogym" / fast_dir.name / "run.json"
+        if not (fast_dir / "run.json").exists() or not evogym_json.exists():
+            continue
+        fast = json.loads((fast_dir / "run.json").read_text())
+        transferred = evaluate_run(fast_dir, simulator="evogym")[0]
+        fitness = fast["fitness"]
+        rows.append(
+            {
+                "body": fast["body_text"],
+                "seed": fast["seed"],
+                "fast_fitness": fitness,
+                "fast_in_evogym": transferred,
+                "keep": transferred / fitness if fitness and fitness > 0 else None,
+                "evogym_fitness": json.loads(evogym_json.read_text())["fitness"],
+            }
+        )
+    return rows
 
 
 def summarise(rows: list[dict]) -> None:
