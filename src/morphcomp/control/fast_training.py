@@ -189,6 +189,10 @@ def train_fast(
     Raises:
         MorphcompError: bad input, before anything is trained.
     """
+    # JAX is imported here, not with the module: the EvoGym backend never needs it.
+    from morphcomp.control.ppo_jax import PPOConfig, make_train
+    from morphcomp.sim.batched import Padding
+    from morphcomp.sim.env import BatchedTask
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
     from morphcomp.tasks import resolve_task
 
@@ -202,23 +206,14 @@ def train_fast(
     spec = ControllerSpec(hidden=tuple(hidden))
     if spec.activation != "tanh":
         raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
-    from morphcomp.control.ppo_jax import PPOConfig
-
     ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
     _check_runs(runs)
 
-    from morphcomp.control.ppo_jax import make_train
-    from morphcomp.sim.env import BatchedTask
-
-    grids: dict[str, int] = {}
-    for run in runs:
-        grids.setdefault(run.body.key, len(grids))
-    bodies = {run.body.key: run.body for run in runs}
-    from morphcomp.sim.batched import Padding
-
+    bodies = {run.body.key: run.body for run in runs}  # each body once, in order of first use
+    slot = {key: i for i, key in enumerate(bodies)}
     fixed = None if padding is None else Padding(**{name: int(padding[name]) for name in Padding._fields})
-    sim = BatchedTask.build(task, [bodies[key].grid for key in grids], padding=fixed)
-    body_index = np.array([grids[run.body.key] for run in runs])
+    sim = BatchedTask.build(task, [body.grid for body in bodies.values()], padding=fixed)
+    body_index = np.array([slot[run.body.key] for run in runs])
     trainer = make_train(ppo, sim, body_index)
     evaluator = _Evaluator(sim, body_index)
     lanes = [
