@@ -168,6 +168,9 @@ def summarise(rows: list[dict]) -> None:
     bodies = sorted({r["body"] for r in rows})
     per_body_fast = [statistics.mean(r["fast_in_evogym"] for r in rows if r["body"] == b) for b in bodies]
     per_body_evogym = [statistics.mean(r["evogym_fitness"] for r in rows if r["body"] == b) for b in bodies]
+    print(f"{'body':<30} mean over seeds: fast-trained in EvoGym  EvoGym-trained")
+    for body, fast, evogym in zip(bodies, per_body_fast, per_body_evogym, strict=True):
+        print(f"{body:<30} {fast:40.4f} {evogym:15.4f}")
     mean_fast, mean_evogym = statistics.mean(per_body_fast), statistics.mean(per_body_evogym)
     keeps = [r["keep"] for r in rows if r["keep"] is not None]
     seeds = sorted({r["seed"] for r in rows})
