@@ -17,11 +17,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from morphcomp.body import Body
 from morphcomp.control import RunResult, evaluate_run, flops, train
-from morphcomp.control.evaluation import load_policy
+from morphcomp.control.evaluation import load_policy, load_run
 from morphcomp.control.spec import actor_network
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import EvoGymTaskWrapper
 from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.run_folders import replace_sb3_weights
 
 # The paper's table (EvoGym's v2 PPO defaults), gae_lambda being EvoGym's and SB3's default.
 PAPER_PPO = {
@@ -130,10 +131,9 @@ def test_paper_run_fitness_equals_a_reevaluation_of_the_best_policy(paper_runs, 
 @pytest.mark.parametrize("task", ACCEPTANCE)
 def test_flops_match_flop_counter_mode_on_the_trained_actor(paper_runs, task) -> None:
     out, result = paper_runs[task]
-    run = json.loads((out / "run.json").read_text())
-    model = load_policy(out, run, "best")
+    model = _policy(out, "best")
     with FlopCounterMode(display=False) as counter, torch.no_grad():
-        model.policy._predict(torch.zeros(1, result.obs_dim), deterministic=True)
+        model._predict(torch.zeros(1, result.obs_dim), deterministic=True)
     assert counter.get_total_flops() == result.flops == flops(result.obs_dim, result.act_dim, (256, 256))
     # The saved actor has exactly the hidden sizes of the run.
     linears = [m for m in actor_network(model).modules() if isinstance(m, torch.nn.Linear)]
@@ -144,9 +144,13 @@ def test_flops_match_flop_counter_mode_on_the_trained_actor(paper_runs, task) ->
     ]
 
 
+def _policy(run_dir: Path, which: str):
+    """A run's SB3 policy, loaded as evaluate loads it (no unpickling)."""
+    return load_policy(run_dir, load_run(run_dir), which)
+
+
 def _params(run_dir: Path, which: str = "final") -> list[np.ndarray]:
-    model = load_policy(run_dir, json.loads((run_dir / "run.json").read_text()), which)
-    return [p.detach().numpy().copy() for p in model.policy.parameters()]
+    return [p.detach().numpy().copy() for p in _policy(run_dir, which).parameters()]
 
 
 def _short(tmp_path: Path, name: str, **kwargs) -> RunResult:
@@ -292,7 +296,7 @@ def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
     assert result.flops == 2 * (result.obs_dim * 64 + 64 * 64 + 64 * result.act_dim)
     assert result.flops_detailed == result.flops + (64 + 64 + result.act_dim) + (128 + result.act_dim)
     assert evaluate_run(tmp_path / algo) == [result.fitness]
-    model = load_policy(tmp_path / algo, json.loads((tmp_path / algo / "run.json").read_text()), "best")
+    model = _policy(tmp_path / algo, "best")
     with FlopCounterMode(display=False) as counter, torch.no_grad():
         actor_network(model)(torch.zeros(1, result.obs_dim))
     assert counter.get_total_flops() == result.flops
@@ -435,10 +439,10 @@ def test_evaluate_of_a_policy_with_nan_weights_is_one_line(small_run, tmp_path, 
 
     broken = tmp_path / "run"
     shutil.copytree(small_run, broken)
-    model = load_policy(broken, json.loads((broken / "run.json").read_text()), "best")
+    policy = _policy(broken, "best")
     with torch.no_grad():
-        model.policy.action_net.bias.fill_(float("nan"))
-    model.save(broken / "policy_best.zip")
+        policy.action_net.bias.fill_(float("nan"))
+    replace_sb3_weights(broken / "policy_best.zip", policy.state_dict())
     rc, _, err = _cli(capsys, "evaluate", str(broken))
     _assert_one_line(rc, err, "the policy has non-finite weights")
 

@@ -23,9 +23,12 @@ different goals there.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import sys
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,17 +39,22 @@ import numpy as np
 
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
+from morphcomp.sim.constants import ACTION_HIGH, ACTION_LOW
 
 RUN_JSON = "run.json"
 POLICY_FILES = {"best": "policy_best.zip", "final": "policy_final.zip"}
 """The SB3 policy files of an ``evogym`` run."""
+SB3_WEIGHTS_ENTRY = "policy.pth"
+"""The entry of an SB3 zip that holds the policy's ``state_dict``, the only one morphcomp reads."""
+# A 256x256 actor and critic pair is about 1 MB; 256 MiB leaves room for any controller train allows.
+_MAX_WEIGHTS_BYTES = 256 << 20
 PORTABLE_POLICY_FILES = {"best": "policy_best.npz", "final": "policy_final.npz"}
 """The :class:`~morphcomp.control.portable.PortablePolicy` files of a ``fast`` run."""
 BACKENDS = ("evogym", "fast")
 """Where a run is trained, and the simulators a policy can be evaluated in."""
 EVAL_SEED_OFFSET = 1_000_000
 # What replaying a run's policy reads from its run.json.
-_REPLAY_KEYS = ("task", "algo", "body", "eval_seed", "settings")
+_REPLAY_KEYS = ("task", "algo", "body", "eval_seed", "settings", "hidden", "obs_dim", "act_dim")
 
 
 class NonFiniteObservation(Exception):
@@ -175,16 +183,21 @@ def evaluate_policy(model: Any, env: gym.Env, *, episodes: int, eval_seed: int) 
 
 
 def load_run(run_dir: Path) -> dict[str, Any]:
-    """Reads ``run_dir/run.json``, or raises MorphcompError naming what is missing."""
+    """Reads ``run_dir/run.json``, or raises MorphcompError naming what is missing or malformed.
+
+    Every field a replay reads is checked here (types and ranges), so that a hand-edited or
+    corrupt run.json is one clear line, not an error deep inside the simulator or SB3.
+    """
     path = Path(run_dir) / RUN_JSON
     if not path.is_file():
         raise MorphcompError(
             f"{run_dir}: not a run directory (no {RUN_JSON}); train one with morphcomp train"
         )
     try:
-        run = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise MorphcompError(f"{path}: unreadable run.json ({err})") from None
+        run = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        reason = "nested too deeply" if isinstance(err, RecursionError) else _first_line(err)
+        raise MorphcompError(f"{path}: unreadable run.json ({reason}); train the run again") from None
     if not isinstance(run, dict):
         raise MorphcompError(f"{path}: run.json holds no JSON object; train the run again")
     missing = [key for key in _REPLAY_KEYS if key not in run]
@@ -200,7 +213,41 @@ def load_run(run_dir: Path) -> dict[str, Any]:
             f"{path}: unknown backend {run['backend']!r} in run.json (expected one of {', '.join(BACKENDS)}); "
             "it was written by another morphcomp version"
         )
+    _check_replay_fields(path, run)
     return run
+
+
+def _check_replay_fields(path: Path, run: dict[str, Any]) -> None:
+    from morphcomp.control.presets import ALGOS
+    from morphcomp.control.spec import validate_hidden
+
+    def refuse(what: str) -> MorphcompError:
+        return MorphcompError(
+            f"{path}: run.json's {what}: the file was edited or is corrupt; train the run again"
+        )
+
+    def is_int(value: Any) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    if not isinstance(run["task"], str):
+        raise refuse(f"task {run['task']!r} is not a task id")
+    if run["algo"] not in ALGOS:
+        raise refuse(f"algo {run['algo']!r} is none of {', '.join(ALGOS)}")
+    if not (is_int(run["eval_seed"]) and 0 <= run["eval_seed"] < 2**32):
+        raise refuse(f"eval_seed {run['eval_seed']!r} is not an integer in [0, 2**32)")
+    for key in ("obs_dim", "act_dim"):
+        if not (is_int(run[key]) and run[key] >= 1):
+            raise refuse(f"{key} {run[key]!r} is not a positive integer")
+    if not isinstance(run["settings"]["rescale_actions"], bool):
+        raise refuse(f"settings.rescale_actions {run['settings']['rescale_actions']!r} is not true or false")
+    hidden = run["hidden"]
+    if not (isinstance(hidden, list) and all(is_int(h) for h in hidden)):
+        raise refuse(f"hidden {hidden!r} is not a list of layer sizes")
+    try:
+        validate_hidden(hidden)
+        Body.from_json(run["body"])
+    except MorphcompError as err:
+        raise refuse(str(err)) from None
 
 
 def run_backend(run: dict[str, Any]) -> str:
@@ -216,7 +263,7 @@ def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: s
         render_mode: EvoGym's render mode, or None.
         simulator: ``evogym`` or ``fast``, whichever backend the run was trained on.
     """
-    return build_env(
+    env = build_env(
         run["task"],
         Body.from_json(run["body"]),
         seed=run["eval_seed"],
@@ -225,31 +272,156 @@ def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: s
         simulator=simulator,
         sim_padding=run.get("sim_padding") if simulator == "fast" else None,
     )
+    obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    if obs_shape != (run["obs_dim"],) or act_shape != (run["act_dim"],):
+        env.close()
+        raise MorphcompError(
+            f"run.json's body and task give observations {obs_shape} and actions {act_shape}, its "
+            f"obs_dim and act_dim say ({run['obs_dim']},) and ({run['act_dim']},): the run folder was "
+            "edited; train the run again"
+        )
+    return env
 
 
 def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
     """Loads the policy saved at the best evaluation (``best``) or at the end (``final``).
 
-    Returns an SB3 model for an ``evogym`` run, a
-    :class:`~morphcomp.control.portable.PortablePolicy` for a ``fast`` one; both have SB3's
-    ``predict(obs, deterministic=True)``.
+    Returns the SB3 policy of an ``evogym`` run, rebuilt by :func:`load_sb3_policy` without
+    unpickling anything, or a :class:`~morphcomp.control.portable.PortablePolicy` for a ``fast``
+    one; both have SB3's ``predict(obs, deterministic=True)``.
+
+    Args:
+        run_dir: the run folder.
+        run: its run.json, from :func:`load_run`.
+        which: ``best`` or ``final``.
     """
     if which not in POLICY_FILES:
         raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_FILES)}")
     if run_backend(run) == "fast":
         return _load_portable(Path(run_dir), run, which)
-    import torch
-
-    from morphcomp.control.presets import algo_class
-
     path = Path(run_dir) / POLICY_FILES[which]
     if not path.is_file():
         raise MorphcompError(f"{run_dir}: no {which} policy ({POLICY_FILES[which]}); the run saved none")
-    model = algo_class(run["algo"]).load(path, device="cpu")
+    observation_space, action_space = policy_spaces(
+        obs_dim=run["obs_dim"], act_dim=run["act_dim"], rescale_actions=run["settings"]["rescale_actions"]
+    )
+    return load_sb3_policy(
+        path,
+        algo=run["algo"],
+        hidden=tuple(run["hidden"]),
+        observation_space=observation_space,
+        action_space=action_space,
+    )
+
+
+def policy_spaces(
+    *, obs_dim: int, act_dim: int, rescale_actions: bool
+) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """The observation and action spaces of every task's environment, as :func:`build_env` makes it.
+
+    Every EvoGym task (and the fast simulator's copy) observes in a float64 box of [-100, 100] and
+    acts in [0.6, 1.6], or in [-1, 1] with rescaled actions. An SB3 policy clips (PPO) or unscales
+    (SAC, TD3) its actions to this box, so it is the one the policy was trained with.
+    """
+    observation_space = gym.spaces.Box(-100.0, 100.0, (obs_dim,), np.float64)
+    low, high = (-1.0, 1.0) if rescale_actions else (ACTION_LOW, ACTION_HIGH)
+    return observation_space, gym.spaces.Box(low, high, (act_dim,), np.float64)
+
+
+def load_sb3_policy(
+    path: Path,
+    *,
+    algo: str,
+    hidden: tuple[int, ...],
+    observation_space: gym.spaces.Box,
+    action_space: gym.spaces.Box,
+) -> Any:
+    """Rebuilds an SB3 policy from its architecture and the weights in an SB3 zip's ``policy.pth``.
+
+    Stable-Baselines3's own ``load`` unpickles the zip's ``data`` entry with cloudpickle, so a
+    tampered run folder could run code. Here the policy is built from ``algo``, ``hidden`` and the
+    spaces, and only ``policy.pth`` is read, with ``torch.load(weights_only=True)``, which accepts
+    tensors and plain containers and refuses every other pickled object.
+
+    Args:
+        path: an SB3 ``.zip`` written by ``model.save``.
+        algo: ``ppo``, ``sac`` or ``td3``.
+        hidden: the hidden sizes the run was trained with.
+        observation_space: the environment's observation space.
+        action_space: the environment's action space.
+
+    Raises:
+        MorphcompError: the zip is unreadable, holds no ``policy.pth``, holds anything but
+            tensors there, its weights do not fit the architecture, or are not finite.
+    """
+    import pickle
+
+    import torch
+
+    from morphcomp.control.presets import algo_class
+    from morphcomp.control.spec import ControllerSpec
+
+    path = Path(path)
+    raw = _read_weights_entry(path)
+    try:
+        state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except (OSError, EOFError, RuntimeError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        raise MorphcompError(
+            f"{path}: not a readable policy file ({_first_line(err)}); train the run again"
+        ) from None
+    except pickle.UnpicklingError as err:
+        raise MorphcompError(
+            f"{path}: {SB3_WEIGHTS_ENTRY} holds more than weights ({_first_line(err)}); it was not written "
+            "by morphcomp train and is not loaded"
+        ) from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise MorphcompError(f"{path}: {SB3_WEIGHTS_ENTRY} holds no table of weights; train the run again")
+    policy_class = algo_class(algo).policy_aliases["MlpPolicy"]
+    policy = policy_class(
+        observation_space,
+        action_space,
+        lambda _progress: 0.0,  # the optimizer's learning rate: never used, nothing is trained
+        **ControllerSpec(hidden=hidden).policy_kwargs(algo),
+    )
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as err:
+        raise MorphcompError(
+            f"{path}: its weights do not fit a {algo} policy with hidden sizes {list(hidden)} for this body "
+            f"and task ({_first_line(err)}); the folder mixes two runs: train the run again"
+        ) from None
+    policy.set_training_mode(False)
     # SB3 raises a ValueError deep inside predict() on NaN weights.
-    if not all(bool(torch.isfinite(p).all()) for p in model.policy.parameters()):
+    if not all(bool(torch.isfinite(p).all()) for p in policy.parameters()):
         raise MorphcompError(f"{path}: the policy has non-finite weights (its training diverged)")
-    return model
+    return policy
+
+
+def _read_weights_entry(path: Path) -> bytes:
+    try:
+        with zipfile.ZipFile(path) as archive:
+            try:
+                info = archive.getinfo(SB3_WEIGHTS_ENTRY)
+            except KeyError:
+                raise MorphcompError(
+                    f"{path}: no {SB3_WEIGHTS_ENTRY} in the zip: not a Stable-Baselines3 policy; "
+                    "train the run again"
+                ) from None
+            if info.file_size > _MAX_WEIGHTS_BYTES:
+                raise MorphcompError(
+                    f"{path}: {SB3_WEIGHTS_ENTRY} is over {_MAX_WEIGHTS_BYTES >> 20} MiB, more than any "
+                    "morphcomp controller; train the run again"
+                )
+            return archive.read(info)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as err:
+        raise MorphcompError(
+            f"{path}: not a readable zip ({_first_line(err)}); train the run again"
+        ) from None
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def _load_portable(run_dir: Path, run: dict[str, Any], which: str) -> Any:

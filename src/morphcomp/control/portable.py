@@ -231,16 +231,18 @@ class PortablePolicy:
         """Converts the actor of a Stable-Baselines3 PPO ``MlpPolicy`` (weights copied exactly).
 
         Args:
-            model: an SB3 ``PPO`` with a Box action space (Gaussian policy).
+            model: an SB3 ``PPO`` with a Box action space (Gaussian policy), or its policy.
             rescale_actions: whether the model acts in [-1, 1] (the run's ``rescale_actions``).
         """
         import torch
-        from stable_baselines3 import PPO
         from stable_baselines3.common.distributions import DiagGaussianDistribution
+        from stable_baselines3.common.policies import ActorCriticPolicy
         from stable_baselines3.common.torch_layers import FlattenExtractor
 
-        policy = getattr(model, "policy", None)
-        if not isinstance(model, PPO) or not isinstance(policy.action_dist, DiagGaussianDistribution):
+        policy = getattr(model, "policy", model)
+        if not isinstance(policy, ActorCriticPolicy) or not isinstance(
+            policy.action_dist, DiagGaussianDistribution
+        ):
             raise MorphcompError(
                 f"from_sb3 converts a PPO with a Gaussian (Box-action) policy, got {type(model).__name__}"
             )

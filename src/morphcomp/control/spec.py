@@ -160,17 +160,20 @@ def actor_network(model):
     on every call, which a deterministic controller does not need and which is left out.
 
     Args:
-        model: a Stable-Baselines3 PPO, SAC or TD3 model with an MLP policy.
+        model: a Stable-Baselines3 PPO, SAC or TD3 model with an MLP policy, or such a model's
+            policy (as :func:`morphcomp.control.evaluation.load_policy` returns it).
     """
     import torch
-    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+    from stable_baselines3.td3.policies import TD3Policy
 
-    policy = model.policy
-    if isinstance(model, PPO):
+    policy = getattr(model, "policy", model)
+    if isinstance(policy, ActorCriticPolicy):
         return torch.nn.Sequential(policy.mlp_extractor.policy_net, policy.action_net)
-    if isinstance(model, SAC):
+    if isinstance(policy, SACPolicy):
         return torch.nn.Sequential(policy.actor.latent_pi, policy.actor.mu, torch.nn.Tanh())
-    if isinstance(model, TD3):
+    if isinstance(policy, TD3Policy):
         return policy.actor.mu
     raise MorphcompError(f"no actor network rule for {type(model).__name__}: use PPO, SAC or TD3")
 

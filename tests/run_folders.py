@@ -1,0 +1,110 @@
+"""Tampering with run folders as an attacker or a careless hand would, and a one-run report.
+
+An SB3 zip holds ``data`` (JSON whose ``:serialized:`` values are base64 cloudpickles) and
+``policy.pth`` (the policy's ``state_dict``, a torch zip). :func:`plant_pickle_payload` puts a pickle
+that runs a shell command into both places, the issue's exploit and its variant inside the weights.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+from morphcomp.analysis import prepare_dataset
+from morphcomp.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.report import ReportInputs
+
+
+class _RunsShell:
+    """Unpickling this runs ``touch <marker>``: the payload of a malicious policy file."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[Any, tuple[str]]:
+        return os.system, (f"touch {self.marker}",)
+
+
+def _rewrite_zip(path: Path, replacements: dict[str, bytes]) -> None:
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    entries.update(replacements)
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+
+
+def plant_pickle_payload(zip_path: Path, marker: Path, *, in_weights: bool = False) -> None:
+    """Makes loading ``zip_path`` the SB3 way run ``touch marker``.
+
+    By default the payload goes into ``data['ep_success_buffer'][':serialized:']``, which SB3's
+    ``load`` unpickles; with ``in_weights`` it is pickled into ``policy.pth`` beside the weights.
+    """
+    with zipfile.ZipFile(zip_path) as archive:
+        data = json.loads(archive.read("data"))
+        weights = torch.load(io.BytesIO(archive.read("policy.pth")), weights_only=True)
+    if in_weights:
+        weights["payload"] = _RunsShell(marker)
+        buffer = io.BytesIO()
+        torch.save(weights, buffer)
+        _rewrite_zip(zip_path, {"policy.pth": buffer.getvalue()})
+        return
+    payload = base64.b64encode(pickle.dumps(_RunsShell(marker))).decode()
+    data["ep_success_buffer"] = {":type:": "<class 'collections.deque'>", ":serialized:": payload}
+    _rewrite_zip(zip_path, {"data": json.dumps(data).encode()})
+
+
+def replace_sb3_weights(zip_path: Path, state_dict: dict[str, torch.Tensor]) -> None:
+    """Writes ``state_dict`` as the zip's ``policy.pth``, leaving its other entries as they are."""
+    buffer = io.BytesIO()
+    torch.save(state_dict, buffer)
+    _rewrite_zip(zip_path, {"policy.pth": buffer.getvalue()})
+
+
+def one_run_report_inputs(result: Any, *, run_key: str, study_dir: Path) -> ReportInputs:
+    """Report inputs of a dataset holding the one run ``result`` (a RunResult) of ``study_dir``."""
+    from morphcomp.body import Body
+
+    metrics = compute_metrics(Body.from_text(result.body_text))
+    row = {
+        "run_key": run_key,
+        "task": result.task,
+        "controller": result.controller,
+        "seed": result.seed,
+        "body_key": result.body_key,
+        "body": result.body_text,
+        **{f"{name}_norm": metrics.normalized[name] for name in METRIC_NAMES},
+        "composite": metrics.composite,
+        "obs_dim": result.obs_dim,
+        "act_dim": result.act_dim,
+        "flops": result.flops,
+        "log2_flops": result.log2_flops,
+        "fitness": result.fitness,
+    }
+    curves = pd.DataFrame(
+        [
+            {
+                "run_key": run_key,
+                "task": result.task,
+                "controller": result.controller,
+                "timestep": t,
+                "mean_return": r,
+            }
+            for t, r in result.evals
+        ]
+    )
+    return ReportInputs(
+        dataset=prepare_dataset(pd.DataFrame([row]), source="run"),
+        title="one run",
+        curves=curves,
+        study_dir=study_dir,
+    )
