@@ -25,9 +25,10 @@ from PIL import Image
 from morphcomp.analysis import PAPER_REGRESSION, analyze, load_csv_dataset, prepare_dataset
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.metrics import METRIC_NAMES
 from morphcomp.report import MARKER, ReportInputs, write_report
 from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.run_folders import one_run_report_inputs
 from tests.test_analysis import PAPER_COEFFICIENTS, synthetic_study
 
 CHROMIUM_FLAGS = (
@@ -346,34 +347,7 @@ def test_a_real_run_gets_its_gif_in_the_report(tmp_path) -> None:
         overrides={"eval_interval": 128, "n_steps": 128},
         progress=False,
     )
-    metrics = compute_metrics(body)
-    row = {
-        "run_key": run_key,
-        "task": result.task,
-        "controller": result.controller,
-        "seed": result.seed,
-        "body_key": result.body_key,
-        "body": result.body_text,
-        **{f"{name}_norm": metrics.normalized[name] for name in METRIC_NAMES},
-        "composite": metrics.composite,
-        "obs_dim": result.obs_dim,
-        "act_dim": result.act_dim,
-        "flops": result.flops,
-        "log2_flops": result.log2_flops,
-        "fitness": result.fitness,
-    }
-    curves = pd.DataFrame(
-        [
-            {"run_key": run_key, "task": "Walker-v0", "controller": "8x8", "timestep": t, "mean_return": r}
-            for t, r in result.evals
-        ]
-    )
-    inputs = ReportInputs(
-        dataset=prepare_dataset(pd.DataFrame([row]), source="run"),
-        title="one run",
-        curves=curves,
-        study_dir=study,
-    )
+    inputs = one_run_report_inputs(result, run_key=run_key, study_dir=study)
     files = write_report(inputs, tmp_path / "report")
     gif = tmp_path / "report" / "best" / "Walker-v0.gif"
     assert gif in files.figures and files.notes == ()
@@ -473,3 +447,20 @@ def test_a_renderer_killed_by_a_signal_costs_the_gif_not_the_report(tmp_path, mo
     assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV" in files.notes
     assert files.html.is_file()
     assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV." in files.markdown.read_text()
+
+
+def test_user_strings_cannot_inject_markup_into_report_md(tmp_path) -> None:
+    evil = "<script>alert(1)</script> *bold* [link](http://x) | `code` # _u_ &amp;"
+    runs, _ = synthetic_study(n_bodies=20, tasks=("Walker-v0",))
+    runs["task"] = evil
+    spec = 'name = "a ``` b"\n````\n<img src=x onerror=alert(1)>\n'
+    inputs = ReportInputs(dataset=prepare_dataset(runs, source="csv"), title=evil, spec_text=spec)
+    markdown = write_report(inputs, tmp_path / "r", render_gifs=False).markdown.read_text()
+    escaped = r"\<script\>alert(1)\</script\> \*bold\* \[link\](http://x) \| \`code\` \# \_u\_ \&amp;"
+    assert f"# morphcomp report: {escaped}" in markdown
+    assert f"### {escaped}: coefficients" in markdown
+    # The spec is verbatim inside a fence longer than its longest run of backticks (four).
+    assert f"\n`````\n{spec.rstrip()}\n`````\n" in markdown
+    outside_spec = markdown.replace(spec.rstrip(), "")
+    # Every < left is escaped: no tag can open, so no HTML reaches a Markdown renderer.
+    assert re.findall(r"(?<!\\)<", outside_spec) == []

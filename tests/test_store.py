@@ -199,5 +199,5 @@ def test_readers_open_the_store_read_only(tmp_path) -> None:
     _store(tmp_path).close()
     with StudyStore(tmp_path / "study") as reader:
         assert reader.counts()["pending"] == 3
-        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+        with pytest.raises(MorphcompError, match="readonly"):
             reader.mark_running("r0")

@@ -8,6 +8,7 @@ Command modules keep their top-level imports light (no torch, EvoGym or matplotl
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import pkgutil
@@ -16,6 +17,8 @@ import sys
 import morphcomp.commands
 from morphcomp import __version__
 from morphcomp.errors import MorphcompError
+
+_OUT_OF_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 def command_modules() -> list[str]:
@@ -45,6 +48,17 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args) or 0)
     except MorphcompError as err:
         print(f"morphcomp {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        # A full disk or quota is the user's to fix, not a bug: every writer rolls back what it had
+        # half-written (temporary files and folders), so running the command again resumes.
+        if err.errno not in _OUT_OF_SPACE:
+            raise
+        where = f" writing {err.filename}" if err.filename else ""
+        print(
+            f"morphcomp {args.command}: error: {err.strerror}{where}: free space and run the command again",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print(f"morphcomp {args.command}: interrupted", file=sys.stderr)

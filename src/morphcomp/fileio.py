@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import glob
 import os
 import shutil
 import sys
@@ -110,3 +111,34 @@ def replace_folder(new: Path, target: Path) -> None:
     finally:
         if target.exists():
             shutil.rmtree(retired, ignore_errors=True)
+
+
+def make_staging_dir(target: Path, tag: str) -> Path:
+    """An empty folder beside ``target`` to build its new content in, before a rename puts it in place.
+
+    Its name, ``.<target>.<tag>-<pid>-<random>``, records the process that made it. A process killed
+    before its rename leaves its staging folder behind; the next call for the same target and tag
+    removes those whose process is gone (never one of a process still running).
+
+    Args:
+        target: the folder the staged content will replace.
+        tag: what is staged (e.g. ``report``), so commands that stage beside one folder stay apart.
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f".{target.name}.{tag}-"
+    for stale in target.parent.glob(glob.escape(prefix) + "*"):
+        pid_text = stale.name[len(prefix) :].split("-", 1)[0]
+        if pid_text.isdigit() and not _process_alive(int(pid_text)) and stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+    return Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{prefix}{os.getpid()}-"))
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, under another user
+    return True

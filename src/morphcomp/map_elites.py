@@ -17,7 +17,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +28,7 @@ from scipy import ndimage
 from morphcomp import __version__
 from morphcomp.body import ACTUATORS, Body
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text, replace_folder
+from morphcomp.fileio import atomic_write_text, make_staging_dir, replace_folder
 from morphcomp.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics, normalized_matrix
 
 BinMode = Literal["quantile", "range", "fixed"]
@@ -480,8 +479,7 @@ class Archive:
                     f"{target} is not empty and holds no archive ({', '.join(sorted(contents)[:3])}…); "
                     "choose a new or empty output folder"
                 )
-        target.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.new-"))
+        staging = make_staging_dir(target, "bodies")
         try:
             for elite in self.elites:
                 elite.body.save(staging / "bodies" / f"{elite.name}.json")

@@ -52,7 +52,7 @@ from morphcomp.analysis import (
     study_store,
 )
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text, exchange_paths
+from morphcomp.fileio import atomic_write_text, exchange_paths, make_staging_dir
 
 MARKER = ".morphcomp-report"
 VERSION_PACKAGES = (
@@ -173,26 +173,27 @@ class _Page:
         self.html: list[str] = []
 
     def heading(self, level: int, text: str, anchor: str = "") -> None:
-        self.md += [f"{'#' * level} {text}", ""]
+        self.md += [f"{'#' * level} {_md(text)}", ""]
         ident = f' id="{anchor}"' if anchor else ""
         self.html.append(f"<h{level}{ident}>{html.escape(text)}</h{level}>")
 
     def paragraph(self, text: str) -> None:
-        self.md += [text, ""]
+        self.md += [_md(text), ""]
         self.html.append(f"<p>{html.escape(text)}</p>")
 
     def bullets(self, items: list[str]) -> None:
-        self.md += [*(f"- {item}" for item in items), ""]
+        self.md += [*(f"- {_md(item)}" for item in items), ""]
         self.html.append("<ul>" + "".join(f"<li>{html.escape(i)}</li>" for i in items) + "</ul>")
 
     def pre(self, text: str) -> None:
-        self.md += ["```", text.rstrip(), "```", ""]
+        fence = _fence_for(text)
+        self.md += [fence, text.rstrip(), fence, ""]
         self.html.append(f"<pre>{html.escape(text.rstrip())}</pre>")
 
     def table(self, header: list[str], rows: list[list[str]], row_classes: list[str] | None = None) -> None:
-        self.md.append("| " + " | ".join(header) + " |")
+        self.md.append("| " + " | ".join(_md(h) for h in header) + " |")
         self.md.append("|" + "|".join("---" for _ in header) + "|")
-        self.md += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
+        self.md += ["| " + " | ".join(_md(cell) for cell in row) + " |" for row in rows]
         self.md.append("")
         classes = row_classes or [""] * len(rows)
         head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
@@ -207,13 +208,30 @@ class _Page:
     def image(self, path: Path, caption: str, *, width: str = "100%") -> None:
         """An image file inside the report folder: linked from Markdown, embedded in HTML."""
         relative = path.relative_to(self.out_dir).as_posix()
-        self.md += [f"![{caption}]({relative})", "", f"*{caption}*", ""]
+        self.md += [f"![{_md(caption)}]({relative})", "", f"*{_md(caption)}*", ""]
         mime = {".png": "image/png", ".gif": "image/gif", ".svg": "image/svg+xml"}[path.suffix]
         data = base64.b64encode(path.read_bytes()).decode("ascii")
         self.html.append(
             f'<figure><img style="max-width:{width}" alt="{html.escape(caption)}" '
             f'src="data:{mime};base64,{data}"><figcaption>{html.escape(caption)}</figcaption></figure>'
         )
+
+
+# Every character that can start Markdown syntax or inline HTML; CommonMark lets a backslash escape
+# any ASCII punctuation, so escaped text renders as itself. An underscore inside a word (log2_flops)
+# never starts emphasis and stays as it is, so the Markdown source stays readable.
+_MARKDOWN_SPECIAL = re.compile(r"([\\`*\[\]<>|~#&!]|(?<![A-Za-z0-9])_|_(?![A-Za-z0-9]))")
+
+
+def _md(text: str) -> str:
+    """``text`` as literal Markdown inline text: no markup, no HTML, and on one line."""
+    return _MARKDOWN_SPECIAL.sub(r"\\\1", " ".join(text.splitlines()))
+
+
+def _fence_for(text: str) -> str:
+    """A code fence longer than any run of backticks in ``text``, so that nothing in it closes it."""
+    longest = max((len(run) for run in re.findall(r"`+", text)), default=0)
+    return "`" * max(3, longest + 1)
 
 
 _NUM = ' class="num"'
@@ -596,7 +614,7 @@ def write_report(
     out_dir = Path(out_dir)
     recovered = _prepare_out_dir(out_dir)
     analysis = analyze(inputs.dataset, x2=x2, interaction=interaction)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp."))
+    tmp = make_staging_dir(out_dir, "report")
     # mkdtemp makes the folder private; a report is meant to be shared like any folder the user makes.
     umask = os.umask(0)
     os.umask(umask)

@@ -19,26 +19,32 @@ Tables:
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import os
 import shutil
 import sqlite3
 import tarfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, TextIO, TypeVar
 
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import fsync_dir, fsync_tree, replace_folder
 from morphcomp.metrics import METRIC_NAMES
 
+_T = TypeVar("_T")
 STATUSES = ("pending", "running", "done", "failed")
 DB_NAME = "study.sqlite"
 LOCK_NAME = ".lock"
+SCHEMA_VERSION = 1
+TABLES = ("meta", "bodies", "runs", "results", "evals")
+_STAGING_SUFFIX = ".incoming"
+_NEW_DB_NAME = f".{DB_NAME}.new"
 # How often a run may be cut short by the driver stopping before that counts as a failed attempt.
 MAX_INTERRUPTIONS = 5
 
@@ -107,6 +113,17 @@ class RunRow:
     finished_at: float | None
 
 
+def _reading(method: Callable[..., _T]) -> Callable[..., _T]:
+    """A read of the store that SQLite may fail (a page damaged after the check on open): one line."""
+
+    @functools.wraps(method)
+    def read(self: StudyStore, *args: Any, **kwargs: Any) -> _T:
+        with self._sqlite_errors("reading"):
+            return method(self, *args, **kwargs)
+
+    return read
+
+
 class StudyStore:
     """Read and write access to one study folder.
 
@@ -120,35 +137,149 @@ class StudyStore:
     def __init__(self, study_dir: Path, *, create: bool = False) -> None:
         self.study_dir = Path(study_dir)
         self.db_path = self.study_dir / DB_NAME
+        self._lock = None
         if not create:
             if not self.db_path.exists():
                 raise MorphcompError(
                     f"{self.study_dir} is not a study folder (no {DB_NAME}); run `morphcomp study run`"
                 )
-            uri = f"{self.db_path.resolve().as_uri()}?mode=ro"
-            self._db = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=30)
-            self._db.row_factory = sqlite3.Row
-            self._lock = None
+            self._refuse_empty_store()
+            self._db = self._connect_read_only()
+            self._check_store(self._db)
             return
         if self.study_dir.exists() and not self.study_dir.is_dir():
             raise MorphcompError(f"{self.study_dir} is a file, not a study folder; choose another --out")
+        if self.study_dir.is_dir() and not self.db_path.exists():
+            self._refuse_foreign_folder()  # before the lock file is made, so a refusal adds nothing
         self.study_dir.mkdir(parents=True, exist_ok=True)
         self._lock = _lock_study(self.study_dir)
-        self.runs_dir.mkdir(exist_ok=True)
-        # isolation_level=None: transactions are explicit (see `transaction`), never implicit.
-        self._db = sqlite3.connect(self.db_path, isolation_level=None, timeout=30)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("PRAGMA foreign_keys=ON")
-        self._db.executescript(SCHEMA)
+        try:
+            if not self.db_path.exists():
+                self._refuse_foreign_folder()
+                self._create_database()
+            self._refuse_empty_store()
+            # Checked through a read-only connection first, so that a refused file is left byte for byte.
+            probe = self._connect_read_only()
+            try:
+                self._check_store(probe)
+            finally:
+                probe.close()
+            self.runs_dir.mkdir(exist_ok=True)
+            # isolation_level=None: transactions are explicit (see `transaction`), never implicit.
+            self._db = self._connect(lambda: sqlite3.connect(self.db_path, isolation_level=None, timeout=30))
+            with self._sqlite_errors("opening"):
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.execute("PRAGMA foreign_keys=ON")
+            self._remove_stale_staging()
+        except BaseException:
+            self.close()
+            raise
+
+    def _create_database(self) -> None:
+        """Writes a new, empty store beside ``study.sqlite`` and renames it into place.
+
+        So a ``study.sqlite`` exists only with its whole schema, and one that is empty or lacks its
+        tables is never a study this code began: it is refused, not taken for a new study.
+        """
+        building = self.study_dir / _NEW_DB_NAME
+        for leftover in (building, *(building.with_name(building.name + s) for s in ("-wal", "-shm"))):
+            leftover.unlink(missing_ok=True)
+        with self._sqlite_errors("creating"):
+            db = sqlite3.connect(building, isolation_level=None)
+            try:
+                db.execute("PRAGMA journal_mode=WAL")  # recorded in the file: every later connection uses it
+                db.executescript(SCHEMA)
+                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            finally:
+                db.close()  # the last connection checkpoints the WAL into the file
+        with open(building, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(building, self.db_path)
+        fsync_dir(self.study_dir)
+
+    def _connect_read_only(self) -> sqlite3.Connection:
+        uri = f"{self.db_path.resolve().as_uri()}?mode=ro"
+        return self._connect(lambda: sqlite3.connect(uri, uri=True, isolation_level=None, timeout=30))
+
+    def _connect(self, connect: Callable[[], sqlite3.Connection]) -> sqlite3.Connection:
+        with self._sqlite_errors("opening"):
+            db = connect()
+        db.row_factory = sqlite3.Row
+        return db
+
+    def _refuse_empty_store(self) -> None:
+        # SQLite takes a 0-byte file for a new, empty database; here it is a study that lost its data.
+        if self.db_path.stat().st_size == 0:
+            raise MorphcompError(
+                f"{self.db_path} is empty (0 bytes), not a study: restore it from a backup, or remove "
+                f"{self.study_dir} to start the study afresh"
+            )
+
+    def _refuse_foreign_folder(self) -> None:
+        """A new study goes into an empty folder only, so no one's files are mixed with it."""
+        others = sorted(
+            p.name
+            for p in self.study_dir.iterdir()
+            if p.name not in (LOCK_NAME, _NEW_DB_NAME)
+            and not (p.name == "runs" and p.is_dir() and not any(p.iterdir()))
+        )
+        if others:
+            raise MorphcompError(
+                f"{self.study_dir} is not empty and holds no study ({', '.join(others[:3])}"
+                f"{', …' if len(others) > 3 else ''}): choose a new or empty --out folder"
+            )
+
+    def _check_store(self, db: sqlite3.Connection) -> None:
+        """Refuses a database that is corrupt, not a study's, or of another schema version."""
+        try:
+            problems = [row[0] for row in db.execute("PRAGMA quick_check")]
+            tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            version = db.execute("PRAGMA user_version").fetchone()[0]
+        except sqlite3.DatabaseError as err:
+            problems = [str(err)]
+        if problems != ["ok"]:
+            raise MorphcompError(
+                f"{self.db_path} is corrupt or not a database ({problems[0]}): restore it from a backup, "
+                f"or remove "
+                f"{self.study_dir} to start the study afresh"
+            )
+        missing = sorted(set(TABLES) - tables)
+        if missing:
+            raise MorphcompError(
+                f"{self.db_path} is an SQLite database but not a morphcomp study (no table "
+                f"{', '.join(missing)}): point at a study folder, or choose a new --out"
+            )
+        # Stores written before the version was recorded have user_version 0 and the same schema.
+        if version not in (0, SCHEMA_VERSION):
+            raise MorphcompError(
+                f"{self.db_path} has store schema version {version}, this morphcomp reads version "
+                f"{SCHEMA_VERSION}: use the morphcomp that wrote it"
+            )
+
+    @contextmanager
+    def _sqlite_errors(self, doing: str) -> Iterator[None]:
+        """Turns SQLite's errors (a corrupt file, a full disk) into one line naming the store."""
+        try:
+            yield
+        except sqlite3.DatabaseError as err:
+            raise MorphcompError(
+                f"{self.db_path}: {doing} the study store failed ({err}); if the disk is full, free space "
+                "and run again (the study resumes); if the file is damaged, restore it from a backup"
+            ) from None
+
+    def _remove_stale_staging(self) -> None:
+        """Removes run folders a killed driver left half-extracted (never renamed into place)."""
+        for staging in self.runs_dir.glob(f".*{_STAGING_SUFFIX}"):
+            shutil.rmtree(staging, ignore_errors=True)
 
     @property
     def runs_dir(self) -> Path:
         return self.study_dir / "runs"
 
     def close(self) -> None:
-        self._db.close()
+        if getattr(self, "_db", None) is not None:
+            self._db.close()
+            self._db = None
         if self._lock is not None:
             self._lock.close()  # closing the file releases the lock
             self._lock = None
@@ -162,16 +293,20 @@ class StudyStore:
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
         """BEGIN IMMEDIATE … COMMIT, rolled back on any exception."""
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
-            yield self._db
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
-        self._db.execute("COMMIT")
+        with self._sqlite_errors("writing to"):
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                # SQLite may already have rolled back (a full disk does), then there is nothing to undo.
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
 
     # --- meta -------------------------------------------------------------------------------
 
+    @_reading
     def get_meta(self, key: str) -> str | None:
         row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return None if row is None else row["value"]
@@ -229,10 +364,12 @@ class StudyStore:
                 list(rows),
             )
 
+    @_reading
     def runs(self, status: str | None = None) -> list[RunRow]:
         query = "SELECT * FROM runs" + (" WHERE status = ?" if status else "") + " ORDER BY rowid"
         return [RunRow(**dict(row)) for row in self._db.execute(query, (status,) if status else ())]
 
+    @_reading
     def counts(self) -> dict[str, int]:
         counts = dict.fromkeys(STATUSES, 0)
         for row in self._db.execute("SELECT status, COUNT(*) AS n FROM runs GROUP BY status"):
@@ -279,6 +416,7 @@ class StudyStore:
                 f"{removed} removed or edited); restore the body folder, or use a new --out folder"
             )
 
+    @_reading
     def runs_to_start(self, max_attempts: int) -> list[RunRow]:
         """Pending runs, then failed runs with attempts left, in insertion order."""
         rows = self._db.execute(
@@ -350,18 +488,27 @@ class StudyStore:
 
     def _write_run_dir(self, run_key: str, artefacts: bytes) -> None:
         final = self.runs_dir / run_key
-        staging = self.runs_dir / f".{run_key}.incoming"
+        staging = self.runs_dir / f".{run_key}{_STAGING_SUFFIX}"
         shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
-        with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
-            tar.extractall(staging, filter="data")
-        # The transaction that follows is durable (synchronous=FULL); the files must be too.
-        fsync_tree(staging)
-        replace_folder(staging, final)
-        fsync_dir(self.runs_dir)
+        try:
+            staging.mkdir(parents=True)
+            with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
+                tar.extractall(staging, filter="data")
+            # The transaction that follows is durable (synchronous=FULL); the files must be too.
+            fsync_tree(staging)
+            replace_folder(staging, final)
+            fsync_dir(self.runs_dir)
+        except OSError as err:
+            # The run stays `running`; the next `study run` gives it back as an interruption.
+            shutil.rmtree(staging, ignore_errors=True)
+            raise MorphcompError(
+                f"writing the run folder {final} failed ({err.strerror or err}); free space (or fix "
+                "the folder's permissions) and run the study again: it resumes with this run"
+            ) from None
 
     # --- reading ---------------------------------------------------------------------------
 
+    @_reading
     def done_rows(self) -> list[dict[str, Any]]:
         """One joined dict per done run: run, body and result columns."""
         query = (
@@ -371,6 +518,7 @@ class StudyStore:
         )
         return [dict(row) for row in self._db.execute(query)]
 
+    @_reading
     def eval_rows(self) -> list[dict[str, Any]]:
         query = (
             "SELECT evals.run_key, runs.task, runs.controller, runs.body_key, runs.seed, evals.timestep, "
