@@ -10,16 +10,23 @@ from __future__ import annotations
 
 import json
 import shutil
+import tempfile
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from stable_baselines3 import PPO
 
 from morphcomp.body import Body
 from morphcomp.control import train
-from morphcomp.control.evaluation import load_policy, load_run
+from morphcomp.control.evaluation import load_policy, load_run, run_env
+from morphcomp.control.portable import PortablePolicy
+from morphcomp.errors import MorphcompError
 from morphcomp.report import write_report
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import one_run_report_inputs, plant_pickle_payload, replace_sb3_weights
@@ -144,7 +151,9 @@ def test_a_body_edited_to_other_dimensions_is_one_line_after_evogyms_banner(clea
     _edit_run_json(run_dir, body={"grid": [[3, 3, 3, 3], [3, 0, 0, 3]]})
     evaluated = morphcomp("evaluate", str(run_dir))
     evaluated.stderr = "".join(
-        line for line in evaluated.stderr.splitlines(keepends=True) if not line.startswith("Using Evolution Gym")
+        line
+        for line in evaluated.stderr.splitlines(keepends=True)
+        if not line.startswith("Using Evolution Gym")
     )
     assert_one_line_error(evaluated, "the run folder was edited")
 
@@ -196,3 +205,87 @@ def test_load_policy_returns_the_trained_weights(clean_run) -> None:
     mine, theirs = policy.state_dict(), trusted.policy.state_dict()
     assert mine.keys() == theirs.keys()
     assert all(torch.equal(mine[key], theirs[key]) for key in mine)
+
+
+# --- fuzzing: whatever a run folder holds, loading it succeeds or is one MorphcompError line ----------
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda children: (
+        st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=10), children, max_size=5)
+    ),
+    max_leaves=20,
+)
+_FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+def _load_everything(run_dir: Path) -> None:
+    """What evaluate does before the first step: run.json, the policy, the environment."""
+    try:
+        run = load_run(run_dir)
+        load_policy(run_dir, run, "best")
+        run_env(run).close()
+    except MorphcompError as err:
+        assert "\n" not in str(err) and str(err)
+
+
+@contextmanager
+def _fuzz_copy(clean_run) -> Iterator[Path]:
+    study, run_key, _ = clean_run
+    with tempfile.TemporaryDirectory() as scratch:
+        run_dir = Path(scratch) / "run"
+        shutil.copytree(study / "runs" / run_key, run_dir)
+        yield run_dir
+
+
+@_FUZZ
+@given(data=st.binary(max_size=4000))
+def test_fuzz_run_json_bytes(clean_run, data) -> None:
+    with _fuzz_copy(clean_run) as run_dir:
+        (run_dir / "run.json").write_bytes(data)
+        _load_everything(run_dir)
+
+
+@_FUZZ
+@given(key=st.sampled_from(["task", "algo", "body", "eval_seed", "settings", "hidden", "obs_dim", "act_dim",
+                            "backend", "sim_padding"]), value=_JSON)  # fmt: skip
+def test_fuzz_one_run_json_field(clean_run, key, value) -> None:
+    with _fuzz_copy(clean_run) as run_dir:
+        _edit_run_json(run_dir, **{key: value})
+        _load_everything(run_dir)
+
+
+@_FUZZ
+@given(document=_JSON)
+def test_fuzz_run_json_structure(clean_run, document) -> None:
+    with _fuzz_copy(clean_run) as run_dir:
+        (run_dir / "run.json").write_text(json.dumps(document))
+        _load_everything(run_dir)
+
+
+@_FUZZ
+@given(data=st.binary(max_size=4000), as_entry=st.booleans())
+def test_fuzz_policy_zip(clean_run, data, as_entry) -> None:
+    with _fuzz_copy(clean_run) as run_dir:
+        zip_path = run_dir / "policy_best.zip"
+        if as_entry:  # a well-formed zip whose policy.pth is random
+            replace_entry = {"policy.pth": data}
+            with zipfile.ZipFile(zip_path) as archive:
+                entries = {name: archive.read(name) for name in archive.namelist()} | replace_entry
+            with zipfile.ZipFile(zip_path, "w") as archive:
+                for name, content in entries.items():
+                    archive.writestr(name, content)
+        else:
+            zip_path.write_bytes(data)
+        _load_everything(run_dir)
+
+
+@_FUZZ
+@given(data=st.binary(max_size=4000))
+def test_fuzz_portable_policy_file(tmp_path, data) -> None:
+    path = tmp_path / "policy_best.npz"
+    path.write_bytes(data)
+    try:
+        PortablePolicy.load(path)
+    except MorphcompError as err:
+        assert "\n" not in str(err) and str(err)

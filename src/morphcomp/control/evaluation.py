@@ -363,16 +363,21 @@ def load_sb3_policy(
 
     path = Path(path)
     raw = _read_weights_entry(path)
+    # torch.save has written zip archives since torch 1.6; the legacy format is refused unread.
+    if not zipfile.is_zipfile(io.BytesIO(raw)):
+        raise MorphcompError(f"{path}: {SB3_WEIGHTS_ENTRY} is not a torch archive; train the run again")
     try:
         state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except (OSError, EOFError, RuntimeError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
-        raise MorphcompError(
-            f"{path}: not a readable policy file ({_first_line(err)}); train the run again"
-        ) from None
     except pickle.UnpicklingError as err:
         raise MorphcompError(
             f"{path}: {SB3_WEIGHTS_ENTRY} holds more than weights ({_first_line(err)}); it was not written "
             "by morphcomp train and is not loaded"
+        ) from None
+    except Exception as err:
+        # A damaged archive fails anywhere in torch's reader (IndexError, struct.error, ...); the
+        # weights-only unpickler has refused to build any object by then, so this is only a bad file.
+        raise MorphcompError(
+            f"{path}: not a readable policy file ({type(err).__name__}: {_first_line(err)}); train the run again"
         ) from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise MorphcompError(f"{path}: {SB3_WEIGHTS_ENTRY} holds no table of weights; train the run again")
