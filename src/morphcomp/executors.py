@@ -8,7 +8,8 @@ workers on other machines need no shared file system.
   run, rather than a long-lived pool, means a segfault or an out-of-memory kill takes down only that
   run, and the driver knows which run it was.
 * :class:`RayExecutor` submits each run as a Ray task (``num_cpus=1``), retried by Ray when its
-  worker dies; a run that keeps killing its worker is recorded as failed with Ray's reason.
+  worker dies; a run that keeps killing its worker is recorded as failed with Ray's reason. The
+  local instance it starts without an address listens on loopback only and dies with the driver.
 """
 
 from __future__ import annotations
@@ -18,11 +19,13 @@ import multiprocessing.connection
 import os
 import shutil
 import signal
+import subprocess
 import sys
 import tempfile
+import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -320,7 +323,8 @@ class RayExecutor:
 
     Args:
         address: an existing cluster (``auto``, ``ray://host:10001``, or ``host:6379``); None starts
-            a local instance bound to 127.0.0.1 with the dashboard off.
+            a local instance bound to 127.0.0.1 with the dashboard off, which does not outlive the
+            driver (see :func:`_local_ray`).
         workers: CPUs of the local instance (ignored with ``address``); default all cores.
         max_retries: how often Ray restarts a run whose worker process died.
         worker: the function each task runs.
@@ -339,23 +343,30 @@ class RayExecutor:
         self.max_retries = max_retries
         self.worker = worker
 
-    def _init_ray(self):
-        """Connects to Ray; returns the module and whether this call started the instance."""
+    @contextmanager
+    def _connected(self) -> Iterator[Any]:
+        """Ray, connected while inside: to the instance this process already has (left running), to
+        ``address`` (disconnected on leaving), or to a local instance (stopped on leaving)."""
         try:
             import ray
         except ImportError:
             raise MorphcompError("the ray executor needs Ray: pip install 'ray==2.60.0'") from None
         if ray.is_initialized():
-            return ray, False
-        common = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-        try:
-            if self.address:
-                ray.init(address=self.address, **common)
-            else:
-                ray.init(num_cpus=self.workers or os.cpu_count(), _node_ip_address="127.0.0.1", **common)
-        except ConnectionError as err:
-            raise MorphcompError(f"cannot connect to the Ray cluster at {self.address!r}: {err}") from None
-        return ray, True
+            yield ray
+        elif self.address:
+            try:
+                ray.init(address=self.address, **_RAY_INIT)
+            except ConnectionError as err:
+                raise MorphcompError(
+                    f"cannot connect to the Ray cluster at {self.address!r}: {err}"
+                ) from None
+            try:
+                yield ray
+            finally:
+                ray.shutdown()
+        else:
+            with _local_ray(ray, num_cpus=self.workers or os.cpu_count() or 1):
+                yield ray
 
     def run(
         self,
@@ -371,32 +382,137 @@ class RayExecutor:
         runs are the ones Ray is running, and a driver killed mid-study has charged an
         interruption only to those.
         """
-        ray, started = self._init_ray()
-        remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_ray_entry)
-        capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        queue = list(tasks)
-        queue.reverse()
-        pending = {}
+        with self._connected() as ray:
+            remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_ray_entry)
+            capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            queue = list(tasks)
+            queue.reverse()
+            pending = {}
+            try:
+                while queue or pending:
+                    while queue and len(pending) < capacity:
+                        task = queue.pop()
+                        on_start(task)
+                        pending[remote.remote(self.worker, task)] = task
+                    done, _ = ray.wait(list(pending), num_returns=1)
+                    for ref in done:
+                        task = pending.pop(ref)
+                        try:
+                            outcome = ray.get(ref)
+                        except ray.exceptions.RayError as err:
+                            reason = (
+                                str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                            )
+                            outcome = RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {reason}")
+                        on_outcome(outcome)
+            finally:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+
+
+_RAY_INIT = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+# The watchdog process's program; its arguments are the instance's temp dir and the driver's PID.
+_WATCHDOG = (
+    "import sys; from morphcomp.executors import _watch_ray_instance as w; w(sys.argv[1], int(sys.argv[2]))"
+)
+# How long the processes of a Ray instance whose driver is gone get to exit after SIGTERM.
+_RAY_SIGTERM_GRACE_S = 2.0
+
+
+@contextmanager
+def _local_ray(ray: Any, *, num_cpus: int) -> Iterator[None]:
+    """Starts a Ray instance of this machine alone, with a watchdog, and stops both on leaving.
+
+    What ``ray.init(_node_ip_address="127.0.0.1")`` alone does not give:
+
+    * Loopback only. Ray's servers (GCS, raylet, object manager, the workers' and the driver's
+      gRPC servers, the agents) bind to loopback when the node's address is loopback, and to every
+      interface otherwise; but ``ray.init`` replaces 127.0.0.1 by the machine's LAN address
+      (``ray._private.services.resolve_ip_for_localhost``), unless ``ENABLE_RAY_CLUSTER`` of
+      ``ray._private.ray_constants``, Ray's switch for single-machine Ray, is off. Ray reads that
+      switch from ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER`` once, when it is imported (perhaps before
+      this call), so it is turned off here, for the call only: a later ``ray.init(address=...)``
+      in this process must still find the LAN address.
+    * Nothing outlives the driver. Ray kills its direct children when the driver dies (Linux's
+      parent-death signal), but not the agents the raylet starts: after a SIGKILL of the driver
+      they wait about a minute for the dead GCS before exiting. So a watchdog process (see
+      :func:`_watch_ray_instance`) ends the instance's remaining processes when the driver exits
+      or dies. The instance gets its own temp dir, known before ``ray.init`` starts anything, by
+      which the watchdog tells its processes from others.
+    """
+    from ray._private import ray_constants
+
+    # Where Ray would put its own on Linux (RAY_TMPDIR, else TMPDIR, else /tmp: spilled objects go
+    # there too), with a short name: Ray's Unix socket paths inside must stay under 108 bytes.
+    temp_dir = tempfile.mkdtemp(prefix="morphcomp-ray-", dir=os.environ.get("RAY_TMPDIR"))
+    watchdog = subprocess.Popen(
+        [sys.executable, "-c", _WATCHDOG, temp_dir, str(os.getpid())],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        start_new_session=True,  # a Ctrl-C or hang-up of the driver's terminal must not stop it first
+    )
+    try:
+        cluster_default = ray_constants.ENABLE_RAY_CLUSTER
+        ray_constants.ENABLE_RAY_CLUSTER = False
         try:
-            while queue or pending:
-                while queue and len(pending) < capacity:
-                    task = queue.pop()
-                    on_start(task)
-                    pending[remote.remote(self.worker, task)] = task
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
-                    task = pending.pop(ref)
-                    try:
-                        outcome = ray.get(ref)
-                    except ray.exceptions.RayError as err:
-                        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-                        outcome = RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {reason}")
-                    on_outcome(outcome)
+            ray.init(num_cpus=num_cpus, _node_ip_address="127.0.0.1", _temp_dir=temp_dir, **_RAY_INIT)
         finally:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            if started:  # a cluster we only connected to keeps running; ours is stopped
-                ray.shutdown()
+            ray_constants.ENABLE_RAY_CLUSTER = cluster_default
+        try:
+            yield
+        finally:
+            ray.shutdown()
+    finally:
+        watchdog.communicate()  # closes its stdin, which it waits for; it ends any straggler and exits
+
+
+def _watch_ray_instance(temp_dir: str, driver: int) -> None:
+    """The watchdog of a local Ray instance: ends the instance's processes once the driver is done.
+
+    Runs in its own process, whose stdin is a pipe from the driver: reading it returns only when
+    the driver closes it, after ``ray.shutdown()``, or dies, even by SIGKILL. Then every process of
+    the instance other than the driver gets SIGTERM and, after :data:`_RAY_SIGTERM_GRACE_S`, SIGKILL.
+
+    Args:
+        temp_dir: the instance's temp dir.
+        driver: the driver's PID (spared: after a normal stop it is still alive, with Ray's logs open).
+    """
+    sys.stdin.buffer.read()
+    spare = {driver, os.getpid()}
+    deadline = time.monotonic() + _RAY_SIGTERM_GRACE_S
+    signalled: set[int] = set()
+    while (pids := _ray_instance_processes(temp_dir, spare)) and time.monotonic() < deadline:
+        _signal(pids - signalled, signal.SIGTERM)
+        signalled |= pids
+        time.sleep(0.1)
+    _signal(_ray_instance_processes(temp_dir, spare), signal.SIGKILL)
+
+
+def _ray_instance_processes(temp_dir: str, spare: set[int]) -> set[int]:
+    """PIDs of the processes of the Ray instance in ``temp_dir``, less ``spare``: those with the dir
+    in their command line (GCS, raylet, monitors) or a file open in it (the agents and workers,
+    which rename themselves, e.g. ``ray::IDLE``, but keep their logs there open)."""
+    inside = temp_dir.rstrip(os.sep) + os.sep
+    found = set()
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit() or int(entry.name) in spare:
+            continue
+        try:
+            with open(os.path.join(entry.path, "cmdline"), "rb") as cmdline:
+                if inside.encode() in cmdline.read() or any(
+                    os.readlink(fd.path).startswith(inside)
+                    for fd in os.scandir(os.path.join(entry.path, "fd"))
+                ):
+                    found.add(int(entry.name))
+        except OSError:  # the process ended meanwhile, or is another user's
+            continue
+    return found
+
+
+def _signal(pids: set[int], signum: signal.Signals) -> None:
+    for pid in pids:
+        with suppress(OSError):  # it ended meanwhile
+            os.kill(pid, signum)
 
 
 def _ray_entry(worker: Worker, task: RunTask) -> RunOutcome:
