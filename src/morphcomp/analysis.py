@@ -39,6 +39,10 @@ RUNS_PER_COEFFICIENT = 10
 # Relative tolerance for calling a predictor constant, and for agreeing flops with log2_flops.
 _CONSTANT_RTOL = 1e-12
 _LOG2_ATOL = 1e-6
+# The largest magnitude a value may have: least squares sums squares of the values, and above
+# about 1e154 a square overflows to inf (coefficients near 1e308, R² nan). 1e150 leaves room for
+# sums over many runs.
+MAX_ABS_VALUE = 1e150
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,14 @@ def _numeric(frame: pd.DataFrame, column: str, source: str) -> pd.Series:
             f"{source}: column {column!r} has infinite values in {int(infinite.sum())} rows "
             f"(first: data row {int(np.flatnonzero(infinite)[0]) + 1}); fix or remove those rows"
         )
+    huge = (values.abs() > MAX_ABS_VALUE).to_numpy()
+    if huge.any():
+        first = int(np.flatnonzero(huge)[0])
+        raise MorphcompError(
+            f"{source}: column {column!r} has values beyond ±{MAX_ABS_VALUE:g} in {int(huge.sum())} rows "
+            f"(first: data row {first + 1}, {float(values.iloc[first]):.6g}), too large to fit by least "
+            "squares (their squares overflow); rescale the column or remove those rows"
+        )
     return values.astype(float)
 
 
@@ -184,12 +196,16 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
     else:
         with np.errstate(over="ignore"):
             frame["flops"] = np.exp2(frame["log2_flops"])
-    overflow = np.isinf(frame["flops"]).to_numpy()
+    overflow = (frame["flops"] > MAX_ABS_VALUE).to_numpy()
     if overflow.any():
+        # Only FLOPs derived from log2_flops can get here; given FLOPs were bounded by _numeric.
         first = int(np.flatnonzero(overflow)[0])
+        infinite = bool(np.isinf(frame["flops"][first]))
+        what = "non-finite FLOPs" if infinite else f"FLOPs beyond {MAX_ABS_VALUE:g}"
+        why = "overflows" if infinite else "is too large to fit"
         raise MorphcompError(
-            f"{source}: column 'log2_flops' gives non-finite FLOPs in data row {first + 1} "
-            f"(2**{frame['log2_flops'][first]:g} overflows); fix that value or give flops instead"
+            f"{source}: column 'log2_flops' gives {what} in data row {first + 1} "
+            f"(2**{frame['log2_flops'][first]:g} {why}); fix that value or give flops instead"
         )
 
     needed = ["fitness", "composite", "flops"]
@@ -241,6 +257,10 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
     return Dataset(frame=frame, source=source, notes=tuple(notes))
 
 
+def _first_line(err: BaseException) -> str:
+    return str(err).splitlines()[0] if str(err).strip() else type(err).__name__
+
+
 def load_csv_dataset(path: Path) -> Dataset:
     """Reads and validates a dataset CSV (``morphcomp study export`` writes one).
 
@@ -252,9 +272,26 @@ def load_csv_dataset(path: Path) -> Dataset:
         frame = pd.read_csv(path)
     except FileNotFoundError:
         raise MorphcompError(f"no such dataset file: {path}") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise MorphcompError(f"{path}: not a readable CSV dataset ({reason})") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
+        raise MorphcompError(f"{path}: not a readable CSV dataset ({_first_line(err)})") from None
+    return prepare_dataset(frame, source=str(path))
+
+
+def load_parquet_dataset(path: Path) -> Dataset:
+    """Reads and validates a dataset in Parquet (``morphcomp study export --out data.parquet``).
+
+    Raises:
+        MorphcompError: the file is missing or unreadable, or its contents fail :func:`prepare_dataset`.
+    """
+    import pyarrow
+
+    path = Path(path)
+    try:
+        frame = pd.read_parquet(path)
+    except FileNotFoundError:
+        raise MorphcompError(f"no such dataset file: {path}") from None
+    except (OSError, ValueError, pyarrow.ArrowException) as err:
+        raise MorphcompError(f"{path}: not a readable Parquet dataset ({_first_line(err)})") from None
     return prepare_dataset(frame, source=str(path))
 
 
@@ -279,10 +316,12 @@ def load_study_dataset(study_dir: Path) -> Dataset:
 
 
 def load_dataset(path: Path) -> Dataset:
-    """A study directory's dataset, or a CSV's."""
+    """A study directory's dataset, a Parquet file's (by its ``.parquet`` suffix), or a CSV's."""
     path = Path(path)
     if path.is_dir():
         return load_study_dataset(path)
+    if path.suffix.lower() == ".parquet":
+        return load_parquet_dataset(path)
     return load_csv_dataset(path)
 
 

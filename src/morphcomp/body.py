@@ -11,6 +11,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import reprlib
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,10 +31,59 @@ MAX_CODE = V_ACT
 
 # 4-connectivity: voxels that touch only at a corner are not connected, as in EvoGym.
 _FOUR_NEIGHBOURS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]])
+# How much of a user's input a message quotes: a 5,000-character body text makes an unreadable line,
+# and reprlib also stops at a few levels of nesting, so quoting deeply nested JSON cannot recurse.
+_SHOWN_CHARS = 60
+# A file path is shown whole up to this length (a deep temporary folder easily passes 60).
+_SHOWN_PATH_CHARS = 240
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = _SHOWN_CHARS
+# What reading a corrupt or hostile .npz can raise: numpy's header parser (ValueError, EOFError),
+# zipfile (BadZipFile; NotImplementedError for an unknown compression method; RuntimeError for an
+# encrypted member), zlib, and a header that claims an array too large to allocate.
+_NPZ_ERRORS = (
+    OSError,
+    ValueError,
+    EOFError,
+    zipfile.BadZipFile,
+    zlib.error,
+    NotImplementedError,
+    RuntimeError,
+    MemoryError,
+)
 
 
 class InvalidBodyError(MorphcompError, ValueError):
     """A grid that is not a valid EvoGym robot; the message names the problem."""
+
+
+def _shown(value: Any) -> str:
+    """``repr(value)``, cut to a readable length; repr also escapes line breaks, keeping messages one line."""
+    return _REPR.repr(value)
+
+
+def _shown_path(path: str | os.PathLike[str]) -> str:
+    """A path for a message: as typed when printable and not absurdly long, else quoted and cut."""
+    text = str(path)
+    return text if len(text) <= _SHOWN_PATH_CHARS and text.isprintable() else _shown(text)
+
+
+def _code_list(values: np.ndarray) -> list[int | float]:
+    """Out-of-range codes as a list for a message: whole numbers as ints, huge floats as floats.
+
+    ``int(3e300)`` would print 301 digits, and casting it to int64 first would print a wrapped value.
+    """
+    return [v if isinstance(v, int) or abs(v) > 2**53 else int(v) for v in values.tolist()]
+
+
+def _check_codes(grid: np.ndarray) -> None:
+    """Raises InvalidBodyError listing the codes of a whole-number grid outside 0..4, if any."""
+    bad = np.unique(grid[(grid < EMPTY) | (grid > MAX_CODE)])
+    if bad.size:
+        raise InvalidBodyError(
+            f"body has invalid material codes {_code_list(bad)}: use 0 empty, 1 rigid, 2 soft, "
+            "3 horizontal actuator, 4 vertical actuator"
+        )
 
 
 def _as_grid(data: Any) -> np.ndarray:
@@ -40,7 +92,9 @@ def _as_grid(data: Any) -> np.ndarray:
         array = data
     else:
         if not isinstance(data, list | tuple):
-            raise InvalidBodyError(f"body must be a list of rows (a list of lists of codes), got {data!r}")
+            raise InvalidBodyError(
+                f"body must be a list of rows (a list of lists of codes), got {_shown(data)}"
+            )
         if not data:
             raise InvalidBodyError("body is empty: expected a non-empty list of rows")
         if not all(isinstance(row, list | tuple) for row in data):
@@ -52,7 +106,7 @@ def _as_grid(data: Any) -> np.ndarray:
                 # JSON's true and "3" would otherwise pass as codes 1 and 3.
                 if isinstance(value, bool) or not isinstance(value, int | float):
                     raise InvalidBodyError(
-                        f"body holds a non-numeric code {value!r}: codes are the numbers 0..4"
+                        f"body holds a non-numeric code {_shown(value)}: codes are the numbers 0..4"
                     )
         lengths = sorted({len(row) for row in data})
         if len(lengths) > 1:
@@ -61,27 +115,28 @@ def _as_grid(data: Any) -> np.ndarray:
             )
         try:
             array = np.array(data, dtype=float)
+        except OverflowError:
+            # A JSON integer of hundreds of digits has no float, so it cannot be a code.
+            raise InvalidBodyError("body holds a code beyond 1e308: codes are the numbers 0..4") from None
         except (TypeError, ValueError) as err:
             raise InvalidBodyError(f"body holds a non-numeric code: {err}") from None
     if array.ndim != 2:
         raise InvalidBodyError(f"body must be a 2-D grid, got an array of shape {array.shape}")
     if array.size == 0:
         raise InvalidBodyError(f"body is empty: grid of shape {array.shape}")
-    if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
+    # Integers and reals only: not complex, and not timedelta64, which numpy counts as an integer.
+    if array.dtype.kind not in "iuf":
         raise InvalidBodyError(f"body codes must be numbers, got dtype {array.dtype}")
     if not np.all(np.isfinite(array)) or not np.all(array == np.round(array)):
         raise InvalidBodyError("body codes must be whole numbers in 0..4")
+    # Before the cast: int64 would wrap a code such as 3e300 or 2**64 - 1 into a different number.
+    _check_codes(array)
     return array.astype(np.int64)
 
 
 def validate_grid(grid: np.ndarray) -> None:
     """Raises InvalidBodyError naming the first problem of an integer 2-D grid, if any."""
-    bad = np.unique(grid[(grid < EMPTY) | (grid > MAX_CODE)])
-    if bad.size:
-        raise InvalidBodyError(
-            f"body has invalid material codes {bad.tolist()}: use 0 empty, 1 rigid, 2 soft, "
-            "3 horizontal actuator, 4 vertical actuator"
-        )
+    _check_codes(grid)
     filled = grid != EMPTY
     if not filled.any():
         raise InvalidBodyError("body is empty: every voxel is 0")
@@ -93,6 +148,43 @@ def validate_grid(grid: np.ndarray) -> None:
         )
     if not np.isin(grid, ACTUATORS).any():
         raise InvalidBodyError("body has no actuator: add at least one voxel of code 3 or 4")
+
+
+def _reason(err: BaseException) -> str:
+    """The first line of an exception's message (or its type), for a one-line error."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
+
+
+def _read_json(path: Path) -> Any:
+    """The parsed contents of a JSON body file, or InvalidBodyError."""
+    try:
+        return json.loads(path.read_text())
+    except RecursionError:
+        raise InvalidBodyError("not a readable JSON body file (nested too deeply)") from None
+    except (OSError, ValueError) as err:
+        # ValueError covers JSONDecodeError, UnicodeDecodeError and an integer of over 4,300 digits.
+        raise InvalidBodyError(f"not a readable JSON body file ({_reason(err)})") from None
+
+
+def _read_npz(path: Path) -> np.ndarray:
+    """The structure array of an ``.npz`` body file (key ``structure`` or ``arr_0``), or InvalidBodyError."""
+    try:
+        loaded = np.load(path)  # allow_pickle stays False: a body file must not run code
+    except _NPZ_ERRORS as err:
+        raise InvalidBodyError(f"not a readable .npz file ({_reason(err)})") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise InvalidBodyError("holds one .npy array, not an .npz archive: save the body with np.savez")
+    with loaded as archive:
+        key = next((key for key in ("structure", "arr_0") if key in archive.files), None)
+        if key is None:
+            raise InvalidBodyError(
+                f".npz has no 'structure' or 'arr_0' array (found {_shown(sorted(archive.files))})"
+            )
+        try:
+            return archive[key]
+        except _NPZ_ERRORS as err:
+            raise InvalidBodyError(f"not a readable .npz file ({_reason(err)})") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,9 +214,10 @@ class Body:
     def from_text(cls, text: str) -> Body:
         """Parses the text rendering, rows top to bottom separated by '/', e.g. '333/303'."""
         rows = text.strip().split("/")
-        if not all(row.isdigit() for row in rows):
+        # isascii: str.isdigit also accepts digits such as '²', which int() cannot read.
+        if not all(row.isascii() and row.isdigit() for row in rows):
             raise InvalidBodyError(
-                f"cannot read body text {text!r}: expected digit rows separated by '/', e.g. 33333/30303"
+                f"cannot read body text {_shown(text)}: expected digit rows separated by '/', e.g. 33333/30303"
             )
         return cls(grid=[[int(ch) for ch in row] for row in rows])
 
@@ -145,41 +238,30 @@ class Body:
         save it with ``np.savez(path, structure, connections)``, under ``arr_0``.
         """
         path = Path(path)
-        if not path.is_file():
-            raise InvalidBodyError(f"{path}: no such body file")
-        if path.suffix == ".npz":
-            try:
-                with np.load(path) as archive:
-                    for key in ("structure", "arr_0"):
-                        if key in archive:
-                            grid = archive[key]
-                            break
-                    else:
-                        raise InvalidBodyError(
-                            f".npz has no 'structure' or 'arr_0' array (found {sorted(archive.files)})"
-                        )
-            except InvalidBodyError as err:
-                raise InvalidBodyError(f"{path}: {err}") from None
-            except (OSError, ValueError) as err:
-                raise InvalidBodyError(f"{path}: not a readable .npz file ({err})") from None
-            try:
-                return cls(grid=grid)
-            except InvalidBodyError as err:
-                raise InvalidBodyError(f"{path}: {err}") from None
+        shown = _shown_path(path)
         try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise InvalidBodyError(f"{path}: not a readable JSON body file ({err})") from None
+            is_file = path.is_file()
+        except OSError as err:
+            # Path.is_file raises for a name too long for the file system (ENAMETOOLONG) and such.
+            raise InvalidBodyError(f"{shown}: cannot open body file ({err.strerror})") from None
+        if not is_file:
+            raise InvalidBodyError(f"{shown}: no such body file")
         try:
-            return cls.from_json(data)
+            return cls.from_json(_read_npz(path) if path.suffix == ".npz" else _read_json(path))
         except InvalidBodyError as err:
-            raise InvalidBodyError(f"{path}: {err}") from None
+            raise InvalidBodyError(f"{shown}: {err}") from None
 
     @classmethod
     def parse(cls, spec: str | os.PathLike[str]) -> Body:
         """Reads a body from a file path, or from its text rendering when no such file exists."""
         text = str(spec)
-        if not Path(text).exists() and text and set(text) <= set("0123456789/"):
+        if not text.strip():
+            raise InvalidBodyError(
+                "body is empty: give a body file (.json, .npz) or text such as 33333/30303"
+            )
+        # os.path.exists, unlike Path.exists, is False rather than an OSError for a name too long to
+        # be a file, which a long body text is.
+        if set(text) <= set("0123456789/") and not os.path.exists(text):
             return cls.from_text(text)
         return cls.load(text)
 

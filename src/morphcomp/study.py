@@ -34,10 +34,12 @@ The executor section says how to run, not what to run, so it is not part of the 
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import hashlib
 import io
 import json
 import os
+import reprlib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +81,11 @@ TOP_LEVEL_KEYS = {
     "executor",
     "backend",
 }
+
+
+# How much of a bad value a message quotes.
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = 60
 
 
 class SpecError(MorphcompError):
@@ -147,6 +154,11 @@ class StudySpec:
             raise SpecError(f"{path}: cannot read spec ({err})") from None
         except tomllib.TOMLDecodeError as err:
             raise SpecError(f"{path}: not valid TOML ({err})") from None
+        except RecursionError:
+            raise SpecError(f"{path}: not valid TOML (arrays or tables nested too deeply)") from None
+        except ValueError as err:
+            # tomllib lets int() refuse an integer of over 4,300 digits with a plain ValueError.
+            raise SpecError(f"{path}: not valid TOML ({err})") from None
         try:
             return cls.from_dict(data, base_dir=path.parent)
         except SpecError as err:
@@ -155,6 +167,9 @@ class StudySpec:
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, base_dir: Path = Path(".")) -> StudySpec:
         """Validates a parsed spec; relative body folders resolve against ``base_dir``."""
+        if not isinstance(data, dict):
+            raise SpecError(f"a study spec must be a table of fields, got {type(data).__name__}")
+        _reject_dates(data)
         unknown = sorted(set(data) - TOP_LEVEL_KEYS)
         if unknown:
             raise SpecError(f"unknown field(s) {unknown}; known fields: {sorted(TOP_LEVEL_KEYS)}")
@@ -209,6 +224,32 @@ def controller_name(hidden: tuple[int, ...]) -> str:
     return "x".join(str(h) for h in hidden) if hidden else "linear"
 
 
+def _shown(value: Any) -> str:
+    """``repr(value)`` cut to a line's worth, and not recursing into deep nesting, for a message."""
+    return _REPR.repr(value)
+
+
+def _field_name(name: str) -> str:
+    """A field's dotted name for a message, quoted; escaped where a TOML key holds a line break."""
+    return f'"{name}"' if name.isprintable() else _shown(name)
+
+
+def _reject_dates(data: dict[str, Any]) -> None:
+    """Refuses TOML's dates and times anywhere in a spec: no field takes one, and the spec's
+    identity (:attr:`StudySpec.spec_hash`) is JSON, which has none."""
+    pending: list[tuple[str, Any]] = [("", data)]
+    while pending:
+        where, value = pending.pop()
+        if isinstance(value, dt.date | dt.time):
+            raise SpecError(
+                f"field {_field_name(where)} holds a date or time ({value}); no spec field takes one"
+            )
+        if isinstance(value, dict):
+            pending += [(f"{where}.{key}" if where else str(key), item) for key, item in value.items()]
+        elif isinstance(value, list):
+            pending += [(where, item) for item in value]
+
+
 def _parse_str(data: dict[str, Any], key: str, default: str) -> str:
     value = data.get(key, default)
     if not isinstance(value, str) or not value:
@@ -243,20 +284,24 @@ def _parse_tasks(value: Any) -> tuple[str, ...]:
 
 
 def _parse_controllers(value: Any) -> tuple[tuple[int, ...], ...]:
+    from morphcomp.control.spec import validate_hidden
+
     example = "e.g. [[16, 16], [64, 64], [256, 256]]"
     if not isinstance(value, list) or not value:
         raise SpecError(f'field "controllers" must be a non-empty list of hidden-size lists, {example}')
     controllers = []
     for entry in value:
-        if not isinstance(entry, list) or not all(
-            isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in entry
-        ):
+        if not isinstance(entry, list):
             raise SpecError(
-                f'field "controllers": {entry!r} is not a list of positive layer sizes, {example}'
+                f'field "controllers": {_shown(entry)} is not a list of positive layer sizes, {example}'
             )
-        controllers.append(tuple(entry))
+        try:
+            # The training code's own check, with its size bounds: a run of a larger controller fails.
+            controllers.append(validate_hidden(entry))
+        except MorphcompError as err:
+            raise SpecError(f'field "controllers": {err}') from None
     if len(set(controllers)) != len(controllers):
-        raise SpecError(f'field "controllers" lists an architecture twice: {value}')
+        raise SpecError(f'field "controllers" lists an architecture twice: {_shown(value)}')
     return tuple(controllers)
 
 
@@ -264,17 +309,28 @@ def _parse_seeds(value: Any) -> tuple[int, ...]:
     if (
         not isinstance(value, list)
         or not value
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in value)
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**32 for s in value)
     ):
-        raise SpecError(f'field "seeds" must be a non-empty list of non-negative integers, got {value!r}')
+        # 2**32: NumPy's legacy seed, which SB3 sets, takes 32 bits; a larger seed fails every run.
+        raise SpecError(
+            f'field "seeds" must be a non-empty list of integers in 0..2**32-1, got {_shown(value)}'
+        )
     if len(set(value)) != len(value):
-        raise SpecError(f'field "seeds" lists a seed twice: {value}')
+        raise SpecError(f'field "seeds" lists a seed twice: {_shown(value)}')
     return tuple(value)
 
 
 def _parse_overrides(value: Any) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise SpecError('section "overrides" must be a table of hyperparameter = value')
+    for key, item in value.items():
+        # What `morphcomp train --set` can say, plus flat lists (such as SAC's train_freq = [1, "episode"]).
+        scalars = item if isinstance(item, list) else [item]
+        if not all(isinstance(x, bool | int | float | str) for x in scalars):
+            raise SpecError(
+                f"field {_field_name(f'overrides.{key}')} must be a number, a string, true/false "
+                f"or a list of those, got {_shown(item)}"
+            )
     return dict(value)
 
 
@@ -290,6 +346,9 @@ def _parse_bodies(value: Any, base_dir: Path) -> BodySource:
             raise SpecError('field "bodies.map_elites" must be a table of MAP-Elites settings')
         from morphcomp.map_elites import MapElitesConfig
 
+        # Checked here too, as MapElitesConfig's own message quotes an unknown key unescaped.
+        known = {f.name for f in dataclasses.fields(MapElitesConfig)}
+        _reject_unknown_fields("bodies.map_elites", config, known)
         try:
             MapElitesConfig.from_dict(config)
         except MorphcompError as err:
@@ -299,8 +358,13 @@ def _parse_bodies(value: Any, base_dir: Path) -> BodySource:
         folder = value.get("path")
         if not isinstance(folder, str) or not folder:
             raise SpecError('field "bodies.path" must name a folder of body files when source = "folder"')
-        path = (base_dir / folder).resolve()
-        if not path.is_dir():
+        try:
+            path = (base_dir / folder).resolve()
+            is_dir = path.is_dir()
+        except (OSError, ValueError) as err:
+            # ValueError: a NUL byte in the name; OSError: a name too long for the file system.
+            raise SpecError(f'field "bodies.path": {_shown(folder)} cannot be a folder ({err})') from None
+        if not is_dir:
             raise SpecError(f'field "bodies.path": {path} is not a folder')
         return BodySource(source="folder", path=path, max_bodies=max_bodies)
     raise SpecError(f'field "bodies.source" must be "map_elites" or "folder", got {source!r}')

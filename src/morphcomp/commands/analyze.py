@@ -17,7 +17,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "analyze", help="regress fitness on morphological and control complexity, per task"
     )
     parser.add_argument(
-        "data", type=Path, metavar="STUDY_DIR|DATA.csv", help="a study directory or a dataset CSV"
+        "data",
+        type=Path,
+        metavar="STUDY_DIR|DATA.csv",
+        help="a study directory, or a dataset (.csv, or .parquet as study export writes it)",
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument(

@@ -97,7 +97,34 @@ def parse_edges(specs: list[str]) -> dict[str, list[float]]:
     return edges
 
 
+def check_out_folder(out: Path) -> None:
+    """Refuses an output folder that cannot be written, before MAP-Elites runs for minutes.
+
+    The archive is written into a temporary folder beside ``out`` and renamed into place, so the
+    probe makes (and removes) one there, in the nearest folder that already exists.
+
+    Raises:
+        MorphcompError: naming the folder and the reason.
+    """
+    import tempfile
+
+    from morphcomp.errors import MorphcompError
+
+    try:
+        if out.exists() and not out.is_dir():
+            raise MorphcompError(f"--out {out} exists and is not a folder; choose another output folder")
+        parent = out.absolute().parent
+        while not parent.exists():
+            parent = parent.parent
+        tempfile.TemporaryDirectory(dir=parent, prefix=".morphcomp-probe-").cleanup()
+    except OSError as err:
+        raise MorphcompError(
+            f"--out {out}: cannot write there ({err.strerror or err}); choose a folder you can write to"
+        ) from None
+
+
 def run(args: argparse.Namespace) -> int:
+    from morphcomp.errors import MorphcompError
     from morphcomp.map_elites import MapElitesConfig, run_map_elites
 
     config = MapElitesConfig.from_dict(
@@ -114,8 +141,15 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
         }
     )
+    check_out_folder(Path(args.out))
     archive = run_map_elites(config, progress=not args.no_progress)
-    out = archive.save(args.out)
+    try:
+        out = archive.save(args.out)
+    except OSError as err:
+        # The folder was writable when the run started; the disk may have filled since.
+        raise MorphcompError(
+            f"--out {args.out}: writing the archive failed ({err.strerror or err})"
+        ) from None
     print(
         f"coverage {archive.n_filled}/{config.n_cells} cells ({100 * archive.coverage:.1f}%), "
         f"{len(archive.elites)} bodies, {archive.n_offspring:,} offspring evaluated "

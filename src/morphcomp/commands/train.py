@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
     from morphcomp.body import Body
     from morphcomp.control import train
+    from morphcomp.control.presets import MAX_TIMESTEPS
     from morphcomp.control.spec import parse_hidden
     from morphcomp.errors import MorphcompError
 
@@ -68,6 +69,12 @@ def run(args: argparse.Namespace) -> int:
     if args.timesteps is not None:
         if not float(args.timesteps).is_integer() or args.timesteps < 1:
             raise MorphcompError(f"--timesteps needs a positive whole number, got {args.timesteps:g}")
+        if args.timesteps > MAX_TIMESTEPS:
+            # The preset refuses it too, but only after importing Stable-Baselines3.
+            raise MorphcompError(
+                f"--timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {args.timesteps:g}: "
+                "a run that long would not finish; give a smaller budget"
+            )
         timesteps = int(args.timesteps)
     common = {
         "task": args.task,

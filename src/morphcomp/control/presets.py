@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +31,17 @@ from morphcomp.errors import MorphcompError
 
 ALGOS = ("ppo", "sac", "td3")
 PRESETS = ("paper", "sane")
+MAX_TIMESTEPS = 1_000_000_000
+"""The largest training budget: at EvoGym's few thousand steps per second, 1e9 steps is already
+days of training, and a budget such as 1e99 would never end."""
+
+
+def _shown_count(value: int) -> str:
+    """An integer for a message: ``1e+99`` rather than 100 digits; a number beyond floats by its digits."""
+    try:
+        return f"{value:,}" if abs(value) < 10**15 else f"{value:.3g}"
+    except OverflowError:
+        return f"a {len(str(abs(value)))}-digit number"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +68,11 @@ class RunSettings:
         for name in ("timesteps", "eval_interval", "eval_episodes", "log_interval"):
             if getattr(self, name) < 1:
                 raise MorphcompError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.timesteps > MAX_TIMESTEPS:
+            raise MorphcompError(
+                f"timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {_shown_count(self.timesteps)}: "
+                "a run that long would not finish; give a smaller budget"
+            )
         if not math.isfinite(self.action_noise_std) or self.action_noise_std < 0:
             raise MorphcompError(f"action_noise_std must be >= 0, got {self.action_noise_std}")
 
@@ -104,6 +121,39 @@ _TABLE: dict[tuple[str, str], tuple[dict[str, Any], RunSettings]] = {
     ("sac", "sane"): (_SAC, RunSettings(log_interval=4, rescale_actions=True)),
     ("td3", "paper"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1)),
     ("td3", "sane"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1, rescale_actions=True)),
+}
+
+# The range of each numeric hyperparameter that SB3 would accept and then fail on, or silently train
+# nonsense with, once the run has started (a batch of 0, a negative learning rate, gamma above 1).
+# Each applies where the value is a number; None (e.g. target_kl) and "auto" (SAC's ent_coef) pass.
+_POSITIVE = (lambda v: v > 0, "> 0")
+_AT_LEAST_ONE = (lambda v: v >= 1, "at least 1")
+_NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+_FRACTION = (lambda v: 0 <= v <= 1, "in [0, 1]")
+_RANGES: dict[str, tuple[Callable[[float], bool], str]] = {
+    "learning_rate": _POSITIVE,
+    "clip_range": _POSITIVE,
+    "clip_range_vf": _POSITIVE,
+    "max_grad_norm": _POSITIVE,
+    "target_kl": _POSITIVE,
+    "n_steps": _AT_LEAST_ONE,
+    "batch_size": _AT_LEAST_ONE,
+    "n_epochs": _AT_LEAST_ONE,
+    "buffer_size": _AT_LEAST_ONE,
+    "train_freq": _AT_LEAST_ONE,
+    "policy_delay": _AT_LEAST_ONE,
+    "stats_window_size": _AT_LEAST_ONE,
+    "target_update_interval": _AT_LEAST_ONE,
+    "ent_coef": _NON_NEGATIVE,
+    "vf_coef": _NON_NEGATIVE,
+    "learning_starts": _NON_NEGATIVE,
+    "target_policy_noise": _NON_NEGATIVE,
+    "target_noise_clip": _NON_NEGATIVE,
+    "gamma": _FRACTION,
+    "gae_lambda": _FRACTION,
+    "tau": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    # SB3 reads -1 as one gradient step per env step collected.
+    "gradient_steps": (lambda v: v >= -1, "at least -1"),
 }
 
 # Constructor arguments that morphcomp sets itself and --set must not change.
@@ -175,6 +225,26 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     return value
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_hyperparameter(key: str, value: Any) -> None:
+    """Raises MorphcompError for a non-finite number in ``value`` (or its items), or one out of range.
+
+    Torch refuses a learning rate of nan only once the model is built, and takes inf, which fails
+    mid-training; every run of a study would fail the same way, so both are refused here.
+    """
+    items = value if isinstance(value, list | tuple) else [value]
+    for item in items:
+        if isinstance(item, float) and not math.isfinite(item):
+            raise MorphcompError(f"--set {key} needs a finite number, got {item!r}")
+    if key in _RANGES and _is_number(value):
+        check, wanted = _RANGES[key]
+        if not check(value):
+            raise MorphcompError(f"--set {key} must be {wanted}, got {value!r}")
+
+
 def resolve_config(
     algo: str, preset: str, *, timesteps: int | None = None, overrides: dict[str, object] | None = None
 ) -> TrainConfig:
@@ -210,6 +280,8 @@ def resolve_config(
         if isinstance(timesteps, bool) or not isinstance(timesteps, int):
             raise MorphcompError(f"timesteps must be an integer, got {timesteps!r}")
         setting_values["timesteps"] = timesteps
+    for key, value in hyperparameters.items():
+        _check_hyperparameter(key, value)
     resolved = RunSettings(**setting_values)
     if "buffer_size" in hyperparameters and "buffer_size" not in (overrides or {}):
         # A buffer longer than the run is never filled; capping it saves memory on short runs.

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import math
 import os
 import shutil
 import subprocess
@@ -27,6 +28,10 @@ from pathlib import Path
 from morphcomp.errors import MorphcompError
 
 _XVFB_START_TIMEOUT_S = 30
+MIN_FPS, MAX_FPS = 0.01, 100.0
+"""The GIF frame rates :func:`render_gif` writes: a delay of 100 s to 1 cs per frame."""
+MIN_SIZE, MAX_SIZE = 16, 4096
+"""The image sizes :func:`render_gif` renders, in pixels a side."""
 
 
 def display_usable(name: str) -> bool:
@@ -119,6 +124,37 @@ class Rendered:
     total_return: float
 
 
+def check_render_options(out_path: Path, *, every: int, fps: float, width: int, height: int) -> None:
+    """Raises MorphcompError for options :func:`render_gif` cannot honour, before anything is loaded.
+
+    The bounds: ``every >= 1``; ``fps`` in [:data:`MIN_FPS`, :data:`MAX_FPS`], since a GIF stores
+    each frame's delay in whole centiseconds of at most 655.35 s; a size of
+    :data:`MIN_SIZE`..:data:`MAX_SIZE` pixels a side, as OpenGL renders at most a few thousand a side.
+    """
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise MorphcompError(f"--every needs a whole number of env steps >= 1, got {every!r}")
+    if not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise MorphcompError(
+            f"--fps needs a number from {MIN_FPS:g} to {MAX_FPS:g} (a GIF's range), got {fps!r}"
+        )
+    for name, pixels in (("width", width), ("height", height)):
+        if not MIN_SIZE <= pixels <= MAX_SIZE:
+            raise MorphcompError(f"--{name} needs {MIN_SIZE} to {MAX_SIZE} pixels, got {pixels!r}")
+    try:
+        is_dir = out_path.is_dir()
+    except OSError as err:
+        raise MorphcompError(f"--out {out_path}: cannot write there ({err.strerror})") from None
+    if is_dir:
+        raise MorphcompError(
+            f"--out {out_path} is a folder: name the GIF file to write, e.g. {out_path}/robot.gif"
+        )
+    if out_path.suffix.lower() != ".gif":
+        raise MorphcompError(
+            f"--out {out_path}: render writes a GIF, so the file name must end in .gif, "
+            f"e.g. {out_path.with_suffix('.gif').name}"
+        )
+
+
 def render_gif(
     run_dir: Path,
     out_path: Path,
@@ -143,6 +179,9 @@ def render_gif(
         width: image width in pixels.
         height: image height in pixels.
     """
+    run_dir, out_path = Path(run_dir), Path(out_path)
+    check_render_options(out_path, every=every, fps=fps, width=width, height=height)
+
     import imageio.v3 as iio
     import torch
 
@@ -150,15 +189,6 @@ def render_gif(
     from morphcomp.fileio import atomic_write_bytes
     from morphcomp.tasks import native_stdout_to_stderr
 
-    if every < 1 or fps <= 0 or width < 16 or height < 16:
-        raise MorphcompError(
-            f"need every >= 1, fps > 0 and a size of at least 16x16 pixels, got {every}, {fps}, {width}x{height}"
-        )
-    run_dir, out_path = Path(run_dir), Path(out_path)
-    if out_path.is_dir():
-        raise MorphcompError(
-            f"--out {out_path} is a folder: name the GIF file to write, e.g. {out_path}/robot.gif"
-        )
     run = load_run(run_dir)
     model = load_policy(run_dir, run, which)
     frames = []

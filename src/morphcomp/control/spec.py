@@ -27,6 +27,16 @@ ACTIVATION = "tanh"
 """The activation of every hidden layer, by its name in :data:`TORCH_ACTIVATIONS`."""
 TORCH_ACTIVATIONS = {"tanh": "Tanh"}
 """The ``torch.nn`` module class of each activation name."""
+MAX_LAYER_SIZE = 4096
+"""The widest hidden layer: 16 times the paper's 256."""
+MAX_LAYERS = 64
+"""The most hidden layers."""
+MAX_HIDDEN_WEIGHTS = MAX_LAYER_SIZE * MAX_LAYER_SIZE
+"""The most weights between consecutive hidden layers, per network (one 4096 x 4096 pair, 16.8M).
+
+With the actor, the critic and Adam's two moments that is about 1 GB of float32: a larger
+controller fails to allocate (``--hidden 100000,100000`` asks for 40 GB) or trains for weeks.
+"""
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -45,11 +55,27 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 
 
 def validate_hidden(hidden: tuple[int, ...] | list[int]) -> tuple[int, ...]:
-    """Returns ``hidden`` as a tuple, or raises MorphcompError unless every size is a positive integer."""
+    """Returns ``hidden`` as a tuple, or raises MorphcompError unless every size is a positive integer
+    and the controller is within :data:`MAX_LAYER_SIZE`, :data:`MAX_LAYERS` and :data:`MAX_HIDDEN_WEIGHTS`."""
     sizes = tuple(hidden)
     if not all(isinstance(size, int) and not isinstance(size, bool) and size > 0 for size in sizes):
-        raise MorphcompError(f"hidden sizes must be positive integers, got {list(sizes)}: e.g. 256,256")
+        raise MorphcompError(
+            f"hidden sizes must be positive integers, got {_shown_sizes(sizes)}: e.g. 256,256"
+        )
+    weights = sum(n_in * n_out for n_in, n_out in itertools.pairwise(sizes))
+    if max(sizes, default=0) > MAX_LAYER_SIZE or len(sizes) > MAX_LAYERS or weights > MAX_HIDDEN_WEIGHTS:
+        raise MorphcompError(
+            f"controller {_shown_sizes(sizes)} is too large: at most {MAX_LAYER_SIZE} units per layer, "
+            f"{MAX_LAYERS} layers and {MAX_HIDDEN_WEIGHTS:,} weights between hidden layers "
+            f"({MAX_LAYER_SIZE}x{MAX_LAYER_SIZE}); e.g. 256,256"
+        )
     return sizes
+
+
+def _shown_sizes(sizes: tuple[object, ...]) -> str:
+    """Hidden sizes for a message, cut after a few layers (a 10,000-layer list is not read)."""
+    shown = ", ".join(repr(size) for size in sizes[:8])
+    return f"[{shown}{', ...' if len(sizes) > 8 else ''}]"
 
 
 @dataclass(frozen=True, kw_only=True)
