@@ -289,6 +289,9 @@ def test_row_18_analyze_reads_the_parquet_that_study_export_writes(tmp_path) -> 
     result = morphcomp("analyze", str(tmp_path / "data.parquet"))
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith(f"dataset: {tmp_path / 'data.parquet'} (20 runs, 1 tasks)")
+    reported = morphcomp("report", str(tmp_path / "data.parquet"), "--no-gif")
+    assert reported.returncode == 0, reported.stderr
+    assert (tmp_path / "data-report" / "report.html").is_file()
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 not really")
     with pytest.raises(MorphcompError, match=r"bad\.parquet: not a readable Parquet dataset") as err:
         load_dataset(tmp_path / "bad.parquet")
@@ -496,3 +499,11 @@ def test_study_spec_load_on_random_text(text: str) -> None:
         path = Path(folder) / "spec.toml"
         path.write_text(text)
         _succeeds_or_one_line(StudySpec.load, path)
+
+
+def test_an_unknown_map_elites_key_with_a_line_break_is_one_line_when_read_directly() -> None:
+    from morphcomp.map_elites import MapElitesConfig
+
+    with pytest.raises(MorphcompError, match=r"map-elites 'grid\\nx': unknown setting") as err:
+        MapElitesConfig.from_dict({"grid\nx": 1})
+    _assert_one_line(err.value)

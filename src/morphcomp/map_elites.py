@@ -61,7 +61,9 @@ _FIGURES = ("archive.png", "gallery.png")
 
 
 def _config_error(name: str, message: str) -> MorphcompError:
-    return MorphcompError(f"map-elites {name}: {message}")
+    # A key from a user's file may hold a line break; its repr keeps the message on one line.
+    shown = name if name.isidentifier() else repr(name)
+    return MorphcompError(f"map-elites {shown}: {message}")
 
 
 def _positive_int(name: str, value: Any, minimum: int = 1) -> int:

@@ -44,7 +44,7 @@ from morphcomp.analysis import (
     format_coefficient,
     format_number,
     format_p,
-    load_csv_dataset,
+    load_dataset,
     load_study_dataset,
     model_formula,
     paper_comparability,
@@ -119,7 +119,7 @@ class ReportInputs:
 
     @classmethod
     def from_csv(cls, path: Path, *, curves_csv: Path | None = None) -> ReportInputs:
-        """A dataset CSV, optionally with a learning-curves CSV."""
+        """A dataset file (CSV, or Parquet by its suffix), optionally with a learning-curves CSV."""
         curves = None
         if curves_csv is not None:
             try:
@@ -134,7 +134,7 @@ class ReportInputs:
                     f"{curves_csv}: missing column(s) {', '.join(missing)}; learning curves need "
                     f"{', '.join(CURVE_COLUMNS)}"
                 )
-        return cls(dataset=load_csv_dataset(path), title=Path(path).stem, curves=curves)
+        return cls(dataset=load_dataset(path), title=Path(path).stem, curves=curves)
 
 
 @dataclass(frozen=True)
