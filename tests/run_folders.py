@@ -108,3 +108,32 @@ def one_run_report_inputs(result: Any, *, run_key: str, study_dir: Path) -> Repo
         curves=curves,
         study_dir=study_dir,
     )
+
+
+# What differs between two runs of the same seeded training: clocks, and where the folder is.
+_UNREPRODUCIBLE = {"wall_time_s", "train_time_s", "env_steps_per_s", "started_at", "finished_at", "run_dir"}
+
+
+def run_folder_fingerprint(run_dir: Path) -> dict[str, Any]:
+    """Everything a run folder holds that a resumed study must reproduce bit for bit: run.json (less
+    clocks and its own path), every policy's weights, the evaluation and episode tables."""
+    import numpy as np
+
+    run_dir = Path(run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    fingerprint: dict[str, Any] = {"run.json": {k: v for k, v in run.items() if k not in _UNREPRODUCIBLE}}
+    for path in sorted(run_dir.glob("policy_*.zip")):
+        with zipfile.ZipFile(path) as archive:
+            weights = torch.load(io.BytesIO(archive.read("policy.pth")), weights_only=True)
+        fingerprint[path.name] = {key: value.numpy().tobytes() for key, value in weights.items()}
+    for path in sorted(run_dir.glob("policy_*.npz")):
+        with np.load(path, allow_pickle=False) as arrays:
+            fingerprint[path.name] = {key: arrays[key].tobytes() for key in arrays.files}
+    for name in ("evals.csv", "train_episodes.csv", "body.json"):
+        fingerprint[name] = (run_dir / name).read_text()
+    return fingerprint
+
+
+def study_fingerprints(study_dir: Path) -> dict[str, dict[str, Any]]:
+    """:func:`run_folder_fingerprint` of every run folder of a study, by run key."""
+    return {path.name: run_folder_fingerprint(path) for path in sorted((Path(study_dir) / "runs").iterdir())}

@@ -20,3 +20,20 @@ def crash_batch_with_width_8(batch: BatchTask) -> BatchOutcome:
     if batch.runs[0].hidden == (8,):
         os.kill(os.getpid(), signal.SIGKILL)
     return execute_batch(batch)
+
+
+def study_run_dying_after_the_first_run_folder(argv: list[str]) -> None:
+    """``morphcomp study run ARGV`` whose driver SIGKILLs itself right after the first run folder is
+    renamed into place, before the store's transaction marks the run done: the one instant of
+    complete_run where the folder and the store disagree."""
+    from morphcomp import store
+    from morphcomp.cli import main
+
+    write_run_dir = store.StudyStore._write_run_dir
+
+    def write_then_die(self: store.StudyStore, run_key: str, artefacts: bytes) -> None:
+        write_run_dir(self, run_key, artefacts)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    store.StudyStore._write_run_dir = write_then_die
+    main(["study", "run", *argv])

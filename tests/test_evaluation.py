@@ -2,8 +2,8 @@
 
 The fast-style run folder here is built from a real, briefly trained SB3 run: its best and final
 policies are converted to :class:`PortablePolicy` files, and its fitness and final return are
-re-measured in the fast simulator (FastEnv) under the evaluation protocol, as the fast backend
-records them. That is everything a fast run folder holds that evaluation reads.
+measured in the fast simulator by a hand-written episode loop (not morphcomp's evaluation code), as
+the fast backend records them. That is everything a fast run folder holds that evaluation reads.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from morphcomp.control import RunResult, evaluate_run, train
 from morphcomp.control.evaluation import (
     PORTABLE_POLICY_FILES,
     build_env,
-    evaluate_policy,
     load_policy,
     load_run,
 )
@@ -46,9 +45,17 @@ class Runs:
     evogym_obs: list[np.ndarray]  # EvoGym's observations, the same episode
 
 
-def _evogym_episode(policy: PortablePolicy, seed: int) -> tuple[float, list[np.ndarray]]:
-    """One episode in real EvoGym by hand: make_env, RescaleAction, every reward summed."""
-    env = gym.wrappers.RescaleAction(make_env(TASK, Body.from_text(BODY), seed=seed), -1.0, 1.0)
+def _episode_by_hand(policy: PortablePolicy, seed: int, simulator: str) -> tuple[float, list[np.ndarray]]:
+    """One episode by hand, apart from morphcomp's evaluation code: the simulator's own env,
+    RescaleAction, the actor's mean clipped to [-1, 1], every reward summed."""
+    body = Body.from_text(BODY)
+    if simulator == "evogym":
+        inner = make_env(TASK, body, seed=seed)
+    else:
+        import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
+
+        inner = gym.make(f"morphcomp/{TASK}", body=body.grid)
+    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
     try:
         obs, _ = env.reset(seed=seed)
         total, observations = 0.0, [obs]
@@ -93,22 +100,16 @@ def runs(tmp_path_factory) -> Runs:
         np.array_equal(a, b)
         for a, b in zip((*best.kernels, *best.biases), (*final.kernels, *final.biases), strict=True)
     )
-    env = build_env(TASK, Body.from_text(BODY), seed=seed, rescale_actions=rescale, simulator="fast")
-    try:
-        played = evaluate_policy(best, env, episodes=run["settings"]["eval_episodes"], eval_seed=seed)
-        fitness = sum(e.total_return for e in played) / len(played)
-        obs, _ = env.reset(seed=seed)
-        fast_obs = [obs]
-        for _ in range(99):
-            obs, *_ = env.step(best.predict(obs)[0])
-            fast_obs.append(obs)
-    finally:
-        env.close()
+    # The fast backend's fitness, computed apart from evaluate_policy: the re-evaluation test then
+    # compares two independent paths through the fast simulator.
+    assert run["settings"]["eval_episodes"] == 1
+    fitness, fast_obs = _episode_by_hand(best, seed, "fast")
+    fast_obs = fast_obs[:100]
     fast_result = dataclasses.replace(
         result, backend="fast", run_dir=str(fast), fitness=fitness, final_return=fitness
     )
     (fast / "run.json").write_text(json.dumps(fast_result.to_json(), indent=2))
-    evogym_return, evogym_obs = _evogym_episode(best, seed)
+    evogym_return, evogym_obs = _episode_by_hand(best, seed, "evogym")
     return Runs(
         sb3=sb3,
         fast=fast,

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sqlite3
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -17,7 +17,9 @@ from morphcomp.body import Body
 from morphcomp.store import dataset_columns
 from morphcomp.study import ExecutorSpec, StudySpec, run_study
 from tests.cli_helpers import MORPHCOMP, morphcomp
+from tests.run_folders import study_fingerprints
 from tests.study_workers import crash_for_width_8
+from tests.test_fast_training import FAST_SPEC
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -114,15 +116,75 @@ def test_a_study_killed_twice_resumes_to_the_uninterrupted_result(tmp_path) -> N
     result = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "4 done, 0 failed" in result.stdout
-    resumed = _results(study)
-    assert resumed == expected  # same runs, bit-identical fitness: seeded, one thread
+    _assert_resumed_to(study, reference)
     done_after = _done_runs(study)
     assert {key: done_after[key] for key in done_before} == done_before  # nothing done was run again
     # The runs cut short by the kills were charged interruptions, not attempts.
     assert all(attempts == 1 for attempts, _ in done_after.values())
-    assert sorted(p.name for p in (study / "runs").iterdir()) == sorted(expected)  # no partial folders
-    for key, fitness in resumed.items():
-        assert json.loads((study / "runs" / key / "run.json").read_text())["fitness"] == fitness
+
+
+def _assert_resumed_to(study: Path, reference: Path) -> None:
+    """The resumed study holds what the uninterrupted one does, bit for bit: the store's results and
+    curves, and in every run folder the weights, evaluations, final return and fitness."""
+    assert _results(study) == _results(reference)  # same runs, bit-identical fitness: seeded, one thread
+    assert _curves(study) == _curves(reference)
+    resumed, uninterrupted = study_fingerprints(study), study_fingerprints(reference)
+    assert sorted(resumed) == sorted(uninterrupted)  # no partial or extra folders
+    for key, fingerprint in uninterrupted.items():
+        assert resumed[key] == fingerprint, key
+        assert fingerprint["run.json"]["fitness"] == _results(study)[key]
+
+
+def _curves(study: Path) -> list[tuple]:
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        return conn.execute(
+            "SELECT run_key, timestep, mean_return FROM evals ORDER BY run_key, timestep"
+        ).fetchall()
+
+
+def test_a_kill_between_the_run_folders_rename_and_the_commit_reruns_that_run(tmp_path) -> None:
+    spec = _make_spec(tmp_path)
+    reference = tmp_path / "uninterrupted"
+    assert morphcomp("study", "run", str(spec), "--out", str(reference), "--no-progress").returncode == 0
+    study = tmp_path / "killed"
+    killed = subprocess.run(
+        [sys.executable, "-c", "import sys; from tests.study_workers import study_run_dying_after_the_first_run_folder as "
+         "run; run(sys.argv[1:])", str(spec), "--out", str(study), "--no-progress"],
+        cwd=ROOT, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    # The folder is in place, but the store never recorded the run as done.
+    (folder,) = (study / "runs").iterdir()
+    assert _status_counts(study / "study.sqlite").get("done", 0) == 0
+    assert folder.name in {key for key, (attempts, _) in _running_runs(study).items() if attempts == 1}
+    result = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    _assert_resumed_to(study, reference)
+
+
+def _running_runs(study: Path) -> dict[str, tuple[int, float]]:
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        rows = conn.execute(
+            "SELECT run_key, attempts, started_at FROM runs WHERE status = 'running'"
+        ).fetchall()
+    return {key: (attempts, started) for key, attempts, started in rows}
+
+
+def test_a_fast_study_killed_between_its_batches_resumes_to_the_uninterrupted_result(tmp_path) -> None:
+    _make_spec(tmp_path)  # the bodies
+    spec = tmp_path / "fast.toml"
+    spec.write_text(FAST_SPEC.format(max_attempts=2, algo="ppo"))
+    reference = tmp_path / "uninterrupted"
+    assert morphcomp("study", "run", str(spec), "--out", str(reference), "--no-progress").returncode == 0
+    study = tmp_path / "killed"
+    # One batch (a task and an architecture: 2 bodies x 2 seeds) done, the other in flight.
+    done_before = _kill_when(spec, study, lambda c: c.get("done", 0) >= 4 and c.get("running", 0) >= 1)
+    assert len(done_before) == 4
+    result = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    _assert_resumed_to(study, reference)
+    done_after = _done_runs(study)
+    assert {key: done_after[key] for key in done_before} == done_before
 
 
 def test_a_different_spec_on_an_existing_study_is_refused(tmp_path) -> None:
