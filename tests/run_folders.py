@@ -137,3 +137,29 @@ def run_folder_fingerprint(run_dir: Path) -> dict[str, Any]:
 def study_fingerprints(study_dir: Path) -> dict[str, dict[str, Any]]:
     """:func:`run_folder_fingerprint` of every run folder of a study, by run key."""
     return {path.name: run_folder_fingerprint(path) for path in sorted((Path(study_dir) / "runs").iterdir())}
+
+
+GOLDEN_DIR = Path(__file__).parent / "data"
+
+
+def golden_fingerprint(run_dir: Path) -> dict[str, Any]:
+    """:func:`run_folder_fingerprint` as JSON-able text (weights as SHA-256), less package versions,
+    plus the folder's file names: what a refactor of the training code must leave unchanged."""
+    import hashlib
+
+    fingerprint = run_folder_fingerprint(run_dir)
+    fingerprint["run.json"].pop("versions")
+    for name, value in fingerprint.items():
+        if name.startswith("policy_"):
+            fingerprint[name] = {key: hashlib.sha256(data).hexdigest() for key, data in value.items()}
+    fingerprint["files"] = sorted(p.name for p in Path(run_dir).iterdir())
+    return json.loads(json.dumps(fingerprint))  # tuples as lists, as the stored file has them
+
+
+def assert_matches_golden(run_dir: Path, name: str, *, new_files: tuple[str, ...] = ()) -> None:
+    """The run folder equals the one recorded in ``tests/data/<name>.json`` before the training
+    code's refactor (clocks and package versions aside); ``new_files`` may have appeared since."""
+    expected = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+    actual = golden_fingerprint(run_dir)
+    actual["files"] = [f for f in actual["files"] if f not in new_files]
+    assert actual == expected

@@ -1,0 +1,57 @@
+"""Run folders keep their files and values across refactors of the training code.
+
+``tests/data/golden_*.json`` were recorded from these same two runs by the code before the
+training-contract refactor (commit 36f2e8a), with ``python -m tests.test_run_folder_contract``.
+Each holds a run folder's run.json (less clocks and package versions), the SHA-256 of every
+policy weight, its evaluation and episode tables and its file names. A change that moves any of
+them, by a bit, fails here; re-record only for a change meant to alter what training computes.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from morphcomp.body import Body
+from morphcomp.control import train
+from morphcomp.control.fast_training import FastRun, train_fast
+from tests.run_folders import GOLDEN_DIR, assert_matches_golden, golden_fingerprint
+
+pytestmark = pytest.mark.slow
+
+
+def _train_evogym(out_dir: Path) -> Path:
+    train(body=Body.from_text("333/343"), task="Walker-v0", out_dir=out_dir, preset="sane", timesteps=128,
+          progress=False)  # fmt: skip
+    return out_dir
+
+
+def _train_fast(out_dir: Path) -> Path:
+    train_fast(runs=[FastRun(body=Body.from_text("34"), seed=0, out_dir=out_dir)], task="Walker-v0",
+               preset="sane", hidden=(8, 8), timesteps=256, overrides={"eval_interval": 128}, progress=False)  # fmt: skip
+    return out_dir
+
+
+def test_an_evogym_run_folder_is_what_it_was(tmp_path) -> None:
+    assert_matches_golden(_train_evogym(tmp_path / "run"), "golden_evogym_run")
+
+
+def test_a_fast_run_folder_is_what_it_was_and_gains_a_training_log(tmp_path) -> None:
+    assert_matches_golden(_train_fast(tmp_path / "run"), "golden_fast_run", new_files=("progress.csv",))
+
+
+def _record(root: Path) -> None:
+    for name, make in (("golden_evogym_run", _train_evogym), ("golden_fast_run", _train_fast)):
+        fingerprint = golden_fingerprint(make(root / name))
+        (GOLDEN_DIR / f"{name}.json").write_text(json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as scratch:
+        _record(Path(scratch))
+    print(f"recorded {GOLDEN_DIR}/golden_*.json", file=sys.stderr)
