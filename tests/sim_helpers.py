@@ -117,15 +117,18 @@ def evogym_gait_episode(task: str, grid: np.ndarray, shift: float = 0.0) -> tupl
     return np.array(positions), total
 
 
-def fast_gait_episodes(task: str, grids: list[np.ndarray]) -> list[tuple[np.ndarray, float]]:
-    """The same episodes on the numba backend, all bodies in one batch, BidirectionalWalker's goals
-    taken from the seeded EvoGym; per body as :func:`evogym_gait_episode`."""
+def fast_gait_episodes(
+    task: str, grids: list[np.ndarray], backend: str = "numba", window: int = 10
+) -> list[tuple[np.ndarray, float]]:
+    """The same episodes on the fast simulator's ``backend`` ("numba" or "jax", which searches
+    ``window`` world columns for terrain contacts), all bodies in one batch, BidirectionalWalker's
+    goals taken from the seeded EvoGym; per body as :func:`evogym_gait_episode`."""
     import jax
     import jax.numpy as jnp
 
     from morphcomp.sim.env import MAX_GOALS, BatchedTask
 
-    sim = BatchedTask.build(task, grids, backend="numba")
+    sim = BatchedTask.build(task, grids, backend=backend, window=window)
     count = len(grids)
     goals = np.zeros((count, MAX_GOALS), np.int64)
     n_goals = np.ones(count, np.int64)

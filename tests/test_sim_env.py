@@ -31,20 +31,46 @@ GRIDS = [
     *random_bodies(3, seed=11),
 ]
 STEPS = 100
+#: Parity with EvoGym over ``STEPS`` env steps of the sinusoidal gait, max over the batch of
+#: ``GRIDS`` and the three tasks, per backend (Intel Xeon with AVX-512, identical over reruns).
+#: Measured -> tolerance: first observation 5.6e-16 (both backends) -> 1e-14 (18x);
+#: positions after 1 step: Numba 0 (bit-identical) -> 1e-15 m (a few ulp: libm's tanh on
+#: another machine may differ in the last bit), JAX 3.6e-15 -> 5e-14 m (14x; XLA fuses
+#: multiply-adds); positions over 100 steps: Numba 1.9e-13 -> 3e-12 m (16x), JAX 3.0e-13 ->
+#: 5e-12 m (16x); rewards over 100 steps: Numba 3.2e-14 -> 5e-13 (16x), JAX 5.2e-14 -> 1e-12
+#: (19x); observations over 100 steps, less the two ill-conditioned entries below (the
+#: velocities, position differences over an env step, carry the largest errors): Numba
+#: 1.4e-11 -> 2e-10 (14x), JAX 2.3e-11 -> 3e-10 (13x). These imply the issue's acceptance
+#: bounds (1e-8 m after 1 step, 1e-4 m after 100, rewards to 1e-8), each at least 1e4 times
+#: looser.
+FIRST_OBS_ATOL = 1e-14
+TOLERANCES = {
+    "numba": {"step 1": 1e-15, "pos": 3e-12, "reward": 5e-13, "obs": 2e-10},
+    "jax": {"step 1": 5e-14, "pos": 5e-12, "reward": 1e-12, "obs": 3e-10},
+}
+#: Gates of the two ill-conditioned observation entries (ObstacleTraverser-v1), measured over the
+#: JAX run (35 orientation flips, 202 floor-column mismatches; Numba: 0 and 4): EvoGym's cross sum
+#: at a flip <= 1.8e-14 -> 3e-13 (16x); |ours + EvoGym's - 2 * 3.1415926| <= 1.2e-14 -> 2e-13
+#: (17x); a mismatched floor column's terrain point within 3.8e-14 voxel of its edge -> 5e-13
+#: voxel (13x).
+FLIP_CROSS_ATOL = 3e-13
+FLIP_ATOL = 2e-13
+BOUNDARY_ATOL = 5e-13  # voxels
 
 
 def _orientation_flip_is_rounding(env, n: int, ours: float, theirs: float) -> bool:
     """True when EvoGym's orientation and ours differ only by EvoGym's side rule on a zero cross sum.
 
     EvoGym reports 2*pi - angle when the sum of cross products is positive; for mirror-symmetric
-    deformation that sum is zero up to rounding, so a state equal to 1e-12 m can land on either side.
+    deformation that sum is zero up to rounding, so states a rounding apart can land on either side.
     """
     _, cross = orientation_parts(evogym_robot_pos(env, n), evogym_all_pos(env)[:n])
-    return abs(cross) < 1e-9 and abs(ours + theirs - 2 * 3.1415926) <= 1e-8
+    return abs(cross) <= FLIP_CROSS_ATOL and abs(ours + theirs - 2 * 3.1415926) <= FLIP_ATOL
 
 
 def _floor_columns_on_a_boundary(env, n: int, columns: np.ndarray, terrain_pos: np.ndarray) -> bool:
-    """True when each listed floor-observation column has a terrain point within 1e-9 voxel of its edge.
+    """True when each listed floor-observation column has a terrain point within BOUNDARY_ATOL voxel
+    of its edge.
 
     EvoGym bins terrain points into open intervals (com_x + i - 0.5, com_x + i + 0.5) voxels; for a
     mirror-symmetric robot the centre of mass stays on a half-integer, terrain points sit exactly on
@@ -54,7 +80,7 @@ def _floor_columns_on_a_boundary(env, n: int, columns: np.ndarray, terrain_pos: 
     tx = terrain_pos[:, 0] / 0.1
     for j in columns:
         edges = com_x + (j - 5) + np.array([-0.5, 0.5])
-        if np.min(np.abs(tx[:, None] - edges[None])) >= 1e-9:
+        if np.min(np.abs(tx[:, None] - edges[None])) > BOUNDARY_ATOL:
             return False
     return True
 
@@ -62,11 +88,13 @@ def _floor_columns_on_a_boundary(env, n: int, columns: np.ndarray, terrain_pos: 
 BACKENDS = ["jax", "numba"]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("task", ["Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1"])
-def test_batched_parity_with_evogym(task: str, backend: str) -> None:
-    # Acceptance: positions within 1e-8 m after 1 env step and 1e-4 m after 100, rewards of the
-    # first 10 steps to 1e-8, first observation to 1e-12, for a batch of different bodies.
+def _parity_errors(task: str, backend: str) -> dict:
+    """Steps the batch of ``GRIDS`` and one EvoGym env per body side by side for ``STEPS`` steps.
+
+    Returns the first observation's error, per-step per-body errors of positions (m) and rewards,
+    and the largest observation error outside the two ill-conditioned entries (their mismatches
+    beyond the backend's observation tolerance must pass the gates above).
+    """
     sim = BatchedTask.build(task, GRIDS, backend=backend)
     assert sim.backend == backend
     envs = [make_evogym(task, g) for g in GRIDS]
@@ -80,13 +108,15 @@ def test_batched_parity_with_evogym(task: str, backend: str) -> None:
         state, obs = jax.jit(jax.vmap(sim.reset_with_goals))(
             sim.params, jnp.asarray(goals), jnp.asarray(n_goals)
         )
+        first_obs = 0.0
         for i, (_, first) in enumerate(envs):
-            np.testing.assert_allclose(np.asarray(obs[i, : sim.obs_dims[i]]), first, rtol=0, atol=1e-12)
+            first_obs = max(first_obs, float(np.abs(np.asarray(obs[i, : sim.obs_dims[i]]) - first).max()))
             assert not np.asarray(obs[i, sim.obs_dims[i] :]).any()  # padding is zero
         step = jax.jit(jax.vmap(sim.step))
         actions = [action_sequence("sinusoid", int(k), STEPS, seed=3) for k in sim.act_dims]
         pos_err = np.zeros((STEPS, len(GRIDS)))
         rew_err = np.zeros((STEPS, len(GRIDS)))
+        obs_atol = TOLERANCES[backend]["obs"]
         obs_err = 0.0
         for t in range(STEPS):
             padded = np.zeros((len(GRIDS), sim.padding.actuators))
@@ -101,26 +131,34 @@ def test_batched_parity_with_evogym(task: str, backend: str) -> None:
                 pos_err[t, i] = np.abs(evogym_robot_pos(env, n) - np.asarray(state.phys.pos[i, :n])).max()
                 rew_err[t, i] = abs(float(reward[i]) - their_reward)
                 diff = np.abs(np.asarray(obs[i, : sim.obs_dims[i]]) - their_obs)
-                if task == "ObstacleTraverser-v1" and diff[2] > 1e-8:
+                if task == "ObstacleTraverser-v1" and diff[2] > obs_atol:
                     assert _orientation_flip_is_rounding(env, n, float(obs[i, 2]), float(their_obs[2])), (
                         i,
                         t,
                     )
                     diff[2] = 0.0
-                if task == "ObstacleTraverser-v1" and diff[-11:].max() > 1e-8:
-                    bad = np.flatnonzero(diff[-11:] > 1e-8)
+                if task == "ObstacleTraverser-v1" and diff[-11:].max() > obs_atol:
+                    bad = np.flatnonzero(diff[-11:] > obs_atol)
                     assert _floor_columns_on_a_boundary(env, n, bad, np.asarray(sim.terrain.pos)), (i, t)
                     diff[-11:] = 0.0
                 obs_err = max(obs_err, float(diff.max()))
     finally:
         for env, _ in envs:
             env.close()
-    assert pos_err[0].max() <= 1e-8
-    assert pos_err[STEPS - 1].max() <= 1e-4
-    assert rew_err[:10].max() <= 1e-8
-    # Observed ~1e-12 m over 100 steps: only summation order differs from EvoGym.
-    assert pos_err.max() <= 1e-8
-    assert obs_err <= 1e-8
+    return {"first_obs": first_obs, "pos": pos_err, "reward": rew_err, "obs": obs_err}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("task", ["Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1"])
+def test_batched_parity_with_evogym(task: str, backend: str) -> None:
+    # A batch of 7 different bodies against one EvoGym env each; tolerances and measured
+    # figures: TOLERANCES. Only summation order (and, on JAX, fused multiply-adds) differs.
+    errors, tol = _parity_errors(task, backend), TOLERANCES[backend]
+    assert errors["first_obs"] <= FIRST_OBS_ATOL
+    assert errors["pos"][0].max() <= tol["step 1"]
+    assert errors["pos"].max() <= tol["pos"]
+    assert errors["reward"].max() <= tol["reward"]
+    assert errors["obs"] <= tol["obs"]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -138,13 +176,17 @@ def test_batching_contact_overflow_and_time_limit(backend: str) -> None:
     actions = jnp.asarray(rng.uniform(0.6, 1.6, (2 * n_envs, sim.padding.actuators)))
     batched, obs, _, done, info = jax.jit(jax.vmap(sim.step))(state, actions)
     single = jax.jit(sim.step)
+    # Measured, batch against alone: positions 0 (bit-identical; 1e-15 m allows a few ulp), the
+    # observations 1.8e-15 (JAX) and 4.4e-16 (Numba): XLA fuses multiply-adds in the observation
+    # differently for different shapes (docs/simulator.md, "Floating point in JAX").
+    obs_atol = {"jax": 2e-14, "numba": 5e-15}[backend]  # 11x
     for j in range(2 * n_envs):
         one = jax.tree.map(lambda x, j=j: x[j], state)
         alone, alone_obs, *_ = single(one, actions[j])
         np.testing.assert_allclose(
-            np.asarray(batched.phys.pos[j]), np.asarray(alone.phys.pos), rtol=0, atol=1e-12
+            np.asarray(batched.phys.pos[j]), np.asarray(alone.phys.pos), rtol=0, atol=1e-15
         )
-        np.testing.assert_allclose(np.asarray(obs[j]), np.asarray(alone_obs), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(obs[j]), np.asarray(alone_obs), rtol=0, atol=obs_atol)
     if backend == "jax":
         assert np.asarray(info["overflow"][:n_envs]).all()  # a 5-wide body lands on more than 2 contacts
     else:

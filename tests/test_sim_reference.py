@@ -49,20 +49,33 @@ def _run_both(task: str, grid: np.ndarray, actions: np.ndarray) -> dict[str, np.
     }
 
 
+# Parity over 100 env steps, max over each test's own cases (Intel Xeon with AVX-512, identical over
+# reruns). Positions after 1 step: 0 (bit-identical) in both tests; 1e-15 m (a few ulp) rather
+# than 0, as NumPy's tanh (its own SIMD code) and EvoGym's libm tanh differ in the last bit for
+# about a quarter of random arguments here. The tolerances imply the acceptance bounds
+# (1e-8 m after 1 step, 1e-4 m after 100, rewards of the first 10 steps to 1e-8), each at least
+# 1e4 times looser.
+STEP_1_ATOL = 1e-15
+#: test_walker_parity: positions 2.4e-12 m (ring with a pinch, random actions; the others
+#: <= 7.1e-14), rewards 9.6e-14, observations 5.1e-11 (its velocities), each -> 13x, 10x, 20x.
+WALKER_ATOL = {"pos": 3e-11, "reward": 1e-12, "obs": 1e-9}
+#: test_other_tasks_parity: positions 2.1e-13 m, rewards 3.0e-14, observations 9.9e-12
+#: (ObstacleTraverser-v1, ring with a pinch, for all three) -> 15x, 17x, 20x.
+OTHER_TASKS_ATOL = {"pos": 3e-12, "reward": 5e-13, "obs": 2e-10}
+
+
+def _assert_within(errors: dict[str, np.ndarray], atol: dict[str, float]) -> None:
+    assert errors["pos"][0] <= STEP_1_ATOL
+    for name, bound in atol.items():
+        assert errors[name].max() <= bound, (name, errors[name].max())
+
+
 @pytest.mark.parametrize("kind", ["random", "sinusoid"])
 @pytest.mark.parametrize("name", list(WALKER_BODIES))
 def test_walker_parity(name: str, kind: str) -> None:
-    # Acceptance: positions within 1e-8 m after 1 env step and 1e-4 m after 100; rewards of the
-    # first 10 steps to 1e-8.
     grid = WALKER_BODIES[name]
     n_act = ReferenceSim(task_world("Walker-v0", grid)).n_actuators
-    errors = _run_both("Walker-v0", grid, action_sequence(kind, n_act, 100, seed=3))
-    assert errors["pos"][0] <= 1e-8
-    assert errors["pos"][99] <= 1e-4
-    assert errors["reward"][:10].max() <= 1e-8
-    # Observed: at most ~1e-12 m after 100 steps (rounding order only); keep a margin below 1e-8.
-    assert errors["pos"].max() <= 1e-8
-    assert errors["obs"].max() <= 1e-8
+    _assert_within(_run_both("Walker-v0", grid, action_sequence(kind, n_act, 100, seed=3)), WALKER_ATOL)
 
 
 @pytest.mark.parametrize("task", ["BidirectionalWalker-v0", "ObstacleTraverser-v1"])
@@ -70,11 +83,7 @@ def test_walker_parity(name: str, kind: str) -> None:
 def test_other_tasks_parity(task: str, name: str) -> None:
     grid = WALKER_BODIES[name]
     n_act = ReferenceSim(task_world(task, grid)).n_actuators
-    errors = _run_both(task, grid, action_sequence("sinusoid", n_act, 100, seed=5))
-    assert errors["pos"][0] <= 1e-8
-    assert errors["pos"][99] <= 1e-4
-    assert errors["reward"][:10].max() <= 1e-8
-    assert errors["obs"].max() <= 1e-8
+    _assert_within(_run_both(task, grid, action_sequence("sinusoid", n_act, 100, seed=5)), OTHER_TASKS_ATOL)
 
 
 def test_rigid_waves_keep_evogym_order() -> None:
