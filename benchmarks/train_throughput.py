@@ -81,7 +81,8 @@ def _fast_simulator_rate(bodies: list[Body], steps: int) -> float:
 
 def fast_against_sb3(args: argparse.Namespace) -> None:
     """Aggregate training env-steps/s: the fast backend's batch against SB3 on every core."""
-    from morphcomp.control.fast_training import FastRun, train_fast
+    from morphcomp.control.fast_training import train_fast
+    from morphcomp.control.run_folder import BatchRun
     from morphcomp.map_elites import MapElitesConfig, run_map_elites
     from morphcomp.metrics import compute_metrics
     from morphcomp.study import StudyBody, spread_subset
@@ -103,7 +104,7 @@ def fast_against_sb3(args: argparse.Namespace) -> None:
         sb3 = cores * sum(per_run) / len(per_run)
         start = time.perf_counter()
         results = train_fast(
-            runs=[FastRun(body=b, seed=0, out_dir=Path(tmp) / f"fast-{i}") for i, b in enumerate(bodies)],
+            runs=[BatchRun(body=b, seed=0, out_dir=Path(tmp) / f"fast-{i}") for i, b in enumerate(bodies)],
             task=TASK,
             preset=args.preset,
             hidden=hidden,

@@ -29,7 +29,8 @@ from pathlib import Path
 from morphcomp.body import Body
 from morphcomp.control import train
 from morphcomp.control.evaluation import evaluate_run
-from morphcomp.control.fast_training import FastRun, train_fast
+from morphcomp.control.fast_training import train_fast
+from morphcomp.control.run_folder import BatchRun
 from morphcomp.map_elites import MapElitesConfig, run_map_elites
 from morphcomp.metrics import compute_metrics
 from morphcomp.study import StudyBody, spread_subset
@@ -87,7 +88,7 @@ def main() -> None:
     start = time.perf_counter()
     fast = train_fast(
         runs=[
-            FastRun(body=body, seed=seed, out_dir=out / "fast" / f"b{i}-s{seed}")
+            BatchRun(body=body, seed=seed, out_dir=out / "fast" / f"b{i}-s{seed}")
             for i, body in enumerate(bodies)
             for seed in seeds
         ],

@@ -5,21 +5,15 @@ from __future__ import annotations
 import os
 import signal
 
-from morphcomp.executors import BatchOutcome, BatchTask, RunOutcome, RunTask, execute_batch, execute_run
+from morphcomp.workers import BatchOutcome, BatchTask, execute
 
 
-def crash_for_width_8(task: RunTask) -> RunOutcome:
-    """Kills its own process, as a segfaulting simulator would, for every run of the 8-wide controller."""
-    if task.hidden == (8,):
-        os.kill(os.getpid(), signal.SIGKILL)
-    return execute_run(task)
-
-
-def crash_batch_with_width_8(batch: BatchTask) -> BatchOutcome:
-    """The fast backend's version: kills the process of the batch of the 8-wide controller."""
+def crash_for_width_8(batch: BatchTask) -> BatchOutcome:
+    """Kills its own process, as a segfaulting simulator would, for every batch of the 8-wide
+    controller (a single run on the EvoGym backend, a task's whole batch on the fast one)."""
     if batch.runs[0].hidden == (8,):
         os.kill(os.getpid(), signal.SIGKILL)
-    return execute_batch(batch)
+    return execute(batch)
 
 
 def study_run_dying_after_the_first_run_folder(argv: list[str]) -> None:

@@ -19,13 +19,9 @@ import pytest
 
 from morphcomp.body import Body
 from morphcomp.control import RunResult, evaluate_run, train
-from morphcomp.control.evaluation import (
-    PORTABLE_POLICY_FILES,
-    build_env,
-    load_policy,
-    load_run,
-)
+from morphcomp.control.evaluation import build_env, load_policy
 from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import make_env
 from tests.cli_helpers import assert_one_line_error, morphcomp

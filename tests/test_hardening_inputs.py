@@ -28,7 +28,7 @@ from morphcomp.control.presets import MAX_TIMESTEPS, resolve_config
 from morphcomp.control.render import check_render_options
 from morphcomp.control.spec import MAX_LAYER_SIZE, validate_hidden
 from morphcomp.errors import MorphcompError
-from morphcomp.study import TOP_LEVEL_KEYS, StudySpec
+from morphcomp.study_spec import TOP_LEVEL_KEYS, StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])

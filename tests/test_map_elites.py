@@ -359,7 +359,7 @@ def test_save_and_load(tmp_path) -> None:
     archive = run_map_elites(config, progress=False)
     assert any(e.slot == 1 for e in archive.elites)
     out = archive.save(tmp_path / "archive")
-    assert sorted(p.name for p in out.iterdir()) == ["archive.json", "archive.png", "bodies", "gallery.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["archive.json", "bodies"]
     data = json.loads((out / "archive.json").read_text())
     assert (data["levels"], data["bins"], data["seed"]) == (3, "quantile", 0)
     assert list(data["edges"]) == list(METRIC_NAMES)
@@ -378,6 +378,40 @@ def test_save_and_load(tmp_path) -> None:
     smaller.save(out)
     assert len(list((out / "bodies").iterdir())) == len(smaller.elites)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["archive"]
+
+
+def test_save_publishes_extras_with_the_data_or_nothing(tmp_path) -> None:
+    archive = run_map_elites(MapElitesConfig(generations=0, population=5, reference=1000), progress=False)
+    out = archive.save(tmp_path / "a")
+    smaller = run_map_elites(MapElitesConfig(generations=0, population=3, reference=1000), progress=False)
+
+    def add_figure(saved: Archive, folder) -> None:
+        # Called on the staged folder, after the data is written.
+        assert saved is smaller and folder != out and (folder / "archive.json").is_file()
+        (folder / "archive.png").write_bytes(b"png")
+
+    smaller.save(out, extras=add_figure)
+    assert sorted(p.name for p in out.iterdir()) == ["archive.json", "archive.png", "bodies"]
+
+    def fail(saved: Archive, folder) -> None:
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        archive.save(out, extras=fail)
+    # The failed save left the previous archive whole, figure included, and no staging folder.
+    assert Archive.load(out).to_json() == smaller.to_json() and (out / "archive.png").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]
+
+
+def test_the_domain_layer_does_not_import_the_figures() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, morphcomp.map_elites; print(any(m.startswith('morphcomp.plots') for m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "False"
 
 
 def test_save_refuses_a_folder_that_is_not_an_archive(tmp_path) -> None:

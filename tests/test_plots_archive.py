@@ -10,9 +10,16 @@ import pytest
 from matplotlib.colors import to_rgba
 from PIL import Image
 
-from morphcomp.map_elites import MapElitesConfig, run_map_elites
+from morphcomp.map_elites import Archive, MapElitesConfig, run_map_elites
 from morphcomp.plots import MATERIAL_COLORS
-from morphcomp.plots.archive import _material_image, level_ranges, nested_position, plot_archive, plot_gallery
+from morphcomp.plots.archive import (
+    _material_image,
+    draw_archive_figures,
+    level_ranges,
+    nested_position,
+    plot_archive,
+    plot_gallery,
+)
 
 
 @pytest.fixture(scope="module")
@@ -74,3 +81,15 @@ def test_gallery_in_both_layouts(tmp_path, archive) -> None:
     for path in (nested, flat[0]):
         with Image.open(path) as image:
             assert image.format == "PNG" and image.width > 800
+
+
+def test_archive_figures_are_drawn_into_a_saved_folder(tmp_path, archive) -> None:
+    out = archive.save(tmp_path / "bodies", extras=draw_archive_figures)
+    assert sorted(p.name for p in out.iterdir()) == ["archive.json", "archive.png", "bodies", "gallery.png"]
+    # Redrawn into the published folder, each figure is replaced in place.
+    written = draw_archive_figures(Archive.load(out), out)
+    assert written == [out / "archive.png", out / "gallery.png"]
+    for path in written:
+        with Image.open(path) as image:
+            assert image.format == "PNG"
+    assert sorted(p.name for p in out.iterdir()) == ["archive.json", "archive.png", "bodies", "gallery.png"]

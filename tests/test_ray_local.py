@@ -24,21 +24,23 @@ import sys
 import time
 from pathlib import Path
 
-from morphcomp.executors import RayExecutor, RunOutcome, RunTask
+from morphcomp.executors import RayExecutor
+from morphcomp.workers import BatchOutcome, BatchTask, RunTask
 
 flags = Path(sys.argv[1])
 
 
-def hold(task):
+def hold(batch):
     (flags / "running").touch()
     while not (flags / "release").exists():
         time.sleep(0.05)
-    return RunOutcome(task.run_key, None, b"", None)
+    return BatchOutcome(batch.run_key, ())
 
 
-task = RunTask(run_key="held", grid=[[3]], task="Walker-v0", algo="ppo", preset="sane", hidden=(8,),
-               timesteps=1, seed=0)
-RayExecutor(workers=1, worker=hold).run([task], on_start=lambda _: None, on_outcome=lambda _: None)
+run = RunTask(run_key="held", grid=[[3]], task="Walker-v0", algo="ppo", preset="sane", hidden=(8,),
+              timesteps=1, seed=0)
+batch = BatchTask(run_key="held", backend="evogym", runs=(run,))
+RayExecutor(workers=1, worker=hold).run([batch], on_start=lambda _: None, on_outcome=lambda _: None)
 """
 
 Address = ipaddress.IPv4Address | ipaddress.IPv6Address

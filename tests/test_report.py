@@ -389,22 +389,22 @@ def test_a_report_stranded_by_a_kill_between_the_two_renames_is_restored(tmp_pat
     write_report(inputs, out, render_gifs=False)
     page = (out / "report.html").read_text()
     # The state the two-rename fallback leaves when killed between its renames (and an empty
-    # '.old.' folder from a kill before the first).
-    stranded = tmp_path / ".report.old.k1ll3d"
+    # '.old-' folder from a kill before the first).
+    stranded = tmp_path / ".report.old-k1ll3d"
     stranded.mkdir()
     os.replace(out, stranded / "report")
-    (tmp_path / ".report.old.empty").mkdir()
-    # Even a report that then fails leaves the previous one back in place, and no '.old.' folder.
+    (tmp_path / ".report.old-empty").mkdir()
+    # Even a report that then fails leaves the previous one back in place, and no '.old-' folder.
     with pytest.raises(MorphcompError, match="unknown x2"):
         write_report(inputs, out, x2="x", render_gifs=False)  # type: ignore[arg-type]
     assert (out / "report.html").read_text() == page
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
     # And a good one says what it restored.
-    (tmp_path / ".report.old.again").mkdir()
-    os.replace(out, tmp_path / ".report.old.again" / "report")
+    (tmp_path / ".report.old-again").mkdir()
+    os.replace(out, tmp_path / ".report.old-again" / "report")
     files = write_report(inputs, out, render_gifs=False)
     assert any(
-        note.startswith(f"restored the previous report from {tmp_path / '.report.old.again' / 'report'}")
+        note.startswith(f"restored the previous report from {tmp_path / '.report.old-again' / 'report'}")
         for note in files.notes
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
@@ -444,9 +444,11 @@ def test_a_renderer_killed_by_a_signal_costs_the_gif_not_the_report(tmp_path, mo
         morphcomp.report, "_GIF_CHILD", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
     )
     files = write_report(inputs, tmp_path / "report")
-    assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV" in files.notes
+    assert "Walker-v0: no GIF: rendering failed (worker died from signal SIGSEGV)" in files.notes
     assert files.html.is_file()
-    assert "Walker-v0: no GIF: the renderer died with signal SIGSEGV." in files.markdown.read_text()
+    assert (
+        "Walker-v0: no GIF: rendering failed (worker died from signal SIGSEGV)." in files.markdown.read_text()
+    )
 
 
 def test_user_strings_cannot_inject_markup_into_report_md(tmp_path) -> None:

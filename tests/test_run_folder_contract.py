@@ -17,7 +17,8 @@ import pytest
 
 from morphcomp.body import Body
 from morphcomp.control import train
-from morphcomp.control.fast_training import FastRun, train_fast
+from morphcomp.control.fast_training import train_fast
+from morphcomp.control.run_folder import BatchRun
 from tests.run_folders import GOLDEN_DIR, assert_matches_golden, golden_fingerprint
 
 pytestmark = pytest.mark.slow
@@ -30,7 +31,7 @@ def _train_evogym(out_dir: Path) -> Path:
 
 
 def _train_fast(out_dir: Path) -> Path:
-    train_fast(runs=[FastRun(body=Body.from_text("34"), seed=0, out_dir=out_dir)], task="Walker-v0",
+    train_fast(runs=[BatchRun(body=Body.from_text("34"), seed=0, out_dir=out_dir)], task="Walker-v0",
                preset="sane", hidden=(8, 8), timesteps=256, overrides={"eval_interval": 128}, progress=False)  # fmt: skip
     return out_dir
 

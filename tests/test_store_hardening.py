@@ -158,7 +158,7 @@ def test_a_new_store_appears_whole_and_a_killed_creation_leaves_no_study(tmp_pat
 def test_the_driver_removes_staging_folders_a_killed_driver_left(tmp_path) -> None:
     study = tmp_path / "study"
     _real_store(study, runs=1)
-    stale = study / "runs" / ".run-0000.incoming"
+    stale = study / "runs" / ".run-0000.incoming-4194304-x"
     stale.mkdir()
     (stale / "policy_best.zip").write_bytes(b"half")
     with StudyStore(study):  # a reader never cleans: it must not write

@@ -7,7 +7,8 @@ import textwrap
 import pytest
 
 from morphcomp.body import Body
-from morphcomp.study import SpecError, StudyBody, StudySpec, plan_runs, spread_subset
+from morphcomp.study import spread_subset
+from morphcomp.study_spec import SpecError, StudySpec, plan_runs
 
 VALID = """
 name = "t"
@@ -125,7 +126,7 @@ def test_the_executor_is_not_part_of_the_identity(spec_dir) -> None:
 
 def test_plan_expands_the_whole_grid(spec_dir) -> None:
     spec = StudySpec.load(_write(spec_dir, VALID))
-    bodies = [StudyBody(Body.from_text("333/303"), None), StudyBody(Body.from_text("34"), None)]
+    bodies = [Body.from_text("333/303"), Body.from_text("34")]
     runs = plan_runs(spec, bodies)
     assert len(runs) == 2 * 2 * 2 * 2  # bodies x tasks x controllers x seeds
     assert len({r.run_key for r in runs}) == len(runs)

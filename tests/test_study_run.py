@@ -15,7 +15,8 @@ import pytest
 
 from morphcomp.body import Body
 from morphcomp.store import dataset_columns
-from morphcomp.study import ExecutorSpec, StudySpec, run_study
+from morphcomp.study import run_study
+from morphcomp.study_spec import ExecutorSpec, StudySpec
 from tests.cli_helpers import MORPHCOMP, morphcomp
 from tests.run_folders import study_fingerprints
 from tests.study_workers import crash_for_width_8

@@ -24,8 +24,9 @@ from stable_baselines3 import PPO
 
 from morphcomp.body import Body
 from morphcomp.control import train
-from morphcomp.control.evaluation import load_policy, load_run, run_env
+from morphcomp.control.evaluation import load_policy, run_env
 from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.run_folder import load_run
 from morphcomp.errors import MorphcompError
 from morphcomp.report import write_report
 from tests.cli_helpers import assert_one_line_error, morphcomp

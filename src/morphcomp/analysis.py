@@ -25,6 +25,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 import pandas as pd
 
+from morphcomp import store as study_store
 from morphcomp.errors import MorphcompError
 from morphcomp.metrics import METRIC_NAMES
 
@@ -295,24 +296,9 @@ def load_parquet_dataset(path: Path) -> Dataset:
     return prepare_dataset(frame, source=str(path))
 
 
-def study_store() -> Any:
-    """``morphcomp.store`` (imported on first use: it is only needed for study directories), or a
-    clear error where this version has none."""
-    try:
-        import morphcomp.store as store
-    except ModuleNotFoundError as err:
-        if err.name != "morphcomp.store":
-            raise
-        raise MorphcompError(
-            "reading a study directory needs morphcomp.store, which this version lacks; "
-            "pass the study's dataset CSV instead"
-        ) from None
-    return store
-
-
 def load_study_dataset(study_dir: Path) -> Dataset:
     """The dataset of a study directory (its done runs), validated."""
-    return prepare_dataset(study_store().load_dataset(Path(study_dir)), source=str(study_dir))
+    return prepare_dataset(study_store.load_dataset(Path(study_dir)), source=str(study_dir))
 
 
 def load_dataset(path: Path) -> Dataset:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from morphcomp.errors import MorphcompError
+from morphcomp.errors import MorphcompError, first_line
 from morphcomp.fileio import atomic_write_text
 
 EMPTY, RIGID, SOFT, H_ACT, V_ACT = 0, 1, 2, 3, 4
@@ -150,12 +150,6 @@ def validate_grid(grid: np.ndarray) -> None:
         raise InvalidBodyError("body has no actuator: add at least one voxel of code 3 or 4")
 
 
-def _reason(err: BaseException) -> str:
-    """The first line of an exception's message (or its type), for a one-line error."""
-    lines = str(err).strip().splitlines()
-    return lines[0] if lines else type(err).__name__
-
-
 def _read_json(path: Path) -> Any:
     """The parsed contents of a JSON body file, or InvalidBodyError."""
     try:
@@ -164,7 +158,7 @@ def _read_json(path: Path) -> Any:
         raise InvalidBodyError("not a readable JSON body file (nested too deeply)") from None
     except (OSError, ValueError) as err:
         # ValueError covers JSONDecodeError, UnicodeDecodeError and an integer of over 4,300 digits.
-        raise InvalidBodyError(f"not a readable JSON body file ({_reason(err)})") from None
+        raise InvalidBodyError(f"not a readable JSON body file ({first_line(err)})") from None
 
 
 def _read_npz(path: Path) -> np.ndarray:
@@ -172,7 +166,7 @@ def _read_npz(path: Path) -> np.ndarray:
     try:
         loaded = np.load(path)  # allow_pickle stays False: a body file must not run code
     except _NPZ_ERRORS as err:
-        raise InvalidBodyError(f"not a readable .npz file ({_reason(err)})") from None
+        raise InvalidBodyError(f"not a readable .npz file ({first_line(err)})") from None
     if not isinstance(loaded, np.lib.npyio.NpzFile):
         raise InvalidBodyError("holds one .npy array, not an .npz archive: save the body with np.savez")
     with loaded as archive:
@@ -184,7 +178,7 @@ def _read_npz(path: Path) -> np.ndarray:
         try:
             return archive[key]
         except _NPZ_ERRORS as err:
-            raise InvalidBodyError(f"not a readable .npz file ({_reason(err)})") from None
+            raise InvalidBodyError(f"not a readable .npz file ({first_line(err)})") from None
 
 
 @dataclass(frozen=True, eq=False)

@@ -7,3 +7,9 @@ and keeps its traceback.
 
 class MorphcompError(Exception):
     """Bad input or a failed precondition; the message names the problem and, where it can, the fix."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of an exception's message, or its type's name: for a one-line error."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__

@@ -1,15 +1,14 @@
-"""Executors run study runs in worker processes and hand their outcomes back to the driver.
+"""Executors schedule a study's batches on worker processes and hand their outcomes to the driver.
 
-A worker trains one run into a private temporary folder and returns the result and the folder's
-files (as a tar); it writes nothing into the study. So the driver stays the only writer, and Ray
-workers on other machines need no shared file system.
+The work itself is :func:`morphcomp.workers.execute` (a batch of runs: one run for the ``evogym``
+backend, a task and architecture's runs for ``fast``); an executor only decides where and when.
 
-* :class:`LocalExecutor` starts one process per run, at most ``workers`` at a time. A process per
-  run, rather than a long-lived pool, means a segfault or an out-of-memory kill takes down only that
-  run, and the driver knows which run it was.
-* :class:`RayExecutor` submits each run as a Ray task (``num_cpus=1``), retried by Ray when its
-  worker dies; a run that keeps killing its worker is recorded as failed with Ray's reason. The
-  local instance it starts without an address listens on loopback only and dies with the driver.
+* :class:`LocalExecutor` starts one process per batch, at most ``workers`` at a time. A process per
+  batch, rather than a long-lived pool, means a segfault or an out-of-memory kill takes down only
+  that batch, and the driver knows which one it was.
+* :class:`RayExecutor` submits each batch as a Ray task (``num_cpus=1``), retried by Ray when its
+  worker dies; a batch that keeps killing its worker fails its runs with Ray's reason. The local
+  instance it starts without an address listens on loopback only and dies with the driver.
 """
 
 from __future__ import annotations
@@ -17,195 +16,17 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
-import traceback
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from morphcomp.errors import MorphcompError
-
-
-@dataclass(frozen=True, kw_only=True)
-class RunTask:
-    """Everything a worker needs to train one run; picklable and small.
-
-    Args:
-        run_key: the run's id in the store.
-        grid: the body's material codes.
-        task: EvoGym task id.
-        algo, preset: training algorithm and hyperparameter preset.
-        hidden: the controller's hidden sizes.
-        timesteps: training budget; None for the preset's.
-        seed: the run's seed.
-        overrides: hyperparameter overrides.
-    """
-
-    run_key: str
-    grid: list[list[int]]
-    task: str
-    algo: str
-    preset: str
-    hidden: tuple[int, ...]
-    timesteps: int | None
-    seed: int
-    overrides: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class RunOutcome:
-    """What a worker returns: ``result`` is run.json's content (None if the worker failed before
-    training produced one), ``artefacts`` the run folder as a tar, ``error`` a one-line reason."""
-
-    run_key: str
-    result: dict[str, Any] | None
-    artefacts: bytes
-    error: str | None
-
-
-@dataclass(frozen=True, kw_only=True)
-class BatchTask:
-    """Runs the fast backend trains together: one task, algorithm, preset, architecture, budget.
-
-    An executor treats a batch as one task (one process, or one Ray task): ``run_key`` is the
-    batch's id, and its worker returns a :class:`BatchOutcome`. ``padding`` fixes the simulator's
-    array sizes (those of the whole planned group, so a retrained batch computes the same).
-    """
-
-    run_key: str
-    runs: tuple[RunTask, ...]
-    padding: dict[str, int] | None = None
-
-
-@dataclass(frozen=True)
-class BatchOutcome:
-    """What a batch's worker returns: one :class:`RunOutcome` per run of the batch."""
-
-    run_key: str
-    outcomes: tuple[RunOutcome, ...]
-
-
-Worker = Callable[[RunTask], RunOutcome]
-WORKER_LOG = "worker.log"
-
-# What every run imports; a worker process forked from a server that has them loaded skips that.
-PRELOAD_MODULES = ("torch", "stable_baselines3", "evogym.envs", "morphcomp.control")
-
-
-@contextmanager
-def _output_to(path: Path) -> Iterator[None]:
-    """Sends this process's stdout and stderr, C++ output included, to ``path`` for a while.
-
-    EvoGym prints from C++ and Python (banners, "SIMULATION UNSTABLE"); in a study those lines
-    belong in the run's log, not across the driver's progress bar.
-    """
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    with open(path, "ab") as log:
-        os.dup2(log.fileno(), 1)
-        os.dup2(log.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
-
-
-def failure_reason(err: Exception) -> str:
-    """One line for the store: the exception and where it was raised."""
-    last = traceback.extract_tb(err.__traceback__)[-1]
-    return f"{type(err).__name__}: {err} at {Path(last.filename).name}:{last.lineno}"
-
-
-def execute_run(task: RunTask) -> RunOutcome:
-    """Trains one run in this process and packs its folder, with the run's output in
-    ``worker.log``. Never raises for a run's own failure."""
-    from morphcomp.body import Body
-    from morphcomp.control import train
-    from morphcomp.store import pack_run_dir
-
-    with tempfile.TemporaryDirectory(prefix=f"morphcomp-{task.run_key[:12]}-") as tmp:
-        run_dir = Path(tmp) / task.run_key
-        log_path = Path(tmp) / WORKER_LOG
-        try:
-            with _output_to(log_path):
-                result = train(
-                    body=Body.from_grid(task.grid),
-                    task=task.task,
-                    out_dir=run_dir,
-                    algo=task.algo,
-                    preset=task.preset,
-                    hidden=task.hidden,
-                    timesteps=task.timesteps,
-                    seed=task.seed,
-                    overrides=task.overrides,
-                    progress=False,
-                )
-        except Exception as err:  # a run's failure must not stop the study; the reason is kept
-            return RunOutcome(task.run_key, None, b"", failure_reason(err))
-        payload = result.to_json()
-        if run_dir.exists():
-            shutil.copyfile(log_path, run_dir / WORKER_LOG)
-        artefacts = pack_run_dir(run_dir) if run_dir.exists() else b""
-        error = payload.get("error") if payload.get("status") != "done" else None
-        return RunOutcome(task.run_key, payload, artefacts, error)
-
-
-def execute_batch(batch: BatchTask) -> BatchOutcome:
-    """Trains a batch's runs at once on the fast backend and packs each run's folder; the batch's
-    output goes to every run's ``worker.log``. Never raises: a failure fails every run of the batch
-    with its reason."""
-    from morphcomp.body import Body
-    from morphcomp.control.fast_training import FastRun, train_fast
-    from morphcomp.store import pack_run_dir
-
-    first = batch.runs[0]
-    with tempfile.TemporaryDirectory(prefix=f"morphcomp-{batch.run_key[:24]}-") as tmp:
-        log_path = Path(tmp) / WORKER_LOG
-        runs = [
-            FastRun(body=Body.from_grid(task.grid), seed=task.seed, out_dir=Path(tmp) / task.run_key)
-            for task in batch.runs
-        ]
-        try:
-            with _output_to(log_path):
-                results = train_fast(
-                    runs=runs,
-                    task=first.task,
-                    algo=first.algo,
-                    preset=first.preset,
-                    hidden=first.hidden,
-                    timesteps=first.timesteps,
-                    overrides=first.overrides,
-                    padding=batch.padding,
-                    progress=False,
-                )
-        except Exception as err:  # the batch's failure must not stop the study; the reason is kept
-            error = failure_reason(err)
-            return BatchOutcome(
-                batch.run_key, tuple(RunOutcome(t.run_key, None, b"", error) for t in batch.runs)
-            )
-        outcomes = []
-        for task, run, result in zip(batch.runs, runs, results, strict=True):
-            payload = result.to_json()
-            artefacts = b""
-            if run.out_dir.exists():  # absent when writing that one folder failed
-                shutil.copyfile(log_path, run.out_dir / WORKER_LOG)
-                artefacts = pack_run_dir(run.out_dir)
-            error = payload.get("error") if payload.get("status") != "done" else None
-            outcomes.append(RunOutcome(task.run_key, payload, artefacts, error))
-        return BatchOutcome(batch.run_key, tuple(outcomes))
+from morphcomp.workers import PRELOAD_MODULES, BatchOutcome, BatchTask, Worker, execute
 
 
 def _die_with_parent() -> None:
@@ -221,7 +42,7 @@ def _die_with_parent() -> None:
         pass
 
 
-def _local_child(worker: Worker, task: RunTask, conn: multiprocessing.connection.Connection) -> None:
+def _local_child(worker: Worker, task: BatchTask, conn: multiprocessing.connection.Connection) -> None:
     _die_with_parent()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     conn.send(worker(task))
@@ -247,7 +68,7 @@ class LocalExecutor:
         worker: the function run in each process (tests substitute one that crashes).
     """
 
-    def __init__(self, *, workers: int | None = None, worker: Worker = execute_run) -> None:
+    def __init__(self, *, workers: int | None = None, worker: Worker = execute) -> None:
         if workers is not None and workers < 1:
             raise MorphcompError(f"workers must be a positive integer, got {workers}")
         self.workers = workers or os.cpu_count() or 1
@@ -255,19 +76,19 @@ class LocalExecutor:
         # forkserver: no inherited locks or torch threads from the driver. The server imports the
         # heavy modules once, so each run's process starts in milliseconds instead of seconds.
         self._context = multiprocessing.get_context("forkserver")
-        self._context.set_forkserver_preload(["morphcomp.executors", *PRELOAD_MODULES])
+        self._context.set_forkserver_preload(["morphcomp.executors", "morphcomp.workers", *PRELOAD_MODULES])
 
     def run(
         self,
-        tasks: Iterable[RunTask],
+        tasks: Iterable[BatchTask],
         *,
-        on_start: Callable[[RunTask], None],
-        on_outcome: Callable[[RunOutcome], None],
+        on_start: Callable[[BatchTask], None],
+        on_outcome: Callable[[BatchOutcome], None],
     ) -> None:
         """Runs every task; calls ``on_start`` before and ``on_outcome`` after each, in the driver."""
         queue = list(tasks)
         queue.reverse()
-        active: dict[Any, tuple[RunTask, Any, multiprocessing.connection.Connection]] = {}
+        active: dict[Any, tuple[BatchTask, Any, multiprocessing.connection.Connection]] = {}
         try:
             while queue or active:
                 while queue and len(active) < self.workers:
@@ -299,8 +120,8 @@ class LocalExecutor:
 
     @staticmethod
     def _collect(
-        task: RunTask, process: Any, receiver: multiprocessing.connection.Connection
-    ) -> RunOutcome | None:
+        task: BatchTask, process: Any, receiver: multiprocessing.connection.Connection
+    ) -> BatchOutcome | None:
         """The outcome of a finished process, or None while it is still sending."""
         if receiver.poll():
             try:
@@ -315,7 +136,7 @@ class LocalExecutor:
             return None
         process.join()
         receiver.close()
-        return RunOutcome(task.run_key, None, b"", describe_exit(process.exitcode))
+        return task.failed(describe_exit(process.exitcode))
 
 
 class RayExecutor:
@@ -336,7 +157,7 @@ class RayExecutor:
         address: str | None = None,
         workers: int | None = None,
         max_retries: int = 2,
-        worker: Worker = execute_run,
+        worker: Worker = execute,
     ) -> None:
         self.address = address
         self.workers = workers
@@ -370,10 +191,10 @@ class RayExecutor:
 
     def run(
         self,
-        tasks: Iterable[RunTask],
+        tasks: Iterable[BatchTask],
         *,
-        on_start: Callable[[RunTask], None],
-        on_outcome: Callable[[RunOutcome], None],
+        on_start: Callable[[BatchTask], None],
+        on_outcome: Callable[[BatchOutcome], None],
     ) -> None:
         """Runs every task; calls ``on_start`` when a task is handed to Ray and ``on_outcome`` as
         each ends.
@@ -403,7 +224,7 @@ class RayExecutor:
                             reason = (
                                 str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
                             )
-                            outcome = RunOutcome(task.run_key, None, b"", f"{type(err).__name__}: {reason}")
+                            outcome = task.failed(f"{type(err).__name__}: {reason}")
                         on_outcome(outcome)
             finally:
                 for ref in pending:
@@ -515,7 +336,7 @@ def _signal(pids: set[int], signum: signal.Signals) -> None:
             os.kill(pid, signum)
 
 
-def _ray_entry(worker: Worker, task: RunTask) -> RunOutcome:
+def _ray_entry(worker: Worker, task: BatchTask) -> BatchOutcome:
     import torch
 
     torch.set_num_threads(1)

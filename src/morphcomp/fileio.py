@@ -9,6 +9,8 @@ import os
 import shutil
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 # Read once: os.umask can only be read by setting it, which is not safe while threads write files.
@@ -131,7 +133,30 @@ def make_staging_dir(target: Path, tag: str) -> Path:
         pid_text = stale.name[len(prefix) :].split("-", 1)[0]
         if pid_text.isdigit() and not _process_alive(int(pid_text)) and stale.is_dir():
             shutil.rmtree(stale, ignore_errors=True)
-    return Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{prefix}{os.getpid()}-"))
+    staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{prefix}{os.getpid()}-"))
+    # mkdtemp makes the folder private; what it becomes (a run, a report) is shared like any other.
+    staging.chmod(0o777 & ~_UMASK)
+    return staging
+
+
+@contextmanager
+def staged_folder(target: Path, tag: str) -> Iterator[Path]:
+    """Builds a folder's new content beside it, then puts it in place whole.
+
+    Yields an empty staging folder (:func:`make_staging_dir`); when the block ends without an
+    exception, the staging folder replaces ``target`` (:func:`replace_folder`), so a reader sees
+    the old folder or the new one, never a half-written one. On an exception the staging folder is
+    removed and ``target`` is left as it was. Runs, MAP-Elites archives, reports and the study
+    store's run folders are all written this way.
+    """
+    target = Path(target)
+    staging = make_staging_dir(target, tag)
+    try:
+        yield staging
+        replace_folder(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 def _process_alive(pid: int) -> bool:

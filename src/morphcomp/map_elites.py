@@ -16,8 +16,7 @@ import itertools
 import json
 import math
 import os
-import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,7 +27,7 @@ from scipy import ndimage
 from morphcomp import __version__
 from morphcomp.body import ACTUATORS, Body
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text, make_staging_dir, replace_folder
+from morphcomp.fileio import atomic_write_text, staged_folder
 from morphcomp.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics, normalized_matrix
 
 BinMode = Literal["quantile", "range", "fixed"]
@@ -52,7 +51,9 @@ _PLANE_FOUR_NEIGHBOURS = np.zeros((3, 3, 3), dtype=bool)
 _PLANE_FOUR_NEIGHBOURS[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
 
 _ARCHIVE_FILE = "archive.json"
-_FIGURES = ("archive.png", "gallery.png")
+# The figures morphcomp.plots.archive.draw_archive_figures adds to a saved folder (heatmap, gallery):
+# named here, in the module that owns the folder's layout, so Archive.save knows them as its own.
+ARCHIVE_FIGURES = ("archive.png", "gallery.png")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -457,42 +458,45 @@ class Archive:
             ],
         }
 
-    def save(self, directory: str | os.PathLike[str]) -> Path:
-        """Writes ``archive.json``, ``bodies/<cell>.json``, ``archive.png`` and ``gallery.png``.
+    def save(
+        self,
+        directory: str | os.PathLike[str],
+        *,
+        extras: Callable[[Archive, Path], object] | None = None,
+    ) -> Path:
+        """Writes the archive's data: ``archive.json`` and ``bodies/<cell>.json``.
 
         The folder is built beside ``directory`` and renamed into place, so a reader sees either the
         previous archive or the complete new one. An existing folder is replaced only if it is empty
-        or holds an archive written by this method.
+        or holds an archive written by this method (with or without its :data:`ARCHIVE_FIGURES`).
+
+        Args:
+            directory: the archive folder.
+            extras: called as ``extras(archive, folder)`` on the staged folder before it is renamed
+                into place, to add files that must appear together with the data, e.g.
+                ``morphcomp.plots.archive.draw_archive_figures``.
 
         Raises:
             MorphcompError: if ``directory`` exists and holds anything else.
         """
-        from morphcomp.plots.archive import plot_archive, plot_gallery
-
         target = Path(directory)
         if target.exists():
             if not target.is_dir():
                 raise MorphcompError(f"{target} exists and is not a folder; choose another output folder")
             contents = {p.name for p in target.iterdir()}
             if contents and not (
-                _ARCHIVE_FILE in contents and contents <= {_ARCHIVE_FILE, "bodies", *_FIGURES}
+                _ARCHIVE_FILE in contents and contents <= {_ARCHIVE_FILE, "bodies", *ARCHIVE_FIGURES}
             ):
                 raise MorphcompError(
                     f"{target} is not empty and holds no archive ({', '.join(sorted(contents)[:3])}…); "
                     "choose a new or empty output folder"
                 )
-        staging = make_staging_dir(target, "bodies")
-        try:
+        with staged_folder(target, "bodies") as staging:
             for elite in self.elites:
                 elite.body.save(staging / "bodies" / f"{elite.name}.json")
-            plot_archive(self, staging / "archive.png")
-            plot_gallery(self, staging / "gallery.png")
             atomic_write_text(staging / _ARCHIVE_FILE, json.dumps(self.to_json(), indent=1) + "\n")
-            os.chmod(staging, 0o755)
-            replace_folder(staging, target)
-        finally:
-            if staging.exists():
-                shutil.rmtree(staging, ignore_errors=True)
+            if extras is not None:
+                extras(self, staging)
         return target
 
     @classmethod
@@ -536,8 +540,11 @@ class Archive:
         return cls(config=config, edges=edges, elites=elites, n_evaluated=n_evaluated, n_failed=n_failed)
 
 
-class _Store:
-    """Cells -> up to K distinct grids, first come first kept; grids also kept in one array for sampling."""
+class _EliteTable:
+    """The elites of a run in progress: cells -> up to ``per_cell`` distinct grids, first come first kept.
+
+    The kept grids also sit in one array, in order of arrival, so parents are drawn with one index.
+    """
 
     def __init__(self, per_cell: int, capacity: int, shape: tuple[int, int]) -> None:
         self.per_cell = per_cell
@@ -586,10 +593,10 @@ def run_map_elites(config: MapElitesConfig, *, progress: bool = True) -> Archive
     reference_rng, rng = _streams(config.seed)
     edges = compute_edges(config, reference_rng)
     capacity = min(config.n_cells * config.per_cell, config.population * (config.generations + 1))
-    store = _Store(config.per_cell, capacity, config.grid)
+    table = _EliteTable(config.per_cell, capacity, config.grid)
 
     def offer(grids: np.ndarray) -> None:
-        store.offer(grids, cells_of(normalized_matrix(grids), edges))
+        table.offer(grids, cells_of(normalized_matrix(grids), edges))
 
     initial = sample_bodies(rng, config.population, config.grid)
     offer(initial)
@@ -602,23 +609,23 @@ def run_map_elites(config: MapElitesConfig, *, progress: bool = True) -> Archive
         bar = tqdm(total=config.generations, desc="map-elites", unit="gen", leave=True)
     try:
         for _ in range(config.generations):
-            parents = store.grids[rng.integers(len(store), size=config.population)]
+            parents = table.grids[rng.integers(len(table), size=config.population)]
             children, ok = mutate(rng, parents, config.mutation_rate)
             offer(children[ok])
             n_evaluated += int(ok.sum())
             n_failed += int((~ok).sum())
             if bar is not None:
                 bar.update()
-                bar.set_postfix_str(f"coverage {store.n_filled}/{config.n_cells}", refresh=False)
+                bar.set_postfix_str(f"coverage {table.n_filled}/{config.n_cells}", refresh=False)
     finally:
         if bar is not None:
             bar.close()
 
     elites = []
-    for index in sorted(range(len(store)), key=lambda i: (store.cells[i], store.slots[i])):
-        body = Body.from_grid(store.grids[index])
+    for index in sorted(range(len(table)), key=lambda i: (table.cells[i], table.slots[i])):
+        body = Body.from_grid(table.grids[index])
         metrics = compute_metrics(body)
-        elites.append(Elite(cell=store.cells[index], slot=store.slots[index], body=body, metrics=metrics))
+        elites.append(Elite(cell=table.cells[index], slot=table.slots[index], body=body, metrics=metrics))
     archive = Archive(config=config, edges=edges, elites=elites, n_evaluated=n_evaluated, n_failed=n_failed)
     for elite in elites:
         # The batched metrics that placed the body and the per-body ones stored with it must agree,

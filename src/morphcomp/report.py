@@ -13,18 +13,16 @@ two-rename fallback).
 from __future__ import annotations
 
 import base64
+import glob
 import html
 import importlib.metadata
-import importlib.util
 import json
 import os
 import platform
 import re
 import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -35,6 +33,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from morphcomp import __version__
+from morphcomp import store as study_store
 from morphcomp.analysis import (
     Analysis,
     Dataset,
@@ -49,10 +48,10 @@ from morphcomp.analysis import (
     model_formula,
     paper_comparability,
     paper_row,
-    study_store,
 )
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_text, exchange_paths, make_staging_dir
+from morphcomp.executors import describe_exit
+from morphcomp.fileio import atomic_write_text, staged_folder
 
 MARKER = ".morphcomp-report"
 VERSION_PACKAGES = (
@@ -108,12 +107,11 @@ class ReportInputs:
     def from_study(cls, study_dir: Path) -> ReportInputs:
         """Everything from a study directory (through ``morphcomp.store``)."""
         study_dir = Path(study_dir)
-        store = study_store()
         return cls(
             dataset=load_study_dataset(study_dir),
             title=study_dir.resolve().name,
-            spec_text=store.load_spec_text(study_dir),
-            curves=store.load_eval_curves(study_dir),
+            spec_text=study_store.load_spec_text(study_dir),
+            curves=study_store.load_eval_curves(study_dir),
             study_dir=study_dir,
         )
 
@@ -171,6 +169,11 @@ class _Page:
         self.out_dir = out_dir
         self.md: list[str] = []
         self.html: list[str] = []
+
+    @property
+    def figures(self) -> Path:
+        """The folder of the report's figures (``best/`` holds the best robots')."""
+        return self.out_dir / "figures"
 
     def heading(self, level: int, text: str, anchor: str = "") -> None:
         self.md += [f"{'#' * level} {_md(text)}", ""]
@@ -262,18 +265,35 @@ figcaption { color: #555; font-size: .9em; }
 
 
 # --------------------------------------------------------------------------------------------------
-# Sections
+# Sections, in the order of the report
 
 
-def _versions() -> list[list[str]]:
-    rows = [["python", platform.python_version()], ["morphcomp", __version__]]
-    for name in VERSION_PACKAGES:
-        try:
-            rows.append([name, importlib.metadata.version(name)])
-        except importlib.metadata.PackageNotFoundError:
-            rows.append([name, "not installed"])
-    rows.append(["platform", platform.platform()])
-    return rows
+@dataclass
+class _Outputs:
+    """What the sections leave besides text: the files they wrote, and notes on what they left out."""
+
+    files: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _title_section(page: _Page, inputs: ReportInputs) -> None:
+    dataset = inputs.dataset
+    page.heading(1, f"morphcomp report: {inputs.title}")
+    page.paragraph(
+        f"Generated {datetime.now(UTC):%Y-%m-%d %H:%M UTC} by morphcomp {__version__} from "
+        f"{dataset.source}: {len(dataset.frame)} runs in {len(dataset.tasks)} task(s) "
+        f"({', '.join(dataset.tasks)})."
+    )
+    for note in dataset.notes:
+        page.paragraph(f"Note: {note}.")
+
+
+def _spec_section(page: _Page, spec_text: str | None) -> None:
+    page.heading(2, "Study spec", "spec")
+    if spec_text:
+        page.pre(spec_text)
+    else:
+        page.paragraph("No study spec: the report was made from a CSV dataset.")
 
 
 def _regression_section(page: _Page, analysis: Analysis) -> None:
@@ -328,7 +348,49 @@ def _fit_table(page: _Page, fit: OlsFit) -> None:
         page.bullets([("Warning: " if fit.ok else "Not estimated: ") + w for w in fit.warnings])
 
 
-def _sensitivity_section(page: _Page, analysis: Analysis, figures: dict[str, Path]) -> None:
+def _tradeoff_section(page: _Page, analysis: Analysis, out: _Outputs) -> None:
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import tradeoff_figure
+
+    dataset = analysis.dataset
+    page.heading(2, "Trade-off between morphological and control complexity", "tradeoff")
+    page.paragraph(
+        "Each point is a run: composite morphological complexity (x) against control complexity (y), "
+        "coloured by fitness. The filled contour is the fitted plane on the same colour scale; white "
+        "lines are lines of equal predicted fitness."
+    )
+    for task in tqdm(dataset.tasks, desc="trade-off figures", unit="task", disable=None):
+        paths = save_figure(
+            tradeoff_figure(dataset.task_frame(task), analysis.regression[task], task=task, x2=analysis.x2),
+            page.figures / f"tradeoff-{_slug(task)}.png",
+            formats=("png", "svg"),
+        )
+        out.files += paths
+        page.image(paths[0], f"{task}: trade-off scatter over the fitted plane", width="780px")
+
+
+def _sensitivity_figures(page: _Page, analysis: Analysis, out: _Outputs) -> dict[str, Path]:
+    """Each task's sensitivity figure (PNG), keyed by task; none without metric levels."""
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import sensitivity_figure
+
+    if not analysis.sensitivity:
+        return {}
+    dataset = analysis.dataset
+    figures = {}
+    for task in tqdm(dataset.tasks, desc="sensitivity figures", unit="task", disable=None):
+        paths = save_figure(
+            sensitivity_figure(dataset.task_frame(task), task=task),
+            page.figures / f"sensitivity-{_slug(task)}.png",
+            formats=("png", "svg"),
+        )
+        out.files += paths
+        figures[task] = paths[0]
+    return figures
+
+
+def _sensitivity_section(page: _Page, analysis: Analysis, out: _Outputs) -> None:
+    figures = _sensitivity_figures(page, analysis, out)
     page.heading(2, "Sensitivity to each morphology metric", "sensitivity")
     if not analysis.sensitivity:
         page.paragraph(
@@ -372,6 +434,47 @@ def _sensitivity_section(page: _Page, analysis: Analysis, figures: dict[str, Pat
         _fit_table(page, sens.metric_regression)
 
 
+def _learning_curves_section(page: _Page, inputs: ReportInputs, out: _Outputs) -> None:
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import learning_curves_figure
+
+    page.heading(2, "Learning curves", "curves")
+    if inputs.curves is None or not len(inputs.curves):
+        page.paragraph("No learning curves: none were given with the dataset.")
+        out.notes.append("no learning curves were given")
+        return
+    tasks = [t for t in inputs.dataset.tasks if t in set(inputs.curves["task"])]
+    paths = save_figure(
+        learning_curves_figure(inputs.curves, tasks=tasks),
+        page.figures / "learning-curves.png",
+        formats=("png", "svg"),
+    )
+    out.files += paths
+    page.image(
+        paths[0], "Evaluation return during training, every run (thin) and per-controller median (bold)"
+    )
+
+
+def _archive_section(page: _Page, study_dir: Path | None, out: _Outputs) -> None:
+    page.heading(2, "MAP-Elites archive", "archive")
+    bodies = study_dir / "bodies" if study_dir is not None else None
+    shown = False
+    for name, caption in (("archive.png", "MAP-Elites archive"), ("gallery.png", "Body gallery")):
+        if bodies is not None and (bodies / name).is_file():
+            target = page.figures / f"map-elites-{name}"
+            shutil.copyfile(bodies / name, target)
+            out.files.append(target)
+            page.image(target, caption)
+            shown = True
+    if not shown:
+        where = (
+            "the study has no bodies/archive.png or gallery.png"
+            if bodies
+            else "the report was made from a CSV"
+        )
+        page.paragraph(f"No archive figures: {where}.")
+
+
 def _best_runs(dataset: Dataset) -> dict[str, pd.Series]:
     frame = dataset.frame
     return {task: frame.loc[frame[frame["task"] == task]["fitness"].idxmax()] for task in dataset.tasks}
@@ -386,8 +489,6 @@ def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> 
     run_dir = study_dir / "runs" / run_key
     if not run_dir.is_dir():
         return f"no GIF: the run folder {run_dir} is missing", ""
-    if importlib.util.find_spec("morphcomp.control.render") is None:
-        return "no GIF: the renderer morphcomp.control.render is not available", ""
     # The renderer runs in its own process: a crash in native code (OpenGL, X) then costs one GIF,
     # not the whole report.
     try:
@@ -401,11 +502,7 @@ def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> 
     except subprocess.TimeoutExpired:
         return f"no GIF: the renderer took over {_GIF_TIMEOUT_S} s and was stopped", ""
     if child.returncode < 0:
-        try:
-            name = signal.Signals(-child.returncode).name
-        except ValueError:
-            name = str(-child.returncode)
-        return f"no GIF: the renderer died with signal {name}", ""
+        return f"no GIF: rendering failed ({describe_exit(child.returncode)})", ""
     if child.returncode != 0:
         lines = child.stderr.strip().splitlines()
         return f"no GIF: rendering failed ({lines[-1] if lines else f'exit status {child.returncode}'})", ""
@@ -419,9 +516,7 @@ def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> 
     return None, f"one deterministic episode of the best policy{episode}"
 
 
-def _best_section(
-    page: _Page, inputs: ReportInputs, out_dir: Path, render_gifs: bool
-) -> tuple[list[Path], list[str]]:
+def _best_section(page: _Page, inputs: ReportInputs, render_gifs: bool, out: _Outputs) -> None:
     from morphcomp.body import Body, InvalidBodyError
     from morphcomp.plots import save_figure
     from morphcomp.plots.analysis import body_figure
@@ -441,32 +536,30 @@ def _best_section(
         "Bodies are drawn in EvoGym's colours: white empty, black rigid, grey soft, orange horizontal "
         "actuator, blue vertical actuator."
     )
-    written, notes = [], []
     for task, row in tqdm(best.items(), desc="best robots", unit="task", disable=None):
         slug = _slug(task)
         if "body" in row and isinstance(row["body"], str):
             try:
                 grid = Body.from_text(row["body"]).grid
             except InvalidBodyError as err:
-                notes.append(f"{task}: the best run's body text is not a valid body ({err})")
+                out.notes.append(f"{task}: the best run's body text is not a valid body ({err})")
             else:
-                written += save_figure(
-                    body_figure(grid, title=f"{task}: best body"), out_dir / "best" / f"{slug}-body.png"
+                out.files += save_figure(
+                    body_figure(grid, title=f"{task}: best body"), page.out_dir / "best" / f"{slug}-body.png"
                 )
-                page.image(written[-1], f"{task}: best body (fitness {row['fitness']:.4g})", width="260px")
-        gif = out_dir / "best" / f"{slug}.gif"
+                page.image(out.files[-1], f"{task}: best body (fitness {row['fitness']:.4g})", width="260px")
+        gif = page.out_dir / "best" / f"{slug}.gif"
         reason, caption = (
             _render_gif(inputs.study_dir, row.get("run_key"), gif)
             if render_gifs
             else ("no GIF: rendering was turned off (--no-gif)", "")
         )
         if reason is None:
-            written.append(gif)
+            out.files.append(gif)
             page.image(gif, f"{task}: {caption}", width="600px")
         else:
-            notes.append(f"{task}: {reason}")
+            out.notes.append(f"{task}: {reason}")
             page.paragraph(f"{task}: {reason}.")
-    return written, notes
 
 
 def _cell(value: Any) -> str:
@@ -485,7 +578,7 @@ def _slug(task: str) -> str:
     )
 
 
-def _caveats(analysis: Analysis) -> list[str]:
+def _caveats_section(page: _Page, analysis: Analysis) -> None:
     items = [
         "Fitness is the best evaluation mean return seen during training: the maximum of several noisy "
         "evaluations, so it is biased upward, more so for runs evaluated more often.",
@@ -534,7 +627,20 @@ def _caveats(analysis: Analysis) -> list[str]:
         "another scale, so compare signs and R² before magnitudes."
     )
     items += [f"Data: {note}." for note in analysis.dataset.notes]
-    return items
+    page.heading(2, "Caveats", "caveats")
+    page.bullets(items)
+
+
+def _versions_section(page: _Page) -> None:
+    rows = [["python", platform.python_version()], ["morphcomp", __version__]]
+    for name in VERSION_PACKAGES:
+        try:
+            rows.append([name, importlib.metadata.version(name)])
+        except importlib.metadata.PackageNotFoundError:
+            rows.append([name, "not installed"])
+    rows.append(["platform", platform.platform()])
+    page.heading(2, "Software versions", "versions")
+    page.table(["package", "version"], rows)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -542,21 +648,27 @@ def _caveats(analysis: Analysis) -> list[str]:
 
 
 def _recover_stranded(out_dir: Path) -> list[str]:
-    """Puts back a previous report that an interrupted :func:`_swap_into_place` left aside.
+    """Puts back a previous report that an interrupted swap (:func:`morphcomp.fileio.replace_folder`) left aside.
 
     Where the exchange rename is unavailable the swap takes two renames; a run killed between them
-    leaves ``out_dir`` missing and the old report in ``.NAME.old.*/report``. That report is moved
-    back, and emptied ``.NAME.old.*`` folders are removed. Returns what was done, for the notes.
+    leaves ``out_dir`` missing and the old report in ``.NAME.old-*/NAME``. That report is moved
+    back, and emptied ``.NAME.old-*`` folders are removed. Returns what was done, for the notes.
     """
     notes = []
     stranded = sorted(
-        (p for p in out_dir.parent.glob(f".{out_dir.name}.old.*/report") if (p / MARKER).is_file()),
+        (
+            p
+            for p in out_dir.parent.glob(
+                f"{glob.escape('.' + out_dir.name)}.old-*/{glob.escape(out_dir.name)}"
+            )
+            if (p / MARKER).is_file()
+        ),
         key=lambda p: p.stat().st_mtime,
     )
     if stranded and not out_dir.exists():
         os.replace(stranded[-1], out_dir)
         notes.append(f"restored the previous report from {stranded[-1]}, left there by an interrupted report")
-    for old in out_dir.parent.glob(f".{out_dir.name}.old.*"):
+    for old in out_dir.parent.glob(f"{glob.escape('.' + out_dir.name)}.old-*"):
         if old.is_dir() and all((p / MARKER).is_file() for p in old.iterdir()):
             shutil.rmtree(old)
     return notes
@@ -575,17 +687,19 @@ def _prepare_out_dir(out_dir: Path) -> list[str]:
     return notes
 
 
-def _swap_into_place(tmp: Path, out_dir: Path) -> None:
-    if not out_dir.exists():
-        os.replace(tmp, out_dir)
-    elif exchange_paths(tmp, out_dir):
-        shutil.rmtree(tmp)  # it now holds the previous report
-    else:
-        # Two renames: a kill between them strands the old report, which _recover_stranded puts back.
-        old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old."))
-        os.replace(out_dir, old / "report")
-        os.replace(tmp, out_dir)
-        shutil.rmtree(old)
+def _write_pages(page: _Page, title: str) -> None:
+    """Writes ``report.md``, ``report.html`` and the marker that lets a later report replace the folder."""
+    markdown = "\n".join(page.md).rstrip() + "\n"
+    document = (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape('morphcomp report: ' + title)}</title><style>{_CSS}</style></head>"
+        "<body>\n" + "\n".join(page.html) + "\n</body></html>\n"
+    )
+    atomic_write_text(page.out_dir / "report.md", markdown)
+    atomic_write_text(page.out_dir / "report.html", document)
+    atomic_write_text(
+        page.out_dir / MARKER, "This folder is a morphcomp report; `morphcomp report` replaces it.\n"
+    )
 
 
 def write_report(
@@ -608,134 +722,28 @@ def write_report(
     Raises:
         MorphcompError: ``out_dir`` exists and is not a report folder.
     """
-    from morphcomp.plots import save_figure
-    from morphcomp.plots.analysis import learning_curves_figure, sensitivity_figure, tradeoff_figure
-
     out_dir = Path(out_dir)
     recovered = _prepare_out_dir(out_dir)
     analysis = analyze(inputs.dataset, x2=x2, interaction=interaction)
-    tmp = make_staging_dir(out_dir, "report")
-    # mkdtemp makes the folder private; a report is meant to be shared like any folder the user makes.
-    umask = os.umask(0)
-    os.umask(umask)
-    tmp.chmod(0o777 & ~umask)
-    try:
+    out = _Outputs(notes=recovered)
+    with staged_folder(out_dir, "report") as tmp:
         page = _Page(tmp)
-        written: list[Path] = []
-        notes: list[str] = list(recovered)
-        dataset = inputs.dataset
-        figures = tmp / "figures"
-
-        page.heading(1, f"morphcomp report: {inputs.title}")
-        page.paragraph(
-            f"Generated {datetime.now(UTC):%Y-%m-%d %H:%M UTC} by morphcomp {__version__} from "
-            f"{dataset.source}: {len(dataset.frame)} runs in {len(dataset.tasks)} task(s) "
-            f"({', '.join(dataset.tasks)})."
-        )
-        for note in dataset.notes:
-            page.paragraph(f"Note: {note}.")
-
-        page.heading(2, "Study spec", "spec")
-        if inputs.spec_text:
-            page.pre(inputs.spec_text)
-        else:
-            page.paragraph("No study spec: the report was made from a CSV dataset.")
-
+        _title_section(page, inputs)
+        _spec_section(page, inputs.spec_text)
         _regression_section(page, analysis)
-
-        page.heading(2, "Trade-off between morphological and control complexity", "tradeoff")
-        page.paragraph(
-            "Each point is a run: composite morphological complexity (x) against control complexity (y), "
-            "coloured by fitness. The filled contour is the fitted plane on the same colour scale; white "
-            "lines are lines of equal predicted fitness."
-        )
-        for task in tqdm(dataset.tasks, desc="trade-off figures", unit="task", disable=None):
-            paths = save_figure(
-                tradeoff_figure(dataset.task_frame(task), analysis.regression[task], task=task, x2=x2),
-                figures / f"tradeoff-{_slug(task)}.png",
-                formats=("png", "svg"),
-            )
-            written += paths
-            page.image(paths[0], f"{task}: trade-off scatter over the fitted plane", width="780px")
-
-        sensitivity_figures = {}
-        if analysis.sensitivity:
-            for task in tqdm(dataset.tasks, desc="sensitivity figures", unit="task", disable=None):
-                paths = save_figure(
-                    sensitivity_figure(dataset.task_frame(task), task=task),
-                    figures / f"sensitivity-{_slug(task)}.png",
-                    formats=("png", "svg"),
-                )
-                written += paths
-                sensitivity_figures[task] = paths[0]
-        _sensitivity_section(page, analysis, sensitivity_figures)
-
-        page.heading(2, "Learning curves", "curves")
-        if inputs.curves is not None and len(inputs.curves):
-            paths = save_figure(
-                learning_curves_figure(
-                    inputs.curves, tasks=[t for t in dataset.tasks if t in set(inputs.curves["task"])]
-                ),
-                figures / "learning-curves.png",
-                formats=("png", "svg"),
-            )
-            written += paths
-            page.image(
-                paths[0],
-                "Evaluation return during training, every run (thin) and per-controller median (bold)",
-            )
-        else:
-            page.paragraph("No learning curves: none were given with the dataset.")
-            notes.append("no learning curves were given")
-
-        page.heading(2, "MAP-Elites archive", "archive")
-        bodies = inputs.study_dir / "bodies" if inputs.study_dir is not None else None
-        shown = False
-        for name, caption in (("archive.png", "MAP-Elites archive"), ("gallery.png", "Body gallery")):
-            if bodies is not None and (bodies / name).is_file():
-                target = figures / f"map-elites-{name}"
-                shutil.copyfile(bodies / name, target)
-                written.append(target)
-                page.image(target, caption)
-                shown = True
-        if not shown:
-            where = (
-                "the study has no bodies/archive.png or gallery.png"
-                if bodies
-                else "the report was made from a CSV"
-            )
-            page.paragraph(f"No archive figures: {where}.")
-
-        best_files, best_notes = _best_section(page, inputs, tmp, render_gifs)
-        written += best_files
-        notes += best_notes
-
-        page.heading(2, "Caveats", "caveats")
-        page.bullets(_caveats(analysis))
-
-        page.heading(2, "Software versions", "versions")
-        page.table(["package", "version"], _versions())
-
-        markdown = "\n".join(page.md).rstrip() + "\n"
-        document = (
-            '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-            f"<title>{html.escape('morphcomp report: ' + inputs.title)}</title><style>{_CSS}</style></head>"
-            "<body>\n" + "\n".join(page.html) + "\n</body></html>\n"
-        )
-        atomic_write_text(tmp / "report.md", markdown)
-        atomic_write_text(tmp / "report.html", document)
-        atomic_write_text(
-            tmp / MARKER, "This folder is a morphcomp report; `morphcomp report` replaces it.\n"
-        )
-        _swap_into_place(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    moved = [out_dir / p.relative_to(tmp) for p in written]
+        _tradeoff_section(page, analysis, out)
+        _sensitivity_section(page, analysis, out)
+        _learning_curves_section(page, inputs, out)
+        _archive_section(page, inputs.study_dir, out)
+        _best_section(page, inputs, render_gifs, out)
+        _caveats_section(page, analysis)
+        _versions_section(page)
+        _write_pages(page, inputs.title)
+    moved = [out_dir / p.relative_to(tmp) for p in out.files]
     return ReportFiles(
         directory=out_dir,
         html=out_dir / "report.html",
         markdown=out_dir / "report.md",
         figures=tuple(moved),
-        notes=tuple(notes),
+        notes=tuple(out.notes),
     )

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, TextIO, TypeVar
 
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import fsync_dir, fsync_tree, replace_folder
+from morphcomp.fileio import fsync_dir, fsync_tree, staged_folder
 from morphcomp.metrics import METRIC_NAMES
 
 _T = TypeVar("_T")
@@ -43,7 +43,7 @@ DB_NAME = "study.sqlite"
 LOCK_NAME = ".lock"
 SCHEMA_VERSION = 1
 TABLES = ("meta", "bodies", "runs", "results", "evals")
-_STAGING_SUFFIX = ".incoming"
+_STAGING_TAG = "incoming"
 _NEW_DB_NAME = f".{DB_NAME}.new"
 # How often a run may be cut short by the driver stopping before that counts as a failed attempt.
 MAX_INTERRUPTIONS = 5
@@ -269,7 +269,8 @@ class StudyStore:
 
     def _remove_stale_staging(self) -> None:
         """Removes run folders a killed driver left half-extracted (never renamed into place)."""
-        for staging in self.runs_dir.glob(f".*{_STAGING_SUFFIX}"):
+        # The driver is the only writer and holds the lock: every staging folder is a dead one's.
+        for staging in self.runs_dir.glob(f".*.{_STAGING_TAG}-*"):
             shutil.rmtree(staging, ignore_errors=True)
 
     @property
@@ -488,19 +489,15 @@ class StudyStore:
 
     def _write_run_dir(self, run_key: str, artefacts: bytes) -> None:
         final = self.runs_dir / run_key
-        staging = self.runs_dir / f".{run_key}{_STAGING_SUFFIX}"
-        shutil.rmtree(staging, ignore_errors=True)
         try:
-            staging.mkdir(parents=True)
-            with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
-                tar.extractall(staging, filter="data")
-            # The transaction that follows is durable (synchronous=FULL); the files must be too.
-            fsync_tree(staging)
-            replace_folder(staging, final)
+            with staged_folder(final, _STAGING_TAG) as staging:
+                with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
+                    tar.extractall(staging, filter="data")
+                # The transaction that follows is durable (synchronous=FULL); the files must be too.
+                fsync_tree(staging)
             fsync_dir(self.runs_dir)
         except OSError as err:
             # The run stays `running`; the next `study run` gives it back as an interruption.
-            shutil.rmtree(staging, ignore_errors=True)
             raise MorphcompError(
                 f"writing the run folder {final} failed ({err.strerror or err}); free space (or fix "
                 "the folder's permissions) and run the study again: it resumes with this run"

@@ -126,6 +126,7 @@ def check_out_folder(out: Path) -> None:
 def run(args: argparse.Namespace) -> int:
     from morphcomp.errors import MorphcompError
     from morphcomp.map_elites import MapElitesConfig, run_map_elites
+    from morphcomp.plots.archive import draw_archive_figures
 
     config = MapElitesConfig.from_dict(
         {
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     check_out_folder(Path(args.out))
     archive = run_map_elites(config, progress=not args.no_progress)
     try:
-        out = archive.save(args.out)
+        out = archive.save(args.out, extras=draw_archive_figures)
     except OSError as err:
         # The folder was writable when the run started; the disk may have filled since.
         raise MorphcompError(

@@ -25,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.errors import MorphcompError
     from morphcomp.report import ReportInputs, default_out_dir, write_report
     from morphcomp.store import load_dataset
-    from morphcomp.study import StudySpec, run_study
+    from morphcomp.study import run_study
+    from morphcomp.study_spec import StudySpec
 
     if args.workers is not None and args.workers <= 0:
         raise MorphcompError(f"--workers must be a positive integer, got {args.workers}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from morphcomp.control.evaluation import BACKENDS
+from morphcomp.control.backends import BACKENDS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,10 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--backend",
-        choices=BACKENDS,
+        choices=list(BACKENDS),
         default=None,
-        help="simulator to evaluate in: evogym (real EvoGym) or fast (morphcomp.sim); "
-        "default: the one the run was trained on",
+        help="the backend whose simulator to evaluate in; default: the one the run was trained on",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(run=run)
@@ -36,10 +35,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from morphcomp.control.evaluation import evaluate_run, load_run, run_backend
+    from morphcomp.control.evaluation import evaluate_run, trained_on
+    from morphcomp.control.run_folder import load_run
 
     recorded_run = load_run(Path(args.run_dir))
-    trained = run_backend(recorded_run)
+    trained = trained_on(Path(args.run_dir), recorded_run).name
     backend = args.backend or trained
     returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which, simulator=backend)
     mean = sum(returns) / len(returns)

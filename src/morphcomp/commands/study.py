@@ -34,7 +34,8 @@ def run_study_command(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from morphcomp.errors import MorphcompError
-    from morphcomp.study import StudySpec, run_study
+    from morphcomp.study import run_study
+    from morphcomp.study_spec import StudySpec
 
     spec = StudySpec.load(args.spec)
     for name in ("workers", "max_attempts"):

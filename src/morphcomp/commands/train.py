@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from morphcomp.control.backends import BACKENDS, EVOGYM
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="train a controller (PPO, SAC or TD3) for a body in a task")
@@ -32,9 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--backend",
-        choices=("evogym", "fast"),
-        default="evogym",
-        help="evogym: Stable-Baselines3 on real EvoGym (default); fast: the JAX PPO on morphcomp.sim",
+        choices=list(BACKENDS),
+        default=EVOGYM,
+        help="; ".join(f"{name}: {backend.summary}" for name, backend in BACKENDS.items())
+        + f" (default {EVOGYM})",
     )
     parser.add_argument(
         "--n-envs", type=int, default=1, help="environments per run, fast backend only (default 1, as SB3's)"
@@ -60,8 +63,9 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from morphcomp.body import Body
-    from morphcomp.control import train
+    from morphcomp.control.backends import BatchRequest, get_backend
     from morphcomp.control.presets import MAX_TIMESTEPS
+    from morphcomp.control.run_folder import BatchRun
     from morphcomp.control.spec import parse_hidden
     from morphcomp.errors import MorphcompError
 
@@ -86,21 +90,13 @@ def run(args: argparse.Namespace) -> int:
         "progress": not args.no_progress,
     }
     body = Body.parse(args.body)
-    if args.backend == "fast":
-        from morphcomp.control.fast_training import FastRun, train_fast
-
-        if args.n_envs < 1:
-            raise MorphcompError(f"--n-envs needs a positive number, got {args.n_envs}")
-        (result,) = train_fast(
-            runs=[FastRun(body=body, seed=args.seed, out_dir=Path(args.out))], n_envs=args.n_envs, **common
-        )
-    else:
-        if args.n_envs != 1:
-            raise MorphcompError("--n-envs is for --backend fast; the EvoGym backend trains on 1 env")
-        result = train(body=body, out_dir=Path(args.out), seed=args.seed, **common)
+    run_request = BatchRun(body=body, seed=args.seed, out_dir=Path(args.out))
+    (result,) = get_backend(args.backend).train_batch(
+        BatchRequest(runs=(run_request,), n_envs=args.n_envs, **common)
+    )
     head = f"{result.task} {result.algo}/{result.preset} {result.controller} seed {result.seed}"
-    if result.backend == "fast":
-        head += " (fast backend)"
+    if result.backend != EVOGYM:
+        head += f" ({result.backend} backend)"
     fitness = "none" if result.fitness is None else f"{result.fitness:.6g} (at step {result.best_timestep})"
     final = "none" if result.final_return is None else f"{result.final_return:.6g}"
     print(f"{result.status}  {head}: fitness {fitness}, final return {final}")

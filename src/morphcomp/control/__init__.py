@@ -10,8 +10,9 @@ The study stage uses :class:`ControllerSpec`, :func:`flops`, :func:`log2_flops`,
 from morphcomp.control.evaluation import evaluate_run
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.presets import ALGOS, PRESETS, RunSettings, TrainConfig, resolve_config
+from morphcomp.control.run_folder import RunResult
 from morphcomp.control.spec import ControllerSpec, env_dims, flops, flops_detailed, log2_flops, parse_hidden
-from morphcomp.control.training import RunResult, train
+from morphcomp.control.training import train
 
 __all__ = [
     "ALGOS",

@@ -1,6 +1,6 @@
 """Train many controllers at once on the batched simulator (the ``fast`` backend).
 
-:func:`train_fast` trains one run per :class:`FastRun` (a body, a seed and a run folder) for one
+:func:`train_fast` trains one run per :class:`~morphcomp.control.run_folder.BatchRun` (a body, a seed and a run folder) for one
 task, algorithm, preset and architecture, as lanes of one vmapped JAX PPO program
 (:mod:`morphcomp.control.ppo_jax`). It keeps :func:`morphcomp.control.train`'s contract: inputs
 validated first, the same evaluation schedule and protocol (deterministic full episodes, episode
@@ -9,7 +9,7 @@ folder written in a temporary sibling and renamed into place once complete:
 
 - ``policy_best.npz`` / ``policy_final.npz``: :class:`~morphcomp.control.portable.PortablePolicy`
   files (the actor as float64 arrays at the body's true sizes);
-- ``run.json`` (a :class:`RunResult` with ``backend = "fast"``), ``evals.csv``,
+- ``run.json`` (a :class:`RunResult` with this backend's name, :data:`BACKEND`), ``evals.csv``,
   ``train_episodes.csv``, ``learning_curve.png``, ``body.json``.
 
 Evaluations run the saved policy's own NumPy forward pass (``PortablePolicy.predict``) against the
@@ -22,50 +22,45 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 import time
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from morphcomp.body import Body
-from morphcomp.control.evaluation import EVAL_SEED_OFFSET, PORTABLE_POLICY_FILES, Episode
+from morphcomp.control.episodes import Episode
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.presets import TrainConfig, resolve_config
-from morphcomp.control.run_outputs import (
+from morphcomp.control.run_folder import (
+    EVAL_SEED_OFFSET,
+    PORTABLE_POLICY_FILES,
+    BatchRun,
+    EvalPoint,
     RunRecord,
+    RunResult,
+    build_result,
     check_out_dir,
-    jsonable,
-    new_work_dir,
+    check_seed,
     package_versions,
-    publish_run_folder,
+    staged_run_folder,
     utc_now,
     write_run_outputs,
 )
-from morphcomp.control.spec import ControllerSpec, flops, flops_detailed, log2_flops
-from morphcomp.control.training import RunResult
+from morphcomp.control.spec import ControllerSpec, flops
 from morphcomp.errors import MorphcompError
 
+BACKEND = "fast"
+"""This module's name in :mod:`morphcomp.control.backends` and in the run.json files it writes."""
 _DIVERGED = "non-finite observation or reward: the simulation diverged"
-
-
-@dataclass(frozen=True, kw_only=True)
-class FastRun:
-    """One training run of a batch: a body, a seed and the folder its outputs go to."""
-
-    body: Body
-    seed: int
-    out_dir: Path
 
 
 @dataclass
 class _Lane:
     """What the driver tracks for one run while the batch trains."""
 
-    run: FastRun
+    run: BatchRun
     eval_seed: int
     obs_dim: int
     act_dim: int
@@ -75,7 +70,7 @@ class _Lane:
     failed_at: int | None = None  # env steps trained when the lane failed
 
 
-def _check_runs(runs: list[FastRun]) -> None:
+def _check_runs(runs: list[BatchRun]) -> None:
     if not runs:
         raise MorphcompError("train_fast needs at least one run")
     folders = [Path(run.out_dir).resolve() for run in runs]
@@ -84,8 +79,7 @@ def _check_runs(runs: list[FastRun]) -> None:
     for run in runs:
         if not isinstance(run.body, Body):
             raise MorphcompError(f"train_fast needs morphcomp Bodies, got {type(run.body).__name__}")
-        if isinstance(run.seed, bool) or not isinstance(run.seed, int) or not 0 <= run.seed < 2**32:
-            raise MorphcompError(f"seed must be a non-negative integer below 2**32, got {run.seed!r}")
+        check_seed(run.seed)
         check_out_dir(Path(run.out_dir))
 
 
@@ -156,7 +150,7 @@ class _Evaluator:
 
 def train_fast(
     *,
-    runs: list[FastRun],
+    runs: list[BatchRun],
     task: str,
     algo: str = "ppo",
     preset: str = "sane",
@@ -292,21 +286,7 @@ def _train_lanes(
             if any(episode is None for episode in episodes):
                 lane.error = f"{_DIVERGED} (evaluation at timestep {timestep})"
                 continue
-            returns = [episode.total_return for episode in episodes]
-            mean = float(sum(returns) / len(returns))
-            record = lane.record
-            record.eval_unstable_count += sum(episode.unstable for episode in episodes)
-            record.evals.append(
-                {
-                    "timestep": timestep,
-                    "mean_return": mean,
-                    "returns": returns,
-                    "lengths": [episode.length for episode in episodes],
-                    "unstable": sum(episode.unstable for episode in episodes),
-                }
-            )
-            if record.best is None or mean > record.best:
-                record.best, record.best_timestep = mean, timestep
+            if lane.record.add_evaluation(EvalPoint.of(timestep, episodes)):
                 lane.best_policy = policies[i]
         eval_time += time.perf_counter() - start
 
@@ -405,53 +385,27 @@ def _result(
     sim_padding: dict[str, int],
 ) -> RunResult:
     """The lane's run.json content."""
-    run, record = lane.run, lane.record
-    obs_dim, act_dim = lane.obs_dim, lane.act_dim
-    status = "failed" if lane.error else "done"
-    versions = package_versions()
-    for name in ("jax", "optax"):
-        versions[name] = metadata.version(name)
-    result = RunResult(
-        status=status,
+    return build_result(
+        record=lane.record,
+        status="failed" if lane.error else "done",
         error=lane.error,
         task=task,
-        algo=config.algo,
-        preset=config.preset,
-        seed=run.seed,
-        eval_seed=lane.eval_seed,
-        body=run.body.to_json(),
-        body_text=run.body.text,
-        body_key=run.body.key,
-        controller=spec.name,
-        hidden=list(spec.hidden),
-        obs_dim=obs_dim,
-        act_dim=act_dim,
-        flops=flops(obs_dim, act_dim, spec.hidden),
-        log2_flops=log2_flops(obs_dim, act_dim, spec.hidden),
-        flops_detailed=flops_detailed(obs_dim, act_dim, spec.hidden, squash_output=False),
-        fitness=record.best,
-        best_timestep=record.best_timestep,
-        final_return=record.evals[-1]["mean_return"] if status == "done" and record.evals else None,
+        config=config,
+        spec=spec,
+        body=lane.run.body,
+        seed=lane.run.seed,
+        obs_dim=lane.obs_dim,
+        act_dim=lane.act_dim,
         timesteps=timesteps,
-        timesteps_requested=config.settings.timesteps,
-        wall_time_s=0.0,
         train_time_s=train_time,
-        env_steps_per_s=timesteps / train_time,
-        unstable_count=record.unstable_count,
-        eval_unstable_count=record.eval_unstable_count,
-        train_episodes=len(record.episodes),
-        evals=[(e["timestep"], e["mean_return"]) for e in record.evals],
-        hyperparameters={key: jsonable(value) for key, value in config.hyperparameters.items()},
-        settings=dataclasses.asdict(config.settings),
-        versions=versions,
+        started=started,
         started_at=started_at,
-        run_dir=str(run.out_dir),
-        backend="fast",
+        run_dir=Path(lane.run.out_dir),
+        backend=BACKEND,
+        squash_output=False,
+        versions=package_versions("jax", "optax"),
         sim_padding=sim_padding,
     )
-    result.finished_at = utc_now()
-    result.wall_time_s = time.perf_counter() - started
-    return result
 
 
 def _write_run(lane: _Lane, *, final_policy: PortablePolicy, **common: Any) -> RunResult:
@@ -459,16 +413,10 @@ def _write_run(lane: _Lane, *, final_policy: PortablePolicy, **common: Any) -> R
     if final_policy.flops != flops(lane.obs_dim, lane.act_dim, common["spec"].hidden):
         raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
     result = _result(lane, **common)
-    out_dir = Path(lane.run.out_dir)
-    work_dir = new_work_dir(out_dir)
-    try:
+    with staged_run_folder(Path(lane.run.out_dir)) as work_dir:
         if lane.best_policy is not None:
             lane.best_policy.save(work_dir / PORTABLE_POLICY_FILES["best"])
         if final_policy.finite:
             final_policy.save(work_dir / PORTABLE_POLICY_FILES["final"])
         write_run_outputs(work_dir, result, lane.record)
-        publish_run_folder(work_dir, out_dir)
-    except BaseException:
-        shutil.rmtree(work_dir, ignore_errors=True)
-        raise
     return result

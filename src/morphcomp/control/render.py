@@ -185,7 +185,9 @@ def render_gif(
     import imageio.v3 as iio
     import torch
 
-    from morphcomp.control.evaluation import NonFiniteObservation, load_policy, load_run, run_env, run_episode
+    from morphcomp.control.episodes import NonFiniteObservation, run_episode
+    from morphcomp.control.evaluation import load_policy, run_env
+    from morphcomp.control.run_folder import load_run
     from morphcomp.fileio import atomic_write_bytes
     from morphcomp.tasks import native_stdout_to_stderr
 

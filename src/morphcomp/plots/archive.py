@@ -4,23 +4,21 @@ The 4-D grid of ``L`` levels per metric is drawn as an ``L²×L²`` heatmap (pyr
 archives only): the outer blocks are heterogeneity (rows) × connectivity (columns), and inside each
 block symmetry (rows) × actuator distribution (columns); level 0 is at the bottom left. The gallery
 puts each body where its cell is in the heatmap (one body per cell), or in cell order when a cell
-holds several.
+holds several. :func:`draw_archive_figures` writes both into an archive folder.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import os
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from morphcomp.map_elites import ARCHIVE_FIGURES, Archive
 from morphcomp.metrics import METRIC_NAMES
 from morphcomp.plots import MATERIAL_COLORS, MATERIAL_LABELS, save_figure
-
-if TYPE_CHECKING:
-    from morphcomp.map_elites import Archive
 
 OUTER_ROW, OUTER_COL, INNER_ROW, INNER_COL = METRIC_NAMES
 _SHORT = {
@@ -268,3 +266,16 @@ def plot_gallery(archive: Archive, path: Path, formats: tuple[str, ...] = ("png"
     written = save_figure(figure, path, formats)
     plt.close(figure)
     return written
+
+
+def draw_archive_figures(archive: Archive, folder: str | os.PathLike[str]) -> list[Path]:
+    """Draws the heatmap and the gallery of ``archive`` into ``folder`` as its ``ARCHIVE_FIGURES``.
+
+    Each file is written atomically. Passed as ``Archive.save(folder, extras=draw_archive_figures)``,
+    the figures are drawn into the staged folder and appear together with the data.
+
+    Returns:
+        The files written: ``archive.png`` and ``gallery.png``.
+    """
+    heatmap, gallery = (Path(folder) / name for name in ARCHIVE_FIGURES)
+    return [*plot_archive(archive, heatmap), *plot_gallery(archive, gallery)]

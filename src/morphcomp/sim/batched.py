@@ -29,6 +29,7 @@ import numpy as np
 
 from morphcomp.sim import constants as c
 from morphcomp.sim.model import H_ACT, SIDE_BOT, SIDE_LEFT, SIDE_RIGHT, SIDE_TOP, V_ACT, World
+from morphcomp.sim.padding import Padding
 from morphcomp.sim.reference import rigid_waves
 
 _CORNER_SIDES = np.array(
@@ -39,17 +40,6 @@ _CORNER_SIDES = np.array(
 def enable_x64() -> None:
     """Turns on JAX float64 (EvoGym parity needs it). Call before building parameters."""
     jax.config.update("jax_enable_x64", True)
-
-
-class Padding(NamedTuple):
-    """Static array sizes shared by every body of a batch."""
-
-    points: int
-    edges: int
-    actuators: int
-    voxels: int
-    waves: int
-    wave_width: int
 
 
 class BodyParams(NamedTuple):
@@ -102,19 +92,6 @@ class State(NamedTuple):
     pos: jax.Array  # (P, 2)
     vel: jax.Array
     vel_true: jax.Array
-
-
-def padding_for(worlds: list[World]) -> Padding:
-    """The smallest padding that fits every world's robot."""
-    waves = [rigid_waves(w) for w in worlds]
-    return Padding(
-        points=max(w.robot.n_points for w in worlds),
-        edges=max(w.robot.edge_a.shape[0] for w in worlds),
-        actuators=max(max(w.robot.actuator_voxels.size for w in worlds), 1),
-        voxels=max(w.robot.grid.size for w in worlds),
-        waves=max(max(len(ws) for ws in waves), 1),
-        wave_width=max(max((x.size for x in ws), default=1) for ws in waves),
-    )
 
 
 def body_params(world: World, pad: Padding, dtype: type = np.float64) -> BodyParams:

@@ -28,6 +28,7 @@ from morphcomp.errors import MorphcompError
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
 from morphcomp.sim import kernel_numba
+from morphcomp.sim.padding import Padding, padding_for
 from morphcomp.sim.reference import orientation
 from morphcomp.sim.tasks import UNSTABLE_PENALTY, TaskSpec, task_spec, task_world
 
@@ -152,7 +153,7 @@ class BatchedTask:
     """
 
     spec: TaskSpec
-    padding: bt.Padding
+    padding: Padding
     terrain: bt.TerrainParams
     params: EnvParams  # stacked over bodies
     obs_dims: np.ndarray
@@ -171,7 +172,7 @@ class BatchedTask:
         window: int = 10,
         dtype: type = np.float64,
         backend: str = "auto",
-        padding: bt.Padding | None = None,
+        padding: Padding | None = None,
     ) -> BatchedTask:
         """Builds the padded parameters of every body in the task's world.
 
@@ -197,9 +198,9 @@ class BatchedTask:
             bt.enable_x64()
         spec = task_spec(task)
         worlds = [task_world(task, np.asarray(g)) for g in grids]
-        pad = bt.padding_for(worlds)
+        pad = padding_for(worlds)
         if padding is not None:
-            padding = bt.Padding(*(int(size) for size in padding))
+            padding = Padding(*(int(size) for size in padding))
             small = [f for f, need, have in zip(pad._fields, pad, padding, strict=True) if have < need]
             if small:
                 raise MorphcompError(
@@ -226,11 +227,6 @@ class BatchedTask:
             backend=backend,
             host_terrain=host_terrain,
         )
-
-    @staticmethod
-    def padding_for(task: str, grids: list[np.ndarray]) -> bt.Padding:
-        """The smallest padding that fits every body of ``grids`` in ``task`` (what ``build`` uses)."""
-        return bt.padding_for([task_world(task, np.asarray(g)) for g in grids])
 
     @property
     def obs_size(self) -> int:

@@ -20,8 +20,8 @@ from gymnasium.vector.utils import batch_space
 
 from morphcomp.body import Body
 from morphcomp.sim import constants as c
-from morphcomp.sim.batched import Padding
 from morphcomp.sim.env import BatchedTask
+from morphcomp.sim.padding import Padding
 
 
 def _spaces(sim: BatchedTask) -> tuple[spaces.Box, spaces.Box]:
