@@ -13,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from morphcomp.body import Body
@@ -41,7 +42,18 @@ def test_an_evogym_run_folder_is_what_it_was(tmp_path) -> None:
 
 
 def test_a_fast_run_folder_is_what_it_was_and_gains_a_training_log(tmp_path) -> None:
-    assert_matches_golden(_train_fast(tmp_path / "run"), "golden_fast_run", new_files=("progress.csv",))
+    run_dir = _train_fast(tmp_path / "run")
+    assert_matches_golden(run_dir, "golden_fast_run", new_files=("progress.csv",))
+    # One row per update (2 rollouts of 128 steps), in the columns SB3's progress.csv has; the
+    # values themselves are compared with SB3's logger in tests/test_ppo_jax.py.
+    log = pd.read_csv(run_dir / "progress.csv")
+    assert list(log["time/total_timesteps"]) == [128, 256]
+    assert list(log["train/n_updates"]) == [4, 8]  # n_epochs per update, as SB3 counts
+    sb3_columns = {"train/policy_gradient_loss", "train/value_loss", "train/entropy_loss", "train/approx_kl",
+                   "train/clip_fraction", "train/explained_variance", "train/std", "time/fps"}  # fmt: skip
+    assert sb3_columns <= set(log.columns)
+    assert log[sorted(sb3_columns - {"time/fps"})].notna().all().all()
+    assert ((log["train/clip_fraction"] >= 0) & (log["train/clip_fraction"] <= 1)).all()
 
 
 def _record(root: Path) -> None:

@@ -10,7 +10,9 @@ folder written in a temporary sibling and renamed into place once complete:
 - ``policy_best.npz`` / ``policy_final.npz``: :class:`~morphcomp.control.portable.PortablePolicy`
   files (the actor as float64 arrays at the body's true sizes);
 - ``run.json`` (a :class:`RunResult` with this backend's name, :data:`BACKEND`), ``evals.csv``,
-  ``train_episodes.csv``, ``learning_curve.png``, ``body.json``.
+  ``train_episodes.csv``, ``learning_curve.png``, ``body.json``;
+- ``progress.csv``: one row per update, in the columns SB3 writes (policy-gradient, value and
+  entropy losses, approx-KL, clip fraction, explained variance, std, steps/s, episode means).
 
 Evaluations run the saved policy's own NumPy forward pass (``PortablePolicy.predict``) against the
 batched simulator, all lanes in one vmapped step, so ``morphcomp evaluate RUN_DIR`` (``FastEnv``,
@@ -302,9 +304,18 @@ def _train_lanes(
     learn_start = time.perf_counter()
     try:
         for done_updates in range(1, n_updates + 1):
-            states, stats, _ = update(states)
+            states, stats, log = update(states)
             timestep = done_updates * rollout
             _record_rollout(lanes, jax.device_get(stats), first_timestep=timestep - rollout, n_envs=n_envs)
+            _record_update(
+                lanes,
+                jax.device_get(log),
+                log_std=np.asarray(states.params.log_std),
+                config=trainer.config,
+                timestep=timestep,
+                iteration=done_updates,
+                steps_per_s=timestep / max(time.perf_counter() - learn_start - eval_time, 1e-9),
+            )
             bar.update(rollout * len(lanes))
             # As on the SB3 path: an evaluation is due at a rollout's start, and one is made at the end.
             if done_updates < n_updates and next_eval <= timestep:
@@ -337,6 +348,37 @@ def _train_lanes(
             lane.error = f"writing the run folder failed: {type(err).__name__}: {err}"
             results.append(_result(lane, **common))
     return results
+
+
+def _record_update(
+    lanes: list[_Lane],
+    log: Any,
+    *,
+    log_std: np.ndarray,
+    config: Any,
+    timestep: int,
+    iteration: int,
+    steps_per_s: float,
+) -> None:
+    """Adds one update's row to each healthy lane's training log, in SB3's ``progress.csv`` columns."""
+    for i, lane in enumerate(lanes):
+        if lane.error:
+            continue
+        recent = lane.record.episodes[-100:]  # SB3's ep_info_buffer holds the last 100 episodes
+        lane.record.progress.append(
+            {
+                "time/total_timesteps": timestep,
+                "time/iterations": iteration,
+                "time/fps": int(steps_per_s),
+                "rollout/ep_rew_mean": float(np.mean([e[1] for e in recent])) if recent else "",
+                "rollout/ep_len_mean": float(np.mean([e[2] for e in recent])) if recent else "",
+                "train/n_updates": iteration * config.n_epochs,
+                "train/learning_rate": config.learning_rate,
+                "train/clip_range": config.clip_range,
+                **{f"train/{name}": float(value[i]) for name, value in log._asdict().items()},
+                "train/std": float(np.exp(log_std[i, : lane.act_dim]).mean()),
+            }
+        )
 
 
 def _record_rollout(lanes: list[_Lane], stats: Any, *, first_timestep: int, n_envs: int) -> None:

@@ -7,6 +7,7 @@ a study validates its spec with it, and :mod:`morphcomp.control.ppo_jax` trains 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from morphcomp.control.presets import TrainConfig
 from morphcomp.errors import MorphcompError
@@ -31,7 +32,7 @@ class PPOConfig:
         max_grad_norm: global gradient-norm clip.
         rescale_actions: the policy acts in [-1, 1], mapped linearly onto EvoGym's [0.6, 1.6];
             else it acts in [0.6, 1.6] directly.
-        dtype: the networks' floating-point type, by its NumPy name (SB3 uses float32).
+        dtype: the networks' floating-point type, a NumPy dtype or its name (SB3 uses float32).
     """
 
     hidden: tuple[int, ...]
@@ -47,7 +48,7 @@ class PPOConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     rescale_actions: bool = True
-    dtype: str = "float32"
+    dtype: Any = "float32"
 
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "batch_size", "n_epochs"):

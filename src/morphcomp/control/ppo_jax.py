@@ -40,94 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from morphcomp.control.presets import TrainConfig
-from morphcomp.errors import MorphcompError
+from morphcomp.control.ppo_config import PPOConfig
 from morphcomp.sim import constants as c
 from morphcomp.sim.env import BatchedTask, EnvParams, EnvState
 
 _ADAM_EPS = 1e-5  # SB3's ActorCriticPolicy sets Adam's eps to 1e-5
 _LOG_2PI = math.log(2 * math.pi)
-
-
-@dataclass(frozen=True, kw_only=True)
-class PPOConfig:
-    """The hyperparameters of SB3's PPO that this implementation honours.
-
-    Args:
-        hidden: hidden sizes of the actor and of the critic.
-        n_envs: environments per lane (SB3's ``n_envs``).
-        n_steps: steps per environment per rollout.
-        batch_size: minibatch size; ``n_steps * n_envs`` must be a multiple of it.
-        n_epochs: passes over each rollout.
-        learning_rate: Adam's step size (constant).
-        gamma: discount.
-        gae_lambda: GAE's λ.
-        clip_range: PPO's ratio clip.
-        ent_coef: entropy coefficient.
-        vf_coef: value loss coefficient.
-        max_grad_norm: global gradient-norm clip.
-        rescale_actions: the policy acts in [-1, 1], mapped linearly onto EvoGym's [0.6, 1.6];
-            else it acts in [0.6, 1.6] directly.
-        dtype: the networks' floating-point type (SB3 uses float32).
-    """
-
-    hidden: tuple[int, ...]
-    n_envs: int = 1
-    n_steps: int = 128
-    batch_size: int = 32
-    n_epochs: int = 4
-    learning_rate: float = 2.5e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.1
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    rescale_actions: bool = True
-    dtype: Any = jnp.float32
-
-    def __post_init__(self) -> None:
-        for name in ("n_envs", "n_steps", "batch_size", "n_epochs"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise MorphcompError(f"{name} must be a positive integer, got {value!r}")
-        if self.rollout_size % self.batch_size:
-            raise MorphcompError(
-                f"n_steps * n_envs = {self.rollout_size} is not a multiple of batch_size "
-                f"{self.batch_size}: the fast backend needs whole minibatches; change batch_size"
-            )
-
-    @property
-    def rollout_size(self) -> int:
-        """Samples per rollout and lane."""
-        return self.n_steps * self.n_envs
-
-    @classmethod
-    def from_train_config(cls, config: TrainConfig, *, hidden: tuple[int, ...], n_envs: int = 1) -> PPOConfig:
-        """The fast backend's equivalent of a resolved ``ppo`` preset.
-
-        Raises:
-            MorphcompError: the preset is not PPO, or sets an SB3 option the fast backend lacks.
-        """
-        if config.algo != "ppo":
-            raise MorphcompError(f"the fast backend trains PPO only, got {config.algo!r}: use --algo ppo")
-        known = {
-            "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "gae_lambda",
-            "clip_range", "ent_coef", "vf_coef", "max_grad_norm",
-        }  # fmt: skip
-        unknown = sorted(set(config.hyperparameters) - known)
-        if unknown:
-            raise MorphcompError(
-                f"the fast backend does not implement PPO option(s) {', '.join(unknown)}; "
-                "drop them or use --backend evogym"
-            )
-        values = {key: config.hyperparameters[key] for key in known if key in config.hyperparameters}
-        for key in ("learning_rate", "clip_range"):
-            if not isinstance(values.get(key, 0.0), int | float):
-                raise MorphcompError(f"the fast backend needs a constant {key}, got {values[key]!r}")
-        return cls(
-            hidden=tuple(hidden), n_envs=n_envs, rescale_actions=config.settings.rescale_actions, **values
-        )
 
 
 class Layer(NamedTuple):
@@ -176,6 +94,17 @@ class RolloutStats(NamedTuple):
     overflow: jax.Array  # the JAX physics' contact slots or terrain window overflowed: not exact
 
 
+class UpdateLog(NamedTuple):
+    """What one update logs, as SB3 names it in ``progress.csv`` (``train/<field>``)."""
+
+    policy_gradient_loss: jax.Array
+    value_loss: jax.Array
+    entropy_loss: jax.Array
+    approx_kl: jax.Array
+    clip_fraction: jax.Array
+    explained_variance: jax.Array
+
+
 class Rollout(NamedTuple):
     """One rollout of a lane, time-major (n_steps, n_envs, ...), as SB3's RolloutBuffer holds it.
 
@@ -199,8 +128,8 @@ class LaneFunctions(NamedTuple):
     Attributes:
         init: ``init(lane, params, key) -> LaneState`` (envs reset, Adam state zero).
         rollout: ``rollout(lane, state) -> (state, Rollout, RolloutStats)``: ``n_steps`` env steps.
-        learn: ``learn(lane, params, opt_state, rollout, orders) -> (params, opt_state, losses)``.
-        update: rollout then learn: ``update(lane, state) -> (state, RolloutStats, losses)``.
+        learn: ``learn(lane, params, opt_state, rollout, orders) -> (params, opt_state, UpdateLog)``.
+        update: rollout then learn: ``update(lane, state) -> (state, RolloutStats, UpdateLog)``.
         evaluate: ``evaluate(lane, params, keys) -> returns``, one deterministic episode per key.
     """
 
@@ -298,7 +227,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
     optimiser = make_optimiser(config)
     n_envs, n_steps = config.n_envs, config.n_steps
     n_minibatches = config.rollout_size // config.batch_size
-    dtype = config.dtype
+    dtype = jnp.dtype(config.dtype)
 
     def env_step(lane: Lane, env: EnvState, action: jax.Array, key: jax.Array) -> tuple:
         """Steps every env of the lane; finished ones reset at once (SB3's VecEnv) and report the
@@ -362,13 +291,19 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
             advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
         mean = mlp(params.actor, obs)
         value = mlp(params.critic, obs)[:, 0]
-        ratio = jnp.exp(_log_prob(mean, params.log_std, action, act_mask) - old_log_prob)
+        log_ratio = _log_prob(mean, params.log_std, action, act_mask) - old_log_prob
+        ratio = jnp.exp(log_ratio)
         clipped = jnp.clip(ratio, 1 - config.clip_range, 1 + config.clip_range)
         policy_loss = -jnp.mean(jnp.minimum(advantage * ratio, advantage * clipped))
         value_loss = jnp.mean((returns - value) ** 2)
         entropy_loss = -_entropy(params.log_std, act_mask)
         loss = policy_loss + config.ent_coef * entropy_loss + config.vf_coef * value_loss
-        return loss, jnp.stack([policy_loss, value_loss, entropy_loss])
+        # SB3's diagnostics, for the training log only: no gradient flows through them.
+        approx_kl = jax.lax.stop_gradient(jnp.mean((ratio - 1) - log_ratio))
+        clip_fraction = jax.lax.stop_gradient(jnp.mean(jnp.abs(ratio - 1) > config.clip_range))
+        return loss, jnp.stack(
+            [policy_loss, value_loss, entropy_loss, approx_kl, clip_fraction.astype(dtype)]
+        )
 
     grad_fn = jax.grad(loss_fn, has_aux=True)
 
@@ -378,7 +313,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         return state, Rollout(*samples, last_value=last_value), stats
 
     def learn(lane: Lane, params: Params, opt_state: Any, data: Rollout, orders: jax.Array) -> tuple:
-        """SB3's ``PPO.train`` on one rollout: ``(params, opt_state, mean losses of the last epoch)``.
+        """SB3's ``PPO.train`` on one rollout: ``(params, opt_state, UpdateLog)``.
 
         ``orders`` (n_epochs, n_steps * n_envs) are the sample orders of the epochs, over samples
         flattened env-major as SB3's buffer does (``swap_and_flatten``); consecutive
@@ -402,16 +337,29 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
             return jax.lax.scan(minibatch, carry, order)
 
         (params, opt_state), losses = jax.lax.scan(epoch, (params, opt_state), orders)
-        return params, opt_state, losses[-1].mean(axis=0)
+        # As SB3 logs them: the means over every minibatch of every epoch (approx-KL: of the last
+        # epoch, as SB3 starts its list anew each epoch), and how much of the returns' variance
+        # the rollout's values explain (NaN for returns without variance).
+        policy_loss, value_loss, entropy_loss, _, clip_fraction = losses.mean(axis=(0, 1))
+        explained = 1 - jnp.var(returns - data.value) / jnp.var(returns)
+        log = UpdateLog(
+            policy_gradient_loss=policy_loss,
+            value_loss=value_loss,
+            entropy_loss=entropy_loss,
+            approx_kl=losses[-1, :, 3].mean(),
+            clip_fraction=clip_fraction,
+            explained_variance=jnp.where(jnp.var(returns) == 0, jnp.nan, explained),
+        )
+        return params, opt_state, log
 
-    def update(lane: Lane, state: LaneState) -> tuple[LaneState, RolloutStats, jax.Array]:
+    def update(lane: Lane, state: LaneState) -> tuple[LaneState, RolloutStats, UpdateLog]:
         state, data, stats = rollout(lane, state)
         key, learn_key = jax.random.split(state.key)
         orders = jax.vmap(lambda k: jax.random.permutation(k, config.rollout_size))(
             jax.random.split(learn_key, config.n_epochs)
         )
-        params, opt_state, losses = learn(lane, state.params, state.opt_state, data, orders)
-        return state._replace(params=params, opt_state=opt_state, key=key), stats, losses
+        params, opt_state, log = learn(lane, state.params, state.opt_state, data, orders)
+        return state._replace(params=params, opt_state=opt_state, key=key), stats, log
 
     def evaluate(lane: Lane, params: Params, keys: jax.Array) -> jax.Array:
         """Returns of deterministic full episodes (every reward, the last one included), in the
@@ -460,7 +408,7 @@ class Trainer:
     Attributes:
         lanes: the fixed per-lane inputs, stacked.
         init: ``init(params, keys) -> states``.
-        update: one rollout and update of every lane: ``update(states) -> (states, stats, losses)``.
+        update: one rollout and update of every lane: ``update(states) -> (states, stats, log)``.
         train: ``train(states, n_updates) -> states``: ``n_updates`` updates in one ``lax.scan``.
         evaluate: ``evaluate(params, keys) -> returns`` of shape (lanes, episodes).
     """
@@ -484,7 +432,7 @@ class Trainer:
                 obs_pad=obs_pad,
                 act_pad=act_pad,
                 hidden=self.config.hidden,
-                dtype=self.config.dtype,
+                dtype=jnp.dtype(self.config.dtype),
             )
             for seed, obs_dim, act_dim in zip(seeds, self.lanes.obs_dim, self.lanes.act_dim, strict=True)
         ]

@@ -117,6 +117,8 @@ class RunRecord:
     eval_time_s: float = 0.0
     unstable_count: int = 0
     eval_unstable_count: int = 0
+    progress: list[dict[str, Any]] = field(default_factory=list)
+    """The training log's rows, for a trainer that does not write ``progress.csv`` itself (SB3 does)."""
 
     def add_evaluation(self, point: EvalPoint) -> bool:
         """Records an evaluation; returns whether it is the best so far (its policy is then kept)."""
@@ -411,6 +413,9 @@ def write_run_outputs(work_dir: Path, result: RunResult, record: RunRecord) -> N
     )
     title = f"{result.task}  {result.algo}/{result.preset}  {result.controller}  body {result.body_text}"
     _learning_curve(work_dir / "learning_curve.png", record, title)
+    if record.progress:
+        header = list(record.progress[0])
+        _write_csv(work_dir / PROGRESS_CSV, header, [[row[key] for key in header] for row in record.progress])
     atomic_write_text(work_dir / "body.json", json.dumps(result.body) + "\n")
     atomic_write_text(work_dir / RUN_JSON, json.dumps(result.to_json(), indent=2) + "\n")
 
