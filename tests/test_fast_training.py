@@ -13,13 +13,17 @@ import pytest
 from morphcomp.body import Body
 from morphcomp.control import train
 from morphcomp.control.evaluation import evaluate_run
-from morphcomp.control.fast_training import FastRun, train_fast
+from morphcomp.control.fast_training import portable_policy, train_fast
 from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.ppo_jax import PPOConfig, make_train
+from morphcomp.control.run_folder import BatchRun
 from morphcomp.control.spec import env_dims, flops
 from morphcomp.errors import MorphcompError
-from morphcomp.study import SpecError, StudySpec, run_study, study_status
+from morphcomp.sim.env import BatchedTask
+from morphcomp.study import run_study, study_status
+from morphcomp.study_spec import SpecError, StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.study_workers import crash_batch_with_width_8
+from tests.study_workers import crash_for_width_8
 
 BODIES = ("333/343", "34", "40404/43434")
 # 4 rollouts of 128 steps; an interval that is not a multiple of them: evaluations at 256 and 512
@@ -29,9 +33,9 @@ BUDGET = {"timesteps": 512, "overrides": {"eval_interval": 200}}
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory) -> list:
     root = tmp_path_factory.mktemp("fast")
-    runs = [FastRun(body=Body.from_text(BODIES[0]), seed=s, out_dir=root / f"a{s}") for s in (0, 1)]
+    runs = [BatchRun(body=Body.from_text(BODIES[0]), seed=s, out_dir=root / f"a{s}") for s in (0, 1)]
     runs += [
-        FastRun(body=Body.from_text(text), seed=0, out_dir=root / f"b{i}")
+        BatchRun(body=Body.from_text(text), seed=0, out_dir=root / f"b{i}")
         for i, text in enumerate(BODIES[1:])
     ]
     return train_fast(runs=runs, task="Walker-v0", preset="sane", hidden=(8, 8), progress=False, **BUDGET)
@@ -51,6 +55,26 @@ def test_each_run_of_a_batch_writes_a_complete_run_folder(batch) -> None:
         assert run["flops"] == policy.flops == flops(run["obs_dim"], run["act_dim"], (8, 8))
         assert run["fitness"] == max(r for _, r in run["evals"])
         assert run["timesteps"] == 512 and run["sim_padding"]["points"] >= (run["obs_dim"] - 2) // 2
+
+
+def test_training_moves_every_layer_of_every_run_from_its_initial_weights(batch) -> None:
+    # Different seeds differ before any training, so the test below holds for untrained weights too;
+    # this one would not. Initial weights are drawn at a body's true sizes, whatever the padding.
+    bodies = [Body.from_text(text) for text in BODIES]
+    sim = BatchedTask.build("Walker-v0", [body.grid for body in bodies])
+    body_index = np.array([BODIES.index(result.body_text) for result in batch])
+    initial = make_train(PPOConfig(hidden=(8, 8)), sim, body_index).initial_params(
+        np.array([result.seed for result in batch])
+    )
+    for lane, result in enumerate(batch):
+        before = portable_policy(initial, lane, obs_dim=result.obs_dim, act_dim=result.act_dim, rescale=True)
+        after = PortablePolicy.load(Path(result.run_dir) / "policy_final.npz")
+        for old, new in zip(
+            (*before.kernels, *before.biases, before.log_std),
+            (*after.kernels, *after.biases, after.log_std),
+            strict=True,
+        ):
+            assert np.max(np.abs(new - old)) > 1e-3  # measured: 3e-3 to 1e-2
 
 
 def test_seeds_give_different_controllers_of_the_same_body(batch) -> None:
@@ -78,7 +102,7 @@ def test_the_evaluation_schedule_is_the_sb3_paths(batch, tmp_path) -> None:
 
 def test_bad_batches_are_refused_before_training(tmp_path) -> None:
     body = Body.from_text("34")
-    one = [FastRun(body=body, seed=0, out_dir=tmp_path / "x")]
+    one = [BatchRun(body=body, seed=0, out_dir=tmp_path / "x")]
     with pytest.raises(MorphcompError, match="PPO only"):
         train_fast(runs=one, task="Walker-v0", algo="sac", hidden=(8,), progress=False)
     with pytest.raises(MorphcompError, match="has no task"):
@@ -89,7 +113,7 @@ def test_bad_batches_are_refused_before_training(tmp_path) -> None:
     (tmp_path / "full" / "f").write_text("x")
     with pytest.raises(MorphcompError, match="not empty"):
         train_fast(
-            runs=[FastRun(body=body, seed=0, out_dir=tmp_path / "full")], task="Walker-v0", hidden=(8,)
+            runs=[BatchRun(body=body, seed=0, out_dir=tmp_path / "full")], task="Walker-v0", hidden=(8,)
         )
     assert not (tmp_path / "x").exists()
 
@@ -140,7 +164,7 @@ def _fast_spec(root: Path, max_attempts: int = 2, algo: str = "ppo") -> StudySpe
 
 def test_a_fast_study_trains_batches_and_a_dead_batch_fails_each_of_its_runs(tmp_path) -> None:
     spec = _fast_spec(tmp_path, max_attempts=2)
-    counts = run_study(spec, "", tmp_path / "study", progress=False, worker=crash_batch_with_width_8)
+    counts = run_study(spec, "", tmp_path / "study", progress=False, worker=crash_for_width_8)
     assert counts == {"pending": 0, "running": 0, "done": 4, "failed": 4}
     with sqlite3.connect(tmp_path / "study" / "study.sqlite") as conn:
         failed = conn.execute(

@@ -30,8 +30,6 @@ from morphcomp.control.ppo_jax import (
     make_lane_functions,
     make_optimiser,
     make_train,
-    mlp,
-    to_env_action,
 )
 from morphcomp.control.presets import resolve_config
 from morphcomp.errors import MorphcompError
@@ -142,7 +140,12 @@ def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
         done=jnp.asarray(done, jnp.float32),
         last_value=jnp.asarray(last_value),
     )
-    new, _, _ = jax.jit(functions.learn)(lane, params, optimiser.init(params), data, jnp.asarray(orders))
+    new, _, log = jax.jit(functions.learn)(lane, params, optimiser.init(params), data, jnp.asarray(orders))
+    # The training log holds what SB3's logger records for the same update (float32 sums).
+    for name, value in log._asdict().items():
+        np.testing.assert_allclose(
+            float(value), model.logger.name_to_value[f"train/{name}"], rtol=1e-4, atol=1e-6
+        )
     expected = _sb3_params(model)
     moved = max(
         float(jnp.max(jnp.abs(a - b)))
@@ -152,6 +155,19 @@ def test_learn_equals_sb3_ppo_train_on_the_same_rollout(n_envs: int) -> None:
     for ours, theirs in zip(jax.tree.leaves(new), jax.tree.leaves(expected), strict=True):
         # float32 as in SB3; torch's clip also adds 1e-6 to the norm, optax does not
         np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=0, atol=ATOL_FLOAT32)
+    if n_envs == 1:
+        return
+    # The comparison sees a wrong value-loss weight or a missing gradient clip, which Adam's scale
+    # invariance could hide (the critic is a network of its own): the clip engages here and couples
+    # them (gaps measured: 4e-4 and 6e-4; one case only, each costs a compilation).
+    for changed in (dataclasses.replace(config, vf_coef=1.0), dataclasses.replace(config, max_grad_norm=1e9)):
+        learn = jax.jit(make_lane_functions(changed, sim).learn)
+        other, _, _ = learn(lane, params, optimiser.init(params), data, jnp.asarray(orders))
+        gap = max(
+            float(jnp.max(jnp.abs(a - b)))
+            for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(expected), strict=True)
+        )
+        assert gap > 50 * ATOL_FLOAT32, changed
 
 
 def _one_update(texts: list[str], lane_body: int, seed: int) -> tuple:
@@ -187,6 +203,12 @@ def test_a_padded_lane_gives_the_same_update_as_the_body_alone() -> None:
     assert not np.any(state_padded.obs[0][:, obs_dim:])
 
 
+def _numpy_mlp(layers: tuple[Layer, ...], x: np.ndarray) -> np.ndarray:
+    for layer in layers[:-1]:
+        x = np.tanh(x @ np.asarray(layer.kernel) + np.asarray(layer.bias))
+    return x @ np.asarray(layers[-1].kernel) + np.asarray(layers[-1].bias)
+
+
 def test_episode_ends_reset_the_env_and_truncations_bootstrap_the_value() -> None:
     config = PPOConfig(hidden=(4,), n_envs=2, n_steps=8, batch_size=4, n_epochs=1, dtype=jnp.float64)
     sim = _sim([SMALL])
@@ -206,10 +228,10 @@ def test_episode_ends_reset_the_env_and_truncations_bootstrap_the_value() -> Non
     for t in range(config.n_steps):
         # (last bits differ: XLA compiles the step alone differently than inside the rollout's scan)
         np.testing.assert_allclose(rollout.obs[t], obs, rtol=0, atol=1e-12)
-        env, obs_after, reward, finished, info = jax.vmap(sim.step)(
-            env, to_env_action(config, rollout.action[t])
-        )
-        bootstrap = config.gamma * np.asarray(mlp(state.params.critic, obs_after))[:, 0]
+        # The oracle maps actions and evaluates the critic in NumPy, not with the module's helpers.
+        env_action = 0.6 + 0.5 * (np.clip(np.asarray(rollout.action[t]), -1.0, 1.0) + 1.0)
+        env, obs_after, reward, finished, info = jax.vmap(sim.step)(env, jnp.asarray(env_action))
+        bootstrap = config.gamma * _numpy_mlp(state.params.critic, np.asarray(obs_after))[:, 0]
         expected = np.asarray(reward) + np.where(np.asarray(info["truncated"]), bootstrap, 0.0)
         np.testing.assert_allclose(rollout.reward[t], expected, rtol=0, atol=1e-12)
         if t + 1 < config.n_steps:

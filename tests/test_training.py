@@ -17,7 +17,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from morphcomp.body import Body
 from morphcomp.control import RunResult, evaluate_run, flops, train
-from morphcomp.control.evaluation import load_policy, load_run
+from morphcomp.control.evaluation import load_policy
+from morphcomp.control.run_folder import load_run
 from morphcomp.control.spec import actor_network
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import EvoGymTaskWrapper
@@ -354,7 +355,8 @@ class SquareWave:
 
 
 def test_an_evaluation_episode_counts_the_last_steps_reward_and_the_instability() -> None:
-    from morphcomp.control.evaluation import build_env, run_episode
+    from morphcomp.control.episodes import run_episode
+    from morphcomp.control.evaluation import build_env
     from morphcomp.tasks import make_env
 
     # This body and controller make EvoGym's simulator go unstable at step 449 (see test_tasks.py).
