@@ -146,6 +146,7 @@ def test_a_new_store_appears_whole_and_a_killed_creation_leaves_no_study(tmp_pat
     study.mkdir()
     # What a driver killed while building the database leaves behind: the next driver starts over.
     (study / ".study.sqlite.new").write_bytes(b"half")
+    (study / ".study.sqlite.new-wal").write_bytes(b"half")
     (study / "runs").mkdir()
     with StudyStore(study, create=True) as store:
         assert store.counts() == {"pending": 0, "running": 0, "done": 0, "failed": 0}

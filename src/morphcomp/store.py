@@ -220,7 +220,9 @@ class StudyStore:
         others = sorted(
             p.name
             for p in self.study_dir.iterdir()
-            if p.name not in (LOCK_NAME, _NEW_DB_NAME)
+            # A killed creation's database (and its -wal/-shm) is ours: _create_database replaces it.
+            if p.name != LOCK_NAME
+            and not p.name.startswith(_NEW_DB_NAME)
             and not (p.name == "runs" and p.is_dir() and not any(p.iterdir()))
         )
         if others:
@@ -240,8 +242,7 @@ class StudyStore:
         if problems != ["ok"]:
             raise MorphcompError(
                 f"{self.db_path} is corrupt or not a database ({problems[0]}): restore it from a backup, "
-                f"or remove "
-                f"{self.study_dir} to start the study afresh"
+                f"or remove {self.study_dir} to start the study afresh"
             )
         missing = sorted(set(TABLES) - tables)
         if missing:
