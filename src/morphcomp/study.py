@@ -135,14 +135,16 @@ def batch_runs(backend: TrainingBackend, tasks: list[RunTask], planned: list[Run
             run_key=task.run_key, task=task.task, controller=controller_name(task.hidden)
         )
 
+    planned_grids: dict[tuple[str, ...], list[np.ndarray]] = {}
+    for task in planned:
+        planned_grids.setdefault(key(task), []).append(np.asarray(task.grid))
     groups: dict[tuple[str, ...], list[RunTask]] = {}
     for task in tasks:
         groups.setdefault(key(task), []).append(task)
     batches = []
     for group_key, runs in groups.items():
-        grids = [np.asarray(t.grid) for t in planned if key(t) == group_key]
         first = runs[0]
-        if len(runs) == 1 and not backend.batched:
+        if not backend.batched:  # a batch of one run is known by the run's own key
             batch_key = first.run_key
         else:
             digest = hashlib.sha256("\n".join(r.run_key for r in runs).encode()).hexdigest()[:12]
@@ -154,7 +156,7 @@ def batch_runs(backend: TrainingBackend, tasks: list[RunTask], planned: list[Run
                 run_key=batch_key,
                 backend=backend.name,
                 runs=tuple(runs),
-                padding=backend.padding(first.task, grids),
+                padding=backend.padding(first.task, planned_grids[group_key]),
             )
         )
     return batches

@@ -386,13 +386,13 @@ def _check_training_fields(spec: StudySpec) -> None:
         except MorphcompError as err:
             raise SpecError(f'field "tasks": {err}') from None
     try:
-        resolve_config(spec.algo, spec.preset, timesteps=spec.timesteps, overrides=spec.overrides)
+        config = resolve_config(spec.algo, spec.preset, timesteps=spec.timesteps, overrides=spec.overrides)
     except MorphcompError as err:
         raise SpecError(f"training options: {err}") from None
     if spec.backend not in BACKENDS:
         raise SpecError(f'field "backend" must be one of {list(BACKENDS)}, got {spec.backend!r}')
     try:
-        get_backend(spec.backend).check_spec(spec)
+        get_backend(spec.backend).check_spec(spec, config)
     except MorphcompError as err:
         raise SpecError(str(err)) from None
 

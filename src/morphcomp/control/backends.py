@@ -13,8 +13,9 @@ one) is one more entry of :data:`BACKENDS`.
   whose lanes are every body and seed, one batch at a time (it uses every core); policies
   ``policy_*.npz``.
 
-Heavy packages (torch, EvoGym, JAX) are imported inside the entries' functions, so that the study
-driver imports none of them.
+The trainers import EvoGym and JAX only when they train, so the study driver imports neither
+(validating a spec does import Stable-Baselines3, and with it torch, to check hyperparameter names
+against SB3's constructors).
 """
 
 from __future__ import annotations
@@ -91,27 +92,27 @@ class TrainingBackend:
     Args:
         name: the name specs, run.json and ``--backend`` use.
         summary: one line for ``--help``.
-        policy_files: the run folder's policy file of ``best`` and ``final``.
         batched: runs of one task and architecture train together as one batch (else one run
             per batch).
         local_workers: batches run at once by the local executor when the spec does not say;
             None is one per core.
         train_batch: trains a :class:`BatchRequest`; returns one result per run, in order.
-        check_spec: raises MorphcompError where a study spec asks what the backend cannot do.
+        check_spec: ``check_spec(spec, config)`` raises MorphcompError where a study spec (with its
+            resolved training config) asks what the backend cannot do.
         padding: the simulator's array sizes for a batch of one task's bodies (grids), so that a
             batch retrained after an interruption computes the same; None where not needed.
         make_env: the environment a policy acts in (``task, body, seed, render_mode,
             sim_padding``), for evaluations in this backend's simulator.
-        load_policy: reads a run folder's ``best`` or ``final`` policy (``run_dir, run, which``).
+        load_policy: reads a run folder's ``best`` or ``final`` policy (``run_dir, run, which``),
+            in the backend's policy format.
     """
 
     name: str
     summary: str
-    policy_files: Mapping[str, str]
     batched: bool
     local_workers: int | None
     train_batch: Callable[[BatchRequest], list[RunResult]]
-    check_spec: Callable[[Any], None]
+    check_spec: Callable[[Any, TrainConfig], None]
     padding: Callable[[str, list[np.ndarray]], dict[str, int] | None]
     make_env: Callable[..., gym.Env]
     load_policy: Callable[[Path, dict[str, Any], str], Any]
@@ -155,7 +156,7 @@ def _load_sb3_run_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
     )
 
 
-def _no_spec_checks(spec: Any) -> None:
+def _no_spec_checks(spec: Any, config: TrainConfig) -> None:
     """The EvoGym backend runs whatever the spec's own validation accepts."""
 
 
@@ -175,9 +176,8 @@ def _train_fast(request: BatchRequest) -> list[RunResult]:
     )
 
 
-def _check_fast_spec(spec: Any) -> None:
+def _check_fast_spec(spec: Any, config: TrainConfig) -> None:
     from morphcomp.control.ppo_config import PPOConfig
-    from morphcomp.control.presets import resolve_config
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
 
     missing = [task for task in spec.tasks if task not in FAST_TASKS]
@@ -186,9 +186,6 @@ def _check_fast_spec(spec: Any) -> None:
             f'field "tasks": the fast backend has no {", ".join(missing)} (it has {", ".join(FAST_TASKS)}); '
             'use backend = "evogym"'
         )
-    config: TrainConfig = resolve_config(
-        spec.algo, spec.preset, timesteps=spec.timesteps, overrides=spec.overrides
-    )
     try:
         for hidden in spec.controllers:
             PPOConfig.from_train_config(config, hidden=hidden)
@@ -251,7 +248,6 @@ BACKENDS: dict[str, TrainingBackend] = {
         TrainingBackend(
             name=EVOGYM,
             summary="Stable-Baselines3 on real EvoGym, one run per process",
-            policy_files=SB3_POLICY_FILES,
             batched=False,
             local_workers=None,
             train_batch=_train_evogym,
@@ -263,7 +259,6 @@ BACKENDS: dict[str, TrainingBackend] = {
         TrainingBackend(
             name=fast_training.BACKEND,
             summary="batched JAX PPO on morphcomp.sim, every body and seed of a task at once",
-            policy_files=PORTABLE_POLICY_FILES,
             batched=True,
             local_workers=1,  # a batch already uses every core: the kernel steps its robots in parallel
             train_batch=_train_fast,

@@ -27,7 +27,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,6 +52,9 @@ from morphcomp.control.run_folder import (
 )
 from morphcomp.control.spec import ControllerSpec, flops
 from morphcomp.errors import MorphcompError
+
+if TYPE_CHECKING:
+    from morphcomp.control.ppo_config import PPOConfig
 
 BACKEND = "fast"
 """This module's name in :mod:`morphcomp.control.backends` and in the run.json files it writes."""
@@ -355,7 +358,7 @@ def _record_update(
     log: Any,
     *,
     log_std: np.ndarray,
-    config: Any,
+    config: PPOConfig,
     timestep: int,
     iteration: int,
     steps_per_s: float,
