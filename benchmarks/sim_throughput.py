@@ -1,14 +1,14 @@
-"""Env-steps/s of EvoGym (one process per core) and of morphcomp.sim on both backends, Walker-v0.
+"""Env-steps/s of EvoGym (one process per core) and of morphcomp.sim on both backends, per task.
 
 Run: .venv/bin/python benchmarks/sim_throughput.py [--sizes 1 64 512 4096] [--steps 5]
-     [--backends numba jax]
+     [--backends numba jax] [--tasks Walker-v0 BidirectionalWalker-v0 ObstacleTraverser-v1]
 
 All sides step random valid 5x5 bodies with random actions in float64. EvoGym runs one process per
 CPU core, each stepping its own env; morphcomp.sim steps B bodies x E envs in one jitted, vmapped
 ``BatchedTask.step`` call (B = min(size, 64) distinct bodies), with the physics either in JAX
 (``backend="jax"``) or in the compiled Numba kernel called through ``jax.pure_callback``
 (``backend="numba"``). Compilation and warm-up steps are excluded. The last column is the ratio to
-EvoGym's all-core throughput measured in the same run.
+EvoGym's all-core throughput on the same task, measured in the same run just before.
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ def _bodies(count: int, seed: int) -> list[np.ndarray]:
     return out
 
 
-def _evogym_worker(args: tuple[int, int]) -> tuple[int, float]:
-    seed, steps = args
+def _evogym_worker(args: tuple[str, int, int]) -> tuple[int, float]:
+    task, seed, steps = args
     import evogym.envs  # noqa: F401
     import gymnasium as gym
 
@@ -45,7 +45,7 @@ def _evogym_worker(args: tuple[int, int]) -> tuple[int, float]:
     done_steps = 0
     start = time.perf_counter()
     for grid in grids:
-        env = gym.make("Walker-v0", body=grid.astype(float))
+        env = gym.make(task, body=grid.astype(float))
         env.reset()
         for _ in range(steps // len(grids)):
             _, _, terminated, truncated, _ = env.step(rng.uniform(0.6, 1.6, env.action_space.shape))
@@ -56,15 +56,15 @@ def _evogym_worker(args: tuple[int, int]) -> tuple[int, float]:
     return done_steps, time.perf_counter() - start
 
 
-def evogym_throughput(processes: int, steps: int) -> float:
+def evogym_throughput(task: str, processes: int, steps: int) -> float:
     """All-process env-steps/s: total steps over the slowest process's wall time."""
     ctx = mp.get_context("spawn")
     with ctx.Pool(processes) as pool:
-        results = pool.map(_evogym_worker, [(i, steps) for i in range(processes)])
+        results = pool.map(_evogym_worker, [(task, i, steps) for i in range(processes)])
     return sum(n for n, _ in results) / max(t for _, t in results)
 
 
-def sim_throughput(size: int, steps: int, backend: str) -> tuple[float, float]:
+def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[float, float]:
     """(env-steps/s, compile seconds) of morphcomp.sim on ``backend`` at B*E = size."""
     import jax
     import jax.numpy as jnp
@@ -73,7 +73,7 @@ def sim_throughput(size: int, steps: int, backend: str) -> tuple[float, float]:
 
     n_bodies = min(size, 64)
     n_envs = size // n_bodies
-    sim = BatchedTask.build("Walker-v0", _bodies(n_bodies, 123), backend=backend)
+    sim = BatchedTask.build(task, _bodies(n_bodies, 123), backend=backend)
     params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)
     keys = jax.random.split(jax.random.key(0), size)
     state, _ = jax.jit(jax.vmap(sim.reset))(keys, params)
@@ -100,6 +100,7 @@ def main() -> None:
     )
     parser.add_argument("--evogym-steps", type=int, default=800, help="env steps per EvoGym process")
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="EvoGym processes")
+    parser.add_argument("--tasks", nargs="+", default=["Walker-v0"], help="EvoGym ids (default Walker-v0)")
     args = parser.parse_args()
 
     from morphcomp.sim import batched
@@ -110,15 +111,18 @@ def main() -> None:
     print(
         f"machine: {os.cpu_count()} CPU cores, JAX {jax.__version__} on {jax.devices()[0].platform}, float64"
     )
-    one = evogym_throughput(1, args.evogym_steps)
-    base = evogym_throughput(args.processes, args.evogym_steps)
-    print(f"EvoGym Walker-v0, 1 process:            {one:10.0f} env-steps/s")
-    print(f"EvoGym Walker-v0, {args.processes} processes (baseline): {base:10.0f} env-steps/s")
-    print(f"{'backend':>8} {'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
-    for backend in args.backends:
-        for size in args.sizes:
-            rate, compile_s = sim_throughput(size, args.steps, backend)
-            print(f"{backend:>8} {size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True)
+    for task in args.tasks:
+        one = evogym_throughput(task, 1, args.evogym_steps)
+        base = evogym_throughput(task, args.processes, args.evogym_steps)
+        print(f"\nEvoGym {task}, 1 process:            {one:10.0f} env-steps/s")
+        print(f"EvoGym {task}, {args.processes} processes (baseline): {base:10.0f} env-steps/s")
+        print(f"{'backend':>8} {'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
+        for backend in args.backends:
+            for size in args.sizes:
+                rate, compile_s = sim_throughput(task, size, args.steps, backend)
+                print(
+                    f"{backend:>8} {size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True
+                )
 
 
 if __name__ == "__main__":

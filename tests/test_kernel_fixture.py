@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tests.sim_helpers import GAIT_BODIES, TASK_IDS, action_sequence, grid_of, random_bodies
 
@@ -95,3 +97,35 @@ def _record(path: Path) -> None:
 
 if __name__ == "__main__":
     _record(Path(sys.argv[1]) if len(sys.argv) > 1 else FIXTURE)
+
+
+def _kernel_run(task: str, skin: float, steps: int = 30) -> tuple[np.ndarray, ...]:
+    """``steps`` kernel env steps of ``BODIES`` under the seeded random actions, at neighbour-list ``skin``."""
+    from morphcomp.sim import batched as bt
+    from morphcomp.sim import kernel_numba as kn
+    from morphcomp.sim.padding import padding_for
+    from morphcomp.sim.tasks import task_world
+
+    bt.enable_x64()
+    worlds = [task_world(task, g) for g in BODIES]
+    pad = padding_for(worlds)
+    stacked = bt.stack([bt.body_params(w, pad) for w in worlds])
+    body = {name: np.asarray(getattr(stacked, name)) for name, _ in kn._BODY_FIELDS}
+    terrain = kn.host_terrain(bt.terrain_params(worlds[0]))
+    pos = np.asarray(stacked.pos0)
+    vel, vel_true = np.zeros_like(pos), np.zeros_like(pos)
+    actions = np.random.default_rng(ACTION_SEED).uniform(0.6, 1.6, (steps, len(BODIES), pad.actuators))
+    for t in range(steps):
+        pos, vel, vel_true, _ = kn.env_step(body, terrain, pos, vel, vel_true, actions[t], skin=skin)
+    return pos, vel, vel_true
+
+
+@settings(max_examples=8, deadline=None)
+@given(skin=st.floats(min_value=1e-7, max_value=0.5), task=st.sampled_from(TASK_IDS))
+def test_the_neighbour_lists_are_exact_at_any_skin(skin: float, task: str) -> None:
+    # A skin too small rebuilds every substep (the full search); a large one lists far pairs. Either
+    # way the lists hold every overlapping pair in the full search's order, so the bits agree.
+    from morphcomp.sim.kernel_numba import DEFAULT_SKIN
+
+    for ours, reference in zip(_kernel_run(task, skin), _kernel_run(task, DEFAULT_SKIN), strict=True):
+        assert np.array_equal(ours, reference)

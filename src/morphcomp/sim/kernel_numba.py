@@ -10,16 +10,24 @@ touch, with no fixed contact slots and so no overflow:
   columns its box spans (plus one either side, for rounding), tested box against box; each
   overlapping pair is resolved both ways round (weight 1).
 
+Those candidates come from Verlet neighbour lists with a skin, as in molecular dynamics: the voxel
+pairs whose boxes lie within the skin of each other are listed once, and the list is rebuilt only
+after some point has moved half the skin, so most substeps test a few dozen listed pairs instead of
+every pair. The lists keep the full search's pair order and are exact (no pair it would find
+overlapping is missing), so the contact sums, and the instability count taken from the same list,
+are bit for bit those of the full search (``tests/test_kernel_fixture.py``).
+
 Contact forces are summed in a fixed order: self pairs (main voxel slot, then reference slot),
 then robot-in-terrain pairs, then terrain-in-robot pairs (robot slot, then column, then the
 column's voxels), each contact adding to its point and then to the two ends of its edge. Spring
 and strain-limit sums follow the reference's order (all ``a`` ends in spring order, then all
 ``b`` ends), so that part is bit-identical to it.
 
-:func:`env_step` runs one env step (30 substeps) for N independent robots in parallel
-(``prange`` over robots); :func:`env_step_callback` calls it from JAX through
-``jax.pure_callback``, so :class:`morphcomp.sim.env.BatchedTask` keeps its pure, jittable,
-vmappable API on this backend. The JAX path (:mod:`morphcomp.sim.batched`) stays the one for GPUs.
+:func:`env_step` runs one env step (30 substeps) for N independent robots in parallel (``prange``
+over contiguous chunks of robots, each of which allocates its scratch and copies the terrain into
+its tables once); :func:`env_step_callback` calls it from JAX through ``jax.pure_callback``, so
+:class:`morphcomp.sim.env.BatchedTask` keeps its pure, jittable, vmappable API on this backend. The
+JAX path (:mod:`morphcomp.sim.batched`) stays the one for GPUs.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import math
 
 import jax
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
@@ -60,6 +68,11 @@ _CORNER_SIDES = bt._CORNER_SIDES.astype(np.int64)
 # corner box up to rounding (~1e-16 m at these coordinates); the pre-filter widens the box by far
 # more than that, so it never drops a pair EvoGym would resolve.
 _BOX_MARGIN = 1e-9
+# Verlet skin of the contact neighbour lists (metres): pairs of voxel boxes within it are listed, and
+# the lists are rebuilt once some point has moved half of it. See docs/simulator.md for the sweep.
+DEFAULT_SKIN = 0.01
+# Chunks of robots per thread: each allocates its scratch once; more than one evens out the load.
+_CHUNKS_PER_THREAD = 4
 
 
 @njit(cache=True)
@@ -178,15 +191,20 @@ def _apart(ilo_x, ilo_y, ihi_x, ihi_y, jlo_x, jlo_y, jhi_x, jhi_y):
     return ilo_x > jhi_x or ilo_y > jhi_y or ihi_x < jlo_x or ihi_y < jlo_y
 
 
-@njit(cache=True)
-def _collisions(n_p, n_v, vox_surface, pts, vel, forces, glo, ghi, ga, gb, gsurf, gvp, gve, columns,
-                first_column, corner_sides):  # fmt: skip
-    """Contact forces on the robot (into ``forces``, zeroed here); sets the robot slots' boxes in (glo, ghi).
+@njit(cache=True, inline="always")
+def _column_slots(lo_x, hi_x, first_column, n_cols, per_column):
+    """First and last slot of the terrain column table in the world columns a box spans, one more
+    either side for rounding; (0, -1) when the box is not finite."""
+    if not (math.isfinite(lo_x) and math.isfinite(hi_x)):
+        return 0, -1
+    lo_col = max(math.floor(lo_x / _CELL) - 1 - first_column, 0.0)
+    hi_col = min(math.floor(hi_x / _CELL) + 1 - first_column, n_cols - 1.0)
+    return int(lo_col) * per_column, int(hi_col) * per_column + per_column - 1
 
-    Helpers taking arrays are kept out of the pair loops on purpose: each such call costs Numba
-    reference-count updates (about 30 ns), more than the box tests themselves.
-    """
-    forces[:] = 0.0
+
+@njit(cache=True)
+def _voxel_boxes(n_v, vox_surface, pts, gvp, glo, ghi):
+    """Axis-aligned boxes of the robot's surface voxels into the first n_v rows of (glo, ghi)."""
     for v in range(n_v):
         if vox_surface[v]:
             for k in range(2):
@@ -197,76 +215,145 @@ def _collisions(n_p, n_v, vox_surface, pts, vel, forces, glo, ghi, ga, gb, gsurf
                     lo_k = min(lo_k, x)
                     hi_k = max(hi_k, x)
                 glo[v, k], ghi[v, k] = lo_k, hi_k
-    n_cols = columns.shape[0]
-    for stage in range(
-        3
-    ):  # robot with itself; robot points in terrain voxels; terrain points in robot voxels
-        for i in range(n_v):
-            if not vox_surface[i]:
-                continue
-            if stage == 0:
-                first, last = 0, n_v - 1
-            else:
-                if not (math.isfinite(glo[i, 0]) and math.isfinite(ghi[i, 0])):
-                    continue
-                # The terrain columns this box spans, one more either side for rounding.
-                lo_col = max(math.floor(glo[i, 0] / _CELL) - 1 - first_column, 0.0)
-                hi_col = min(math.floor(ghi[i, 0] / _CELL) + 1 - first_column, n_cols - 1.0)
-                first, last = (
-                    int(lo_col) * columns.shape[1],
-                    int(hi_col) * columns.shape[1] + columns.shape[1] - 1,
-                )
-            for slot in range(first, last + 1):
-                if stage == 0:
-                    j = slot
-                    if j == i or not vox_surface[j]:
-                        continue
-                else:
-                    j = columns[slot // columns.shape[1], slot % columns.shape[1]]
-                    if j < 0:
-                        continue
-                    j += n_v
-                if _apart(
-                    glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0], ghi[j, 1]
-                ):
-                    continue
-                main, ref = (j, i) if stage == 2 else (i, j)
-                # Cheap, conservative filter: some corner of main not shared with ref lies in ref's box
-                # widened by _BOX_MARGIN (EvoGym's cross-product test can only err by rounding).
-                candidate = False
-                for k in range(4):
-                    p = gvp[main, k]
-                    if p in (gvp[ref, 0], gvp[ref, 1], gvp[ref, 2], gvp[ref, 3]):
-                        continue
-                    if (
-                        glo[ref, 0] - _BOX_MARGIN <= pts[p, 0] <= ghi[ref, 0] + _BOX_MARGIN
-                        and glo[ref, 1] - _BOX_MARGIN <= pts[p, 1] <= ghi[ref, 1] + _BOX_MARGIN
-                    ):
-                        candidate = True
-                        break
-                if candidate:
-                    weight = 2.0 if stage == 0 else 1.0
-                    _resolve(main, ref, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, corner_sides)
 
 
 @njit(cache=True)
-def _unstable(glo, ghi, n_v, vox_surface, vox_xy):
-    """``is_any_robot_self_colliding``: overlapping non-neighbour surface pairs outnumber surface voxels."""
-    count = 0
-    n_surface = 0
+def _needs_rebuild(x, built_at, half_skin):
+    """True when some point moved more than half the skin since the neighbour lists were built
+    (or is not finite: a NaN displacement compares false, so it rebuilds)."""
+    limit = half_skin * half_skin
+    for p in range(x.shape[0]):
+        dx, dy = x[p, 0] - built_at[p, 0], x[p, 1] - built_at[p, 1]
+        if not (dx * dx + dy * dy <= limit):
+            return True
+    return False
+
+
+@njit(cache=True)
+def _build_neighbours(n_v, vox_surface, vox_xy, gvp, glo, ghi, columns, first_column, skin, self_pairs,
+                      self_far, terrain_start, terrain_slots):  # fmt: skip
+    """Verlet lists of the voxel pairs whose boxes lie within ``skin`` of each other, in the order the
+    full search visits them; returns the number of self pairs.
+
+    While no point has moved more than half the skin, no box edge has moved more than that, so a pair
+    further apart than the skin now cannot overlap: the lists hold every pair the full search would
+    find overlapping, and visiting them in order sums the contacts exactly as it would.
+
+    ``self_pairs`` (ordered pairs of distinct surface voxels, i major, and the bit mask of i's corners
+    that are not corners of j: the only ones that can be in contact with j, fixed by the topology)
+    with ``self_far`` (the pair counts towards EvoGym's instability rule: not lattice neighbours);
+    ``terrain_slots[
+    terrain_start[i]:terrain_start[i + 1]]`` the terrain column-table slots near robot voxel i,
+    ascending.
+    """
+    n_self = 0
     for i in range(n_v):
         if not vox_surface[i]:
             continue
-        n_surface += 1
         for j in range(n_v):
-            if not vox_surface[j]:
+            if j == i or not vox_surface[j]:
                 continue
-            if _apart(glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0], ghi[j, 1]):
+            if _apart(glo[i, 0] - skin, glo[i, 1] - skin, ghi[i, 0] + skin, ghi[i, 1] + skin, glo[j, 0],
+                      glo[j, 1], ghi[j, 0], ghi[j, 1]):  # fmt: skip
                 continue
-            if abs(vox_xy[i, 0] - vox_xy[j, 0]) < 1.001 and abs(vox_xy[i, 1] - vox_xy[j, 1]) < 1.001:
+            own_corners = 0
+            for k in range(4):
+                if gvp[i, k] not in (gvp[j, 0], gvp[j, 1], gvp[j, 2], gvp[j, 3]):
+                    own_corners |= 1 << k
+            self_pairs[n_self, 0], self_pairs[n_self, 1], self_pairs[n_self, 2] = i, j, own_corners
+            self_far[n_self] = not (
+                abs(vox_xy[i, 0] - vox_xy[j, 0]) < 1.001 and abs(vox_xy[i, 1] - vox_xy[j, 1]) < 1.001
+            )
+            n_self += 1
+    n_cols, per_column = columns.shape
+    count = 0
+    for i in range(n_v):
+        terrain_start[i] = count
+        if not vox_surface[i]:
+            continue
+        first, last = _column_slots(glo[i, 0] - skin, ghi[i, 0] + skin, first_column, n_cols, per_column)
+        for slot in range(first, last + 1):
+            j = columns[slot // per_column, slot % per_column]
+            if j < 0:
                 continue
+            j += n_v
+            if _apart(glo[i, 0] - skin, glo[i, 1] - skin, ghi[i, 0] + skin, ghi[i, 1] + skin, glo[j, 0],
+                      glo[j, 1], ghi[j, 0], ghi[j, 1]):  # fmt: skip
+                continue
+            terrain_slots[count] = slot
             count += 1
-    return count > n_surface
+    terrain_start[n_v] = count
+    return n_self
+
+
+@njit(cache=True)
+def _contact_pairs(n_v, vox_surface, glo, ghi, columns, first_column, n_self, self_pairs, self_far,
+                   terrain_start, terrain_slots, pairs):  # fmt: skip
+    """The listed voxel pairs whose boxes overlap now, as (main, reference, weight code) rows of
+    ``pairs`` in the full search's order, with the mask of main's corners not shared with the
+    reference: robot with itself (weight 2, as EvoGym visits each pair in
+    both orders), robot points in terrain voxels, terrain points in robot voxels (weight 1 each).
+
+    Returns (number of pairs, number of overlapping non-neighbour self pairs).
+    """
+    n = 0
+    far = 0
+    for q in range(n_self):
+        i, j = self_pairs[q, 0], self_pairs[q, 1]
+        if _apart(glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0], ghi[j, 1]):
+            continue
+        far += self_far[q]
+        pairs[n, 0], pairs[n, 1], pairs[n, 2], pairs[n, 3] = i, j, 2, self_pairs[q, 2]
+        n += 1
+    n_cols, per_column = columns.shape
+    for stage in range(1, 3):
+        for i in range(n_v):
+            if not vox_surface[i]:
+                continue
+            # The listed slots are a superset of the columns the box spans now; keep only those.
+            first, last = _column_slots(glo[i, 0], ghi[i, 0], first_column, n_cols, per_column)
+            for q in range(terrain_start[i], terrain_start[i + 1]):
+                slot = terrain_slots[q]
+                if slot < first or slot > last:
+                    continue
+                j = columns[slot // per_column, slot % per_column] + n_v
+                if _apart(glo[i, 0], glo[i, 1], ghi[i, 0], ghi[i, 1], glo[j, 0], glo[j, 1], ghi[j, 0],
+                          ghi[j, 1]):  # fmt: skip
+                    continue
+                # A robot voxel and a terrain voxel share no corner.
+                pairs[n, 0], pairs[n, 1], pairs[n, 2], pairs[n, 3] = (
+                    (j, i, 1, 15) if stage == 2 else (i, j, 1, 15)
+                )
+                n += 1
+    return n, far
+
+
+@njit(cache=True)
+def _collisions(n_p, n_pairs, pairs, pts, vel, forces, glo, ghi, ga, gb, gsurf, gvp, gve, corner_sides):
+    """Contact forces on the robot (into ``forces``, zeroed here) from the overlapping voxel pairs.
+
+    Helpers taking arrays are kept out of the pair loop on purpose: each such call costs Numba
+    reference-count updates (about 30 ns), more than the filter itself.
+    """
+    forces[:] = 0.0
+    for q in range(n_pairs):
+        main, ref = pairs[q, 0], pairs[q, 1]
+        # Cheap, conservative filter: some corner of main not shared with ref lies in ref's box
+        # widened by _BOX_MARGIN (EvoGym's cross-product test can only err by rounding).
+        candidate = False
+        for k in range(4):
+            if not (pairs[q, 3] >> k) & 1:
+                continue
+            p = gvp[main, k]
+            if (
+                glo[ref, 0] - _BOX_MARGIN <= pts[p, 0] <= ghi[ref, 0] + _BOX_MARGIN
+                and glo[ref, 1] - _BOX_MARGIN <= pts[p, 1] <= ghi[ref, 1] + _BOX_MARGIN
+            ):
+                candidate = True
+                break
+        if candidate:
+            _resolve(main, ref, float(pairs[q, 2]), n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve,
+                     corner_sides)  # fmt: skip
 
 
 @njit(cache=True)
@@ -303,8 +390,9 @@ def _slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, 
         below = pos[p, 1] < 0
         normal = (pos[p, 1] if below else 0.0) * (-_K_GROUND)
         fy = fy + normal
-        slide = math.tanh(vel[p, 0] * normal * _DYN_FRICTION)
-        fx = fx + (-10 * _DYN_FRICTION) * (normal * (slide if below else 0.0))
+        # Only points below the ground feel friction; tanh is the dearest call here, so skip it above.
+        slide = math.tanh(vel[p, 0] * normal * _DYN_FRICTION) if below else 0.0
+        fx = fx + (-10 * _DYN_FRICTION) * (normal * slide)
         kx[p, 0], kx[p, 1] = vel[p, 0] * _DT, vel[p, 1] * _DT
         kv[p, 0], kv[p, 1] = fx / _MASS * _DT, fy / _MASS * _DT
 
@@ -356,13 +444,23 @@ def _strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, f
 @njit(cache=True)
 def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
                   drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
-                  wave_mask, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
-                  t_hi, columns, first_column, corner_sides, out_pos, out_vel, out_vel_true):  # fmt: skip
-    """One env step of one robot into the out arrays; returns EvoGym's instability flag."""
+                  wave_mask, columns, first_column, corner_sides, skin, pts, vel_all, ga, gb, gsurf, gvp,
+                  gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars, self_pairs, self_far,
+                  terrain_start, terrain_slots, pairs, out_pos, out_vel, out_vel_true):  # fmt: skip
+    """One env step of one robot into the out arrays; returns EvoGym's instability flag.
+
+    Everything else it writes is scratch that the caller allocated once for many robots: the robot's
+    rows of the global tables (the caller fills the terrain's rows once), and per-point, per-spring and
+    neighbour-list work arrays. The robot's positions and true velocities live in their rows of the
+    global tables (``pts``, ``vel_all``), where the collision search reads them.
+    """
     n_p = pos.shape[0]
     n_m = edge_a.shape[0]
     n_v = vox_points.shape[0]
-    goal = np.empty(n_m)
+    x, v_true = pts[:n_p], vel_all[:n_p]
+    v, x0, xs, vs, contact, built_at = point_work[0], point_work[1], point_work[2], point_work[3], \
+        point_work[4], point_work[5]  # fmt: skip
+    goal, rest = spring_scalars[0], spring_scalars[1]
     for e in range(n_m):
         total = 0.0
         for j in range(drive.shape[1]):
@@ -372,43 +470,32 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
             goal[e] = total * (edge_length[e] / drive_count[e])
         else:
             goal[e] = edge_length[e]
-    x = pos.copy()
-    v = vel.copy()
-    x0 = np.empty_like(x)
-    xs = np.empty_like(x)
-    vs = np.empty_like(x)
-    contact = np.empty_like(x)
-    kx = np.empty((4, n_p, 2))
-    kv = np.empty((4, n_p, 2))
-    spring = np.zeros((n_m, 2))
-    rest = np.empty(n_m)
-    # Global tables for the collision search: robot then terrain, with terrain indices shifted.
-    n_t, m_t, v_t = tpos.shape[0], t_edge_a.shape[0], t_vox_points.shape[0]
-    pts = np.empty((n_p + n_t, 2))
-    pts[n_p:] = tpos
-    vel_all = np.zeros((n_p + n_t, 2))
-    vel_all[:n_p] = vel_true
-    ga = np.empty(n_m + m_t, np.int64)
-    gb = np.empty(n_m + m_t, np.int64)
-    gsurf = np.empty(n_m + m_t, np.bool_)
+    x[:] = pos
+    v[:] = vel
+    v_true[:] = vel_true
     ga[:n_m], gb[:n_m], gsurf[:n_m] = edge_a, edge_b, edge_surface
-    ga[n_m:], gb[n_m:], gsurf[n_m:] = t_edge_a + n_p, t_edge_b + n_p, t_edge_surface
-    gvp = np.empty((n_v + v_t, 4), np.int64)
-    gve = np.empty((n_v + v_t, 4), np.int64)
     gvp[:n_v], gve[:n_v] = vox_points, vox_edges
-    gvp[n_v:], gve[n_v:] = t_vox_points + n_p, t_vox_edges + n_m
-    glo = np.zeros((n_v + v_t, 2))
-    ghi = np.zeros((n_v + v_t, 2))
-    glo[n_v:], ghi[n_v:] = t_lo, t_hi
-    for _ in range(_SUBSTEPS):
-        pts[:n_p] = x
-        _collisions(n_p, n_v, vox_surface, pts, vel_all, contact, glo, ghi, ga, gb, gsurf, gvp, gve, columns,
-                    first_column, corner_sides)  # fmt: skip
-        if _unstable(glo, ghi, n_v, vox_surface, vox_xy):
+    n_surface = 0
+    for i in range(n_v):
+        n_surface += vox_surface[i]
+    n_self = 0
+    for substep in range(_SUBSTEPS):
+        _voxel_boxes(n_v, vox_surface, pts, gvp, glo, ghi)
+        if substep == 0 or _needs_rebuild(x, built_at, 0.5 * skin - _BOX_MARGIN):
+            n_self = _build_neighbours(n_v, vox_surface, vox_xy, gvp, glo, ghi, columns, first_column, skin,
+                                       self_pairs, self_far, terrain_start, terrain_slots)  # fmt: skip
+            built_at[:] = x
+        n_pairs, far = _contact_pairs(n_v, vox_surface, glo, ghi, columns, first_column, n_self, self_pairs,
+                                      self_far, terrain_start, terrain_slots, pairs)  # fmt: skip
+        # EvoGym's is_any_robot_self_colliding: overlapping non-neighbour pairs outnumber surface voxels.
+        if far > n_surface:
             out_pos[:] = pos
             out_vel[:] = vel
             out_vel_true[:] = vel_true
             return True
+        _collisions(
+            n_p, n_pairs, pairs, pts, vel_all, contact, glo, ghi, ga, gb, gsurf, gvp, gve, corner_sides
+        )
         for e in range(n_m):
             if edge_k[e] == 0:
                 rest[e] = edge_length[e]
@@ -432,35 +519,80 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
                         else:
                             xs[p, k] = x0[p, k] + kx[stage - 1, p, k] * 0.5
                             vs[p, k] = v[p, k] + kv[stage - 1, p, k] * 0.5
-            _slope(xs, vs, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, kx[stage], kv[stage])
+            _slope(xs, vs, rest, contact, edge_a, edge_b, edge_k, point_mask, spring_vectors, kx[stage],
+                   kv[stage])  # fmt: skip
         for p in range(n_p):
             for k in range(2):
                 x[p, k] = x0[p, k] + (kx[0, p, k] + 2 * kx[1, p, k] + 2 * kx[2, p, k] + kx[3, p, k]) / 6
                 v[p, k] = v[p, k] + (kv[0, p, k] + 2 * kv[1, p, k] + 2 * kv[2, p, k] + kv[3, p, k]) / 6
-        _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring)
+        _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring_vectors)
         for p in range(n_p):
             for k in range(2):
-                vel_all[p, k] = (x[p, k] - x0[p, k]) / _DT
+                v_true[p, k] = (x[p, k] - x0[p, k]) / _DT
     out_pos[:] = x
     out_vel[:] = v
-    out_vel_true[:] = vel_all[:n_p]
+    out_vel_true[:] = v_true
     return False
+
+
+@njit(cache=True)
+def _robot_scratch(n_p, n_m, n_v, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
+                   t_hi, n_slots):  # fmt: skip
+    """The scratch of :func:`_env_step_one` for robots padded to (n_p points, n_m springs, n_v voxels),
+    with the terrain's rows of the global tables filled in: allocated once, reused for many robots."""
+    n_t, m_t, v_t = tpos.shape[0], t_edge_a.shape[0], t_vox_points.shape[0]
+    # Global tables for the collision search: robot rows then terrain rows (indices shifted).
+    pts = np.empty((n_p + n_t, 2))
+    pts[n_p:] = tpos
+    vel_all = np.zeros((n_p + n_t, 2))
+    ga = np.empty(n_m + m_t, np.int64)
+    gb = np.empty(n_m + m_t, np.int64)
+    gsurf = np.empty(n_m + m_t, np.bool_)
+    ga[n_m:], gb[n_m:], gsurf[n_m:] = t_edge_a + n_p, t_edge_b + n_p, t_edge_surface
+    gvp = np.empty((n_v + v_t, 4), np.int64)
+    gve = np.empty((n_v + v_t, 4), np.int64)
+    gvp[n_v:], gve[n_v:] = t_vox_points + n_p, t_vox_edges + n_m
+    glo = np.zeros((n_v + v_t, 2))
+    ghi = np.zeros((n_v + v_t, 2))
+    glo[n_v:], ghi[n_v:] = t_lo, t_hi
+    point_work = np.empty((6, n_p, 2))
+    kx = np.empty((4, n_p, 2))
+    kv = np.empty((4, n_p, 2))
+    spring_vectors = np.empty((n_m, 2))
+    spring_scalars = np.empty((2, n_m))
+    self_pairs = np.empty((n_v * n_v, 3), np.int64)
+    self_far = np.empty(n_v * n_v, np.int64)
+    terrain_start = np.empty(n_v + 1, np.int64)
+    terrain_slots = np.empty(n_v * n_slots, np.int64)
+    pairs = np.empty((n_v * n_v + 2 * n_v * n_slots, 4), np.int64)
+    return (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars,
+            self_pairs, self_far, terrain_start, terrain_slots, pairs)  # fmt: skip
 
 
 @njit(cache=True, parallel=True)
 def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
                     drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
                     wave_mask, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
-                    t_hi, columns, first_column, corner_sides, out_pos, out_vel, out_vel_true,
-                    unstable):  # fmt: skip
-    for i in prange(pos.shape[0]):
-        unstable[i] = _env_step_one(pos[i], vel[i], vel_true[i], action[i], point_mask[i], edge_a[i],
-                                    edge_b[i], edge_length[i], edge_k[i], drive[i], drive_count[i],
-                                    act_mask[i], vox_points[i], vox_edges[i], vox_surface[i], vox_xy[i],
-                                    edge_surface[i], waves[i], wave_mask[i], tpos, t_edge_a, t_edge_b,
-                                    t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi, columns,
-                                    first_column, corner_sides, out_pos[i], out_vel[i],
-                                    out_vel_true[i])  # fmt: skip
+                    t_hi, columns, first_column, corner_sides, skin, n_chunks, out_pos, out_vel,
+                    out_vel_true, unstable):  # fmt: skip
+    n = pos.shape[0]
+    n_p, n_m, n_v = pos.shape[1], edge_a.shape[1], vox_points.shape[1]
+    # Robots in contiguous chunks, so that each chunk allocates its scratch and copies the terrain
+    # into its global tables once, however many robots it steps.
+    for chunk in prange(n_chunks):
+        (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars,
+         self_pairs, self_far, terrain_start, terrain_slots, pairs) = _robot_scratch(
+            n_p, n_m, n_v, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
+            columns.size)  # fmt: skip
+        for i in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
+            unstable[i] = _env_step_one(pos[i], vel[i], vel_true[i], action[i], point_mask[i], edge_a[i],
+                                        edge_b[i], edge_length[i], edge_k[i], drive[i], drive_count[i],
+                                        act_mask[i], vox_points[i], vox_edges[i], vox_surface[i], vox_xy[i],
+                                        edge_surface[i], waves[i], wave_mask[i], columns, first_column,
+                                        corner_sides, skin, pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi,
+                                        point_work, kx, kv, spring_vectors, spring_scalars, self_pairs,
+                                        self_far, terrain_start, terrain_slots, pairs, out_pos[i],
+                                        out_vel[i], out_vel_true[i])  # fmt: skip
 
 
 # Body fields the kernel reads, in its argument order, with the dtypes it is compiled for: those of
@@ -503,7 +635,7 @@ def host_terrain(terrain: bt.TerrainParams) -> tuple:
 
 def env_step(
     body: dict[str, np.ndarray], terrain: tuple, pos: np.ndarray, vel: np.ndarray, vel_true: np.ndarray,
-    action: np.ndarray,
+    action: np.ndarray, skin: float = DEFAULT_SKIN,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """One env step for N robots in parallel, on NumPy arrays with a leading robot axis.
 
@@ -512,6 +644,8 @@ def env_step(
         terrain: :func:`host_terrain` of the task's terrain.
         pos, vel, vel_true: (N, P, 2) state.
         action: (N, A) padded actions (clipped here).
+        skin: the contact neighbour lists' skin in metres; any positive value gives the same results
+            (the lists are exact), only the speed changes.
 
     Returns:
         (pos, vel, vel_true, unstable): the new state, or the old one where unstable (EvoGym keeps
@@ -525,7 +659,8 @@ def env_step(
     fields = [np.ascontiguousarray(body[name], dtype) for name, dtype in _BODY_FIELDS]
     out = np.empty_like(pos), np.empty_like(pos), np.empty_like(pos)
     unstable = np.zeros(n, np.bool_)
-    _env_step_batch(pos, vel, vel_true, action, *fields, *terrain, *out, unstable)
+    _env_step_batch(pos, vel, vel_true, action, *fields, *terrain, skin, min(n, _CHUNKS_PER_THREAD * get_num_threads()), *out,
+                    unstable)  # fmt: skip
     return (*out, unstable)
 
 
