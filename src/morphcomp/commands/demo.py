@@ -1,28 +1,64 @@
-"""``morphcomp demo``: the README's main job, the demo study end to end, then its report."""
+"""``morphcomp demo``: the README's main job, a small study end to end, then its report.
+
+By default the study is ``studies/demo.toml``, trained on the fast backend (batched JAX PPO on
+:mod:`morphcomp.sim`). A fast run's fitness is measured in the fast simulator, so afterwards every
+done run's best policy is re-evaluated in real EvoGym, with the run's own evaluation protocol; the
+demo prints both fitnesses, the best run's in EvoGym, and writes them to
+``STUDY_DIR/evogym_fitness.csv``. The report's GIFs are drawn by EvoGym's renderer.
+
+``--backend evogym`` runs the old demo, ``studies/demo-evogym.toml``: Stable-Baselines3 on real
+EvoGym (so its fitness is already EvoGym's) with a budget that checks that path but is too small to
+learn. ``--spec`` runs any spec the same way.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-DEFAULT_SPEC = Path(__file__).resolve().parents[3] / "studies" / "demo.toml"
+if TYPE_CHECKING:
+    import pandas as pd
+
+STUDIES = Path(__file__).resolve().parents[3] / "studies"
+DEMO_SPECS = {"fast": STUDIES / "demo.toml", "evogym": STUDIES / "demo-evogym.toml"}
+"""The bundled demo spec of each backend."""
+DEFAULT_OUT = {"fast": Path("out/demo"), "evogym": Path("out/demo-evogym")}
+"""The study folder of each backend's demo (two folders: a study folder holds one spec)."""
+EVOGYM_FITNESS_CSV = "evogym_fitness.csv"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("demo", help="run the demo study (studies/demo.toml) and write its report")
-    parser.add_argument(
-        "--spec", type=Path, default=DEFAULT_SPEC, help="study spec (default: studies/demo.toml)"
+    """Adds ``morphcomp demo`` to the CLI's subcommands."""
+    parser = subparsers.add_parser(
+        "demo", help="run the demo study (studies/demo.toml, fast backend) and write its report"
     )
-    parser.add_argument("--out", type=Path, default=Path("out/demo"), help="study folder (default: out/demo)")
-    parser.add_argument("--workers", type=int, help="concurrent runs (default: one per core)")
+    parser.add_argument(
+        "--backend",
+        choices=sorted(DEMO_SPECS),
+        help="fast: studies/demo.toml, batched JAX PPO on the fast simulator (default); "
+        "evogym: studies/demo-evogym.toml, Stable-Baselines3 on real EvoGym",
+    )
+    parser.add_argument("--spec", type=Path, help="run this study spec (and its backend) instead")
+    parser.add_argument(
+        "--out", type=Path, help="study folder (default: out/demo; out/demo-evogym with --backend evogym)"
+    )
+    parser.add_argument("--workers", type=int, help="concurrent batches (default: the backend's)")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    """Runs (or resumes) the demo study, re-evaluates its runs in EvoGym and writes the report.
+
+    Returns:
+        0, or 1 where a run failed or none finished.
+    """
     import time
     from dataclasses import replace
 
+    from morphcomp.control.backends import EVOGYM
     from morphcomp.errors import MorphcompError
+    from morphcomp.fileio import atomic_write_text
     from morphcomp.report import ReportInputs, default_out_dir, write_report
     from morphcomp.store import load_dataset
     from morphcomp.study import run_study
@@ -30,24 +66,92 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers <= 0:
         raise MorphcompError(f"--workers must be a positive integer, got {args.workers}")
+    if args.spec is not None and args.backend is not None:
+        raise MorphcompError("give --spec or --backend, not both: a spec names its own backend")
     started = time.monotonic()
-    spec = StudySpec.load(args.spec)
+    backend = args.backend or "fast"
+    spec_path = args.spec or DEMO_SPECS[backend]
+    out = args.out or DEFAULT_OUT[backend]
+    spec = StudySpec.load(spec_path)
     executor = replace(spec.executor, workers=args.workers) if args.workers else spec.executor
-    print(f"demo: running {args.spec} into {args.out}")
-    counts = run_study(spec, args.spec.read_text(), args.out, executor=executor)
+    budget = f"{spec.timesteps:,} steps per run" if spec.timesteps else "the preset's budget"
+    print(f"demo: running {spec_path} ({spec.backend} backend, {budget}) into {out}")
+    counts = run_study(spec, spec_path.read_text(), out, executor=executor)
     print(
         f"demo: {counts['done']} runs done, {counts['failed']} failed in {time.monotonic() - started:.0f} s"
     )
-    frame = load_dataset(args.out)
+    frame = load_dataset(out)
     if frame.empty:
         print("demo: no run finished; see `morphcomp study status` for the reasons")
         return 1
-    summary = frame.groupby(["task", "controller"]).agg(
-        runs=("fitness", "size"), fitness=("fitness", "mean"), log2_flops=("log2_flops", "mean")
-    )
+    # Where the runs were trained in another simulator, their fitness in real EvoGym is measured here.
+    reevaluate = spec.backend != EVOGYM
+    keys = frame["run_key"].tolist()
+    frame["evogym_fitness"] = evogym_fitness(out, keys) if reevaluate else frame["fitness"]
+    columns = {"runs": ("fitness", "size"), "fitness": ("fitness", "mean")}
+    if reevaluate:
+        columns["evogym_fitness"] = ("evogym_fitness", "mean")
+    columns |= {"best_in_evogym": ("evogym_fitness", "max"), "log2_flops": ("log2_flops", "mean")}
+    summary = frame.groupby(["task", "controller"]).agg(**columns)
+    if reevaluate:
+        table = frame[["run_key", "task", "controller", "seed", "body", "fitness", "evogym_fitness"]]
+        atomic_write_text(out / EVOGYM_FITNESS_CSV, table.to_csv(index=False))
     print(summary.to_string(float_format=lambda v: f"{v:.3f}"))
-    files = write_report(ReportInputs.from_study(args.out), default_out_dir(args.out))
+    for line in best_run_lines(frame, fast=reevaluate):
+        print(f"demo: {line}")
+    files = write_report(ReportInputs.from_study(out), default_out_dir(out))
     for note in files.notes:
         print(f"note: {note}")
     print(f"demo: finished in {time.monotonic() - started:.0f} s; the report is {files.html.resolve()}")
     return 0 if not counts["failed"] else 1
+
+
+def evogym_fitness(study_dir: Path, run_keys: list[str]) -> list[float]:
+    """Each run's best policy re-evaluated in real EvoGym: the mean return over the run's own number
+    of evaluation episodes, reset with its own seeds (NaN, with a line, where EvoGym diverges).
+
+    Args:
+        study_dir: the study folder; run ``k``'s folder is ``study_dir/runs/k``.
+        run_keys: the runs, in the order of the returned values.
+    """
+    from tqdm import tqdm
+
+    from morphcomp.control.backends import EVOGYM
+    from morphcomp.control.evaluation import evaluate_run
+    from morphcomp.control.run_folder import load_run
+    from morphcomp.errors import MorphcompError
+
+    values = []
+    bar = tqdm(run_keys, desc="re-evaluating in EvoGym", unit="run", dynamic_ncols=True)
+    for key in bar:
+        run_dir = Path(study_dir) / "runs" / key
+        try:
+            episodes = load_run(run_dir)["settings"]["eval_episodes"]
+            returns = evaluate_run(run_dir, episodes=episodes, simulator=EVOGYM)
+        except MorphcompError as err:
+            bar.write(f"demo: {key}: no EvoGym fitness ({err})")
+            values.append(float("nan"))
+        else:
+            values.append(sum(returns) / len(returns))
+    return values
+
+
+def best_run_lines(frame: pd.DataFrame, *, fast: bool) -> list[str]:
+    """One line per task on its best run by EvoGym fitness (``frame`` has ``evogym_fitness``).
+
+    Args:
+        frame: the study's dataset with an ``evogym_fitness`` column.
+        fast: the runs were trained in the fast simulator, whose fitness ``fitness`` is.
+    """
+    lines = []
+    for task, rows in frame.groupby("task"):
+        if rows["evogym_fitness"].isna().all():
+            lines.append(f"{task}: no run has an EvoGym fitness")
+            continue
+        best = rows.loc[rows["evogym_fitness"].idxmax()]
+        where = f" (fast simulator {best['fitness']:.3f})" if fast else ""
+        lines.append(
+            f"{task}: best run in real EvoGym {best['evogym_fitness']:.3f}{where}: body {best['body']}, "
+            f"{best['controller']}, seed {best['seed']}"
+        )
+    return lines
