@@ -1,5 +1,5 @@
 """Training on real EvoGym with real SB3: the paper preset on each task, best-checkpoint bookkeeping,
-determinism, failures and bad input, SAC/TD3, and the train/evaluate commands."""
+determinism, failures and bad input, SAC/TD3/DDPG, and the train/evaluate commands."""
 
 from __future__ import annotations
 
@@ -282,13 +282,13 @@ def test_a_nan_observation_at_the_first_reset_fails_the_run_with_a_reason(tmp_pa
     assert json.loads((tmp_path / "run" / "run.json").read_text())["error"] == result.error
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3"])
-def test_sac_and_td3_train_and_reevaluate(tmp_path, algo) -> None:
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+def test_sac_td3_and_ddpg_train_and_reevaluate(tmp_path, algo) -> None:
     common = {"algo": algo, "preset": "paper", "hidden": (64, 64)}
     result = _short(tmp_path, algo, timesteps=300, overrides={"eval_interval": "150"}, **common)
     assert result.status == "done" and result.timesteps == 300
     assert [t for t, _ in result.evals] == [150, 300]
-    if algo == "sac":  # TD3 runs the same off-policy loop; one of the two keeps the test short.
+    if algo == "sac":  # TD3 and DDPG run the same off-policy loop; one of them keeps the test short.
         # The evaluation at 150 sees the policy after every update on the first 150 steps: that of a
         # 150-step run at its end (SB3 trains after each step's collection, learning_starts 100).
         shorter = _short(tmp_path, f"{algo}-150", timesteps=150, **common)

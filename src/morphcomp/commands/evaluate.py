@@ -1,16 +1,28 @@
-"""``morphcomp evaluate RUN_DIR [--episodes K] [--backend evogym|fast]``: re-evaluate a trained policy.
+"""``morphcomp evaluate RUN_DIR [--episodes K] [--backend evogym|fast] [--energy] [--robustness]``.
 
-In the simulator the run was trained on (the default), the mean return is compared with run.json
-for bitwise equality. In the other one it is a transfer check: the line says how large a fraction
-of the recorded fitness the policy keeps there.
+Without ``--energy`` or ``--robustness`` it re-evaluates a trained policy: in the simulator the run
+was trained on (the default), the mean return is compared with run.json for bitwise equality; in
+the other one it is a transfer check, and the line says how large a fraction of the recorded
+fitness the policy keeps there.
+
+``--energy`` and ``--robustness`` print the run's outcomes of :mod:`morphcomp.control.outcomes`
+instead, as a small table each (docs/outcomes.md defines them). ``--episodes`` is then the energy
+outcomes' episodes (default: the run's evaluation episodes) and the perturbed episodes per
+perturbation (default 10).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+from typing import Any
 
 from morphcomp.control.backends import BACKENDS
+from morphcomp.errors import MorphcompError
+
+ROBUSTNESS_EPISODES = 10
+"""Perturbed episodes per perturbation when ``--robustness`` is given without ``--episodes``."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,7 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "evaluate", help="re-run a trained policy deterministically (full episodes, every reward)"
     )
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by morphcomp train")
-    parser.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    parser.add_argument(
+        "--episodes",
+        default=None,
+        help=f"episodes to run (default 1; --energy: the run's evaluation episodes; --robustness: "
+        f"{ROBUSTNESS_EPISODES} per perturbation)",
+    )
     parser.add_argument(
         "--which", choices=("best", "final"), default="best", help="policy at the best evaluation or the end"
     )
@@ -28,8 +45,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="the backend whose simulator to evaluate in; default: the one the run was trained on",
     )
+    parser.add_argument(
+        "--energy",
+        action="store_true",
+        help="print the energy outcomes (effort, work, cost of transport, ...)",
+    )
+    parser.add_argument(
+        "--robustness",
+        action="store_true",
+        help="print the return under seeded perturbations (noise, push, ...)",
+    )
+    parser.add_argument("--seed", default=None, help="--robustness: seed of every perturbation (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(run=run)
+
+
+def _whole_number(flag: str, text: str | None, *, default: int, minimum: int) -> int:
+    """``text`` as an integer of at least ``minimum`` (``default`` when not given), or one line.
+
+    Read here rather than by argparse, whose errors take two lines (usage and message).
+    """
+    if text is None:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < minimum:
+        raise MorphcompError(f"{flag} needs a whole number of at least {minimum}, got {text!r}")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,10 +82,15 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.control.evaluation import evaluate_run, trained_on
     from morphcomp.control.run_folder import load_run
 
+    if args.energy or args.robustness:
+        return _outcomes(args)
+    if args.seed is not None:
+        raise MorphcompError("--seed seeds the perturbations of --robustness; add --robustness")
     recorded_run = load_run(Path(args.run_dir))
     trained = trained_on(Path(args.run_dir), recorded_run).name
     backend = args.backend or trained
-    returns = evaluate_run(Path(args.run_dir), episodes=args.episodes, which=args.which, simulator=backend)
+    episodes = _whole_number("--episodes", args.episodes, default=1, minimum=1)
+    returns = evaluate_run(Path(args.run_dir), episodes=episodes, which=args.which, simulator=backend)
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"
     recorded = recorded_run.get(recorded_key)
@@ -90,3 +139,93 @@ def comparison(mean: float, recorded: float | None, *, backend: str, trained: st
     if mean == recorded:
         return f"{recorded:.6g} (equal exactly)"
     return f"{recorded:.6g} (differs by {mean - recorded:.3g})"
+
+
+def _outcomes(args: argparse.Namespace) -> int:
+    """``--energy`` and/or ``--robustness``: their tables, or one JSON object with both groups."""
+    from pathlib import Path
+
+    from morphcomp.control.outcomes import energy_outcomes, robustness_outcomes
+
+    run_dir = Path(args.run_dir)
+    data: dict[str, Any] = {"run_dir": args.run_dir, "which": args.which}
+    lines: list[str] = []
+    if args.seed is not None and not args.robustness:
+        raise MorphcompError("--seed seeds the perturbations of --robustness; add --robustness")
+    seed = _whole_number("--seed", args.seed, default=0, minimum=0)
+    if args.energy:
+        episodes = (
+            None
+            if args.episodes is None
+            else _whole_number("--episodes", args.episodes, default=1, minimum=1)
+        )
+        energy = energy_outcomes(run_dir, which=args.which, episodes=episodes, simulator=args.backend)
+        data["energy"] = energy.to_dict()
+        lines += _energy_table(energy)
+    if args.robustness:
+        episodes = _whole_number("--episodes", args.episodes, default=ROBUSTNESS_EPISODES, minimum=1)
+        robustness = robustness_outcomes(
+            run_dir, episodes=episodes, seed=seed, which=args.which, simulator=args.backend
+        )
+        data["robustness"] = robustness.to_dict()
+        lines += _robustness_table(robustness)
+    if args.json:
+        # JSON has no NaN: an undefined outcome is null (its reason is in the object beside it).
+        print(json.dumps(_nan_to_none(data), indent=2))
+    else:
+        print("\n".join(lines))
+    return 0
+
+
+def _nan_to_none(data: dict[str, Any]) -> dict[str, Any]:
+    return {
+        key: _nan_to_none(value)
+        if isinstance(value, dict)
+        else (None if isinstance(value, float) and math.isnan(value) else value)
+        for key, value in data.items()
+    }
+
+
+def _shown(value: float) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.6g}"
+
+
+def _energy_table(energy: Any) -> list[str]:
+    """The energy outcomes as printed: one row per outcome, with its unit and any reason."""
+    rows = [
+        ("effort", _shown(energy.effort), "sum of |a - 1| per episode", ""),
+        ("work", _shown(energy.work), "J", energy.work_reason),
+        ("mass", _shown(energy.mass), "point masses", ""),
+        ("distance", _shown(energy.distance), "m", ""),
+        (
+            "cost_of_transport",
+            _shown(energy.cost_of_transport),
+            "work / (m g d)",
+            energy.cost_of_transport_reason,
+        ),
+        ("control_energy", f"{energy.control_energy:,.0f}", f"FLOPs ({energy.flops:,} per step)", ""),
+    ]
+    head = (
+        f"energy of the {energy.policy} policy in {energy.simulator}, mean of {energy.episodes} episode(s) "
+        f"of {energy.steps:g} steps (return {energy.mean_return:.6g}):"
+    )
+    return [
+        head,
+        *(
+            f"  {name:<18} {value:>14}  {unit}{f'  ({why})' if why else ''}"
+            for name, value, unit, why in rows
+        ),
+    ]
+
+
+def _robustness_table(robustness: Any) -> list[str]:
+    """The robustness outcomes as printed: one row per perturbation, its ratio and its raw mean."""
+    head = (
+        f"robustness of the {robustness.policy} policy in {robustness.simulator}, {robustness.episodes} "
+        f"episode(s) per perturbation, seed {robustness.seed}; unperturbed return {robustness.baseline:.6g}:"
+    )
+    rows = [f"  {'perturbation':<26} {'ratio':>10} {'mean return':>14}"]
+    for result in robustness.results:
+        why = f"  ({result.reason})" if result.reason else ""
+        rows.append(f"  {result.column:<26} {_shown(result.ratio):>10} {_shown(result.mean):>14}{why}")
+    return [head, *rows]

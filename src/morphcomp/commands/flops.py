@@ -15,9 +15,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--hidden", default="256,256", help="hidden sizes, comma-separated (default 256,256)")
     parser.add_argument(
         "--algo",
-        choices=("ppo", "sac", "td3"),
+        choices=("ppo", "sac", "td3", "ddpg"),
         default="ppo",
-        help="SAC and TD3 squash actions with tanh, which flops_detailed counts (default ppo)",
+        help="SAC, TD3 and DDPG squash actions with tanh, which flops_detailed counts (default ppo)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(run=run)

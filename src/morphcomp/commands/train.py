@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--task", required=True, help="EvoGym task id, e.g. Walker-v0")
     parser.add_argument("--body", required=True, help="body file (.json, .npz) or text such as 33333/30303")
     parser.add_argument("--out", required=True, help="run folder to create (must not exist, or be empty)")
-    parser.add_argument("--algo", default="ppo", help="ppo, sac or td3 (default ppo)")
+    parser.add_argument("--algo", default="ppo", help="ppo, sac, td3 or ddpg (default ppo)")
     parser.add_argument("--preset", default="paper", help="paper (the paper's table) or sane (default paper)")
     parser.add_argument("--hidden", default="256,256", help="hidden sizes, comma-separated (default 256,256)")
     parser.add_argument(

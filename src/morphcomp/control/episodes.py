@@ -106,7 +106,7 @@ def policy_spaces(
 
     Every EvoGym task (and the fast simulator's copy) observes in a float64 box of [-100, 100] and
     acts in [0.6, 1.6], or in [-1, 1] with rescaled actions. An SB3 policy clips (PPO) or unscales
-    (SAC, TD3) its actions to this box, so it is the one the policy was trained with.
+    (SAC, TD3, DDPG) its actions to this box, so it is the one the policy was trained with.
     """
     observation_space = gym.spaces.Box(-100.0, 100.0, (obs_dim,), np.float64)
     low, high = (-1.0, 1.0) if rescale_actions else (ACTION_LOW, ACTION_HIGH)
@@ -130,7 +130,7 @@ def load_sb3_policy(
 
     Args:
         path: an SB3 ``.zip`` written by ``model.save``.
-        algo: ``ppo``, ``sac`` or ``td3``.
+        algo: ``ppo``, ``sac``, ``td3`` or ``ddpg``.
         hidden: the hidden sizes the run was trained with.
         observation_space: the environment's observation space.
         action_space: the environment's action space.

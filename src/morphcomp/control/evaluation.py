@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ def build_env(
     render_mode: str | None = None,
     simulator: str = "evogym",
     sim_padding: dict[str, int] | None = None,
+    around_simulator: Callable[[gym.Env], gym.Env] | None = None,
 ) -> gym.Env:
     """The environment a policy of this run acts in: the task, optionally with actions in [-1, 1].
 
@@ -61,20 +62,32 @@ def build_env(
             :class:`~morphcomp.sim.gym.FastEnv` of :mod:`morphcomp.sim`).
         sim_padding: the fast simulator's array sizes (a fast run's ``sim_padding``), so that it
             runs the arithmetic the run was evaluated with; None fits the body.
+        around_simulator: wraps the simulator's own environment before :func:`wrap_env` does, so
+            that it sees actions in the simulator's box and observations as the simulator makes
+            them (:mod:`morphcomp.control.outcomes` records and perturbs episodes there).
     """
     inner = get_backend(simulator, what="simulator").make_env(
         task, body, seed=seed, render_mode=render_mode, sim_padding=sim_padding
     )
+    if around_simulator is not None:
+        inner = around_simulator(inner)
     return wrap_env(inner, rescale_actions=rescale_actions)
 
 
-def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: str = "evogym") -> gym.Env:
+def run_env(
+    run: dict[str, Any],
+    *,
+    render_mode: str | None = None,
+    simulator: str = "evogym",
+    around_simulator: Callable[[gym.Env], gym.Env] | None = None,
+) -> gym.Env:
     """The evaluation environment of a run read by :func:`load_run` (its task, body and eval seed).
 
     Args:
         run: from :func:`load_run`.
         render_mode: EvoGym's render mode, or None.
         simulator: ``evogym`` or ``fast``, whichever backend the run was trained on.
+        around_simulator: see :func:`build_env`.
     """
     env = build_env(
         run["task"],
@@ -85,6 +98,7 @@ def run_env(run: dict[str, Any], *, render_mode: str | None = None, simulator: s
         simulator=simulator,
         # The padding the run was evaluated with in training, where it trained; else the body's own.
         sim_padding=run.get("sim_padding") if simulator == run_backend(run) else None,
+        around_simulator=around_simulator,
     )
     obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
     if obs_shape != (run["obs_dim"],) or act_shape != (run["act_dim"],):
@@ -149,7 +163,7 @@ def evaluate_run(
     model = load_policy(Path(run_dir), run, which)
     env = run_env(run, simulator=simulator or trained_on(Path(run_dir), run).name)
     try:
-        with _one_torch_thread():
+        with one_torch_thread():
             played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
     except NonFiniteObservation as err:
         raise MorphcompError(f"{run_dir}: re-evaluating the {which} policy failed: {err}") from None
@@ -159,7 +173,7 @@ def evaluate_run(
 
 
 @contextlib.contextmanager
-def _one_torch_thread() -> Iterator[None]:
+def one_torch_thread() -> Iterator[None]:
     """Torch on one thread (an SB3 policy at batch 1 only loses to thread overhead), if torch is loaded."""
     torch = sys.modules.get("torch")
     if torch is None:

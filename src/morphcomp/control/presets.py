@@ -1,4 +1,4 @@
-"""Training presets: the paper's PPO table, a corrected ``sane`` variant, and SAC/TD3 defaults.
+"""Training presets: the paper's PPO table, a corrected ``sane`` variant, and SAC/TD3/DDPG defaults.
 
 A preset is the algorithm's Stable-Baselines3 hyperparameters plus the run settings
 (:class:`RunSettings`): the training budget, the evaluation schedule and whether actions are
@@ -17,6 +17,10 @@ rescaled. ``--set key=value`` overrides either.
   Gaussian exploration noise (std 0.1 of the half-range), which SB3 leaves off by default. Both
   squash actions into the box themselves, so ``sane`` only adds the (equivalent) rescaling and keeps
   SB3's batch size of 256. The replay buffer is capped at the run's timesteps.
+- ``ddpg`` (the paper's other future-work algorithm) is TD3 without its three additions: one
+  critic, no delayed policy updates, no target-policy smoothing. SB3's DDPG is its TD3 class with
+  those switched off, so it takes SB3's defaults (the same as TD3's: lr 1e-3, batch 256) and, like
+  TD3, Gaussian exploration noise of std 0.1 of the half-range, which SB3 again leaves off.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any
 
 from morphcomp.errors import MorphcompError
 
-ALGOS = ("ppo", "sac", "td3")
+ALGOS = ("ppo", "sac", "td3", "ddpg")
 PRESETS = ("paper", "sane")
 MAX_TIMESTEPS = 1_000_000_000
 """The largest training budget: at EvoGym's few thousand steps per second, 1e9 steps is already
@@ -54,7 +58,8 @@ class RunSettings:
         eval_episodes: episodes per evaluation.
         log_interval: SB3's log interval (PPO: rollouts; SAC/TD3: episodes) for progress.csv.
         rescale_actions: the policy acts in [-1, 1], mapped linearly onto EvoGym's [0.6, 1.6].
-        action_noise_std: TD3's Gaussian exploration noise, as a fraction of the action half-range.
+        action_noise_std: TD3's and DDPG's Gaussian exploration noise, as a fraction of the action
+            half-range.
     """
 
     timesteps: int = 1_000_000
@@ -113,6 +118,17 @@ _TD3 = {
     "target_policy_noise": 0.2,
     "target_noise_clip": 0.5,
 }
+# SB3's DDPG.__init__ has no policy_delay or target-policy noise: it fixes them to DDPG's (1, 0, 0).
+_DDPG = {
+    "learning_rate": 1e-3,
+    "buffer_size": 1_000_000,
+    "learning_starts": 100,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 1,
+}
 
 _TABLE: dict[tuple[str, str], tuple[dict[str, Any], RunSettings]] = {
     ("ppo", "paper"): (_PPO_PAPER, RunSettings()),
@@ -121,6 +137,8 @@ _TABLE: dict[tuple[str, str], tuple[dict[str, Any], RunSettings]] = {
     ("sac", "sane"): (_SAC, RunSettings(log_interval=4, rescale_actions=True)),
     ("td3", "paper"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1)),
     ("td3", "sane"): (_TD3, RunSettings(log_interval=4, action_noise_std=0.1, rescale_actions=True)),
+    ("ddpg", "paper"): (_DDPG, RunSettings(log_interval=4, action_noise_std=0.1)),
+    ("ddpg", "sane"): (_DDPG, RunSettings(log_interval=4, action_noise_std=0.1, rescale_actions=True)),
 }
 
 # The range of each numeric hyperparameter that SB3 would accept and then fail on, or silently train
@@ -165,7 +183,7 @@ class TrainConfig:
     """A resolved preset: algorithm, hyperparameters and run settings.
 
     Args:
-        algo: ``ppo``, ``sac`` or ``td3``.
+        algo: ``ppo``, ``sac``, ``td3`` or ``ddpg``.
         preset: ``paper`` or ``sane``.
         hyperparameters: keyword arguments of the SB3 algorithm's constructor.
         settings: budget, evaluation schedule and action handling.
@@ -181,7 +199,12 @@ def algo_class(algo: str) -> type:
     """The Stable-Baselines3 class of ``algo``."""
     import stable_baselines3
 
-    return {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC, "td3": stable_baselines3.TD3}[algo]
+    return {
+        "ppo": stable_baselines3.PPO,
+        "sac": stable_baselines3.SAC,
+        "td3": stable_baselines3.TD3,
+        "ddpg": stable_baselines3.DDPG,
+    }[algo]
 
 
 def _allowed_hyperparameters(algo: str) -> set[str]:
@@ -251,7 +274,7 @@ def resolve_config(
     """The preset ``algo``/``preset`` with ``overrides`` applied, or MorphcompError on bad input.
 
     Args:
-        algo: ``ppo``, ``sac`` or ``td3``.
+        algo: ``ppo``, ``sac``, ``td3`` or ``ddpg``.
         preset: ``paper`` or ``sane``.
         timesteps: the training budget, replacing the preset's.
         overrides: ``{key: value}``: SB3 constructor arguments of ``algo`` or :class:`RunSettings`

@@ -109,12 +109,17 @@ class ControllerSpec:
         return getattr(torch.nn, TORCH_ACTIVATIONS[self.activation])
 
     def policy_kwargs(self, algo: str) -> dict[str, object]:
-        """Stable-Baselines3 ``policy_kwargs``: separate actor and critic nets, :attr:`activation_fn`."""
+        """Stable-Baselines3 ``policy_kwargs``: separate actor and critic nets, :attr:`activation_fn`
+        (and DDPG's single critic)."""
         critic = "vf" if algo == "ppo" else "qf"
-        return {
+        kwargs: dict[str, object] = {
             "net_arch": {"pi": list(self.hidden), critic: list(self.hidden)},
             "activation_fn": self.activation_fn,
         }
+        if algo == "ddpg":
+            # SB3's DDPG builds its TD3 policy with one critic; a policy rebuilt to load its weights must too.
+            kwargs["n_critics"] = 1
+        return kwargs
 
 
 def layer_sizes(obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> list[tuple[int, int]]:
@@ -154,7 +159,8 @@ def flops_detailed(
         obs_dim: observation size.
         act_dim: action size.
         hidden: hidden layer sizes (each unit's tanh counts one).
-        squash_output: the actor squashes its actions with tanh (SAC, TD3), counting ``act_dim`` more.
+        squash_output: the actor squashes its actions with tanh (SAC, TD3, DDPG), counting ``act_dim``
+            more.
     """
     _check_dims(obs_dim, act_dim)
     bias_adds = sum(n_out for _, n_out in layer_sizes(obs_dim, act_dim, hidden))
@@ -181,12 +187,13 @@ def env_dims(task: str, body) -> tuple[int, int]:
 def actor_network(model):
     """The network a deterministic controller of a trained SB3 ``model`` runs, as one torch module.
 
-    PPO: the actor MLP and its action head (the Gaussian's mean). TD3: the actor (ending in tanh).
+    PPO: the actor MLP and its action head (the Gaussian's mean). TD3 and DDPG (SB3's DDPG is its
+    TD3 class, with a :class:`TD3Policy`): the actor (ending in tanh).
     SAC: the actor MLP, the mean head and the tanh squash; SB3's SAC also evaluates a log-std head
     on every call, which a deterministic controller does not need and which is left out.
 
     Args:
-        model: a Stable-Baselines3 PPO, SAC or TD3 model with an MLP policy, or such a model's
+        model: a Stable-Baselines3 PPO, SAC, TD3 or DDPG model with an MLP policy, or such a model's
             policy (as :func:`morphcomp.control.evaluation.load_policy` returns it).
     """
     import torch
@@ -201,7 +208,7 @@ def actor_network(model):
         return torch.nn.Sequential(policy.actor.latent_pi, policy.actor.mu, torch.nn.Tanh())
     if isinstance(policy, TD3Policy):
         return policy.actor.mu
-    raise MorphcompError(f"no actor network rule for {type(model).__name__}: use PPO, SAC or TD3")
+    raise MorphcompError(f"no actor network rule for {type(model).__name__}: use PPO, SAC, TD3 or DDPG")
 
 
 def module_flops(network) -> int:

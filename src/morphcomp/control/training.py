@@ -129,7 +129,8 @@ def _build_model(config: TrainConfig, spec: ControllerSpec, env: Any, seed: int,
     import numpy as np
 
     kwargs = dict(config.hyperparameters)
-    if config.algo == "td3" and config.settings.action_noise_std > 0:
+    # SB3 explores with TD3's and DDPG's deterministic actors only through an explicit action noise.
+    if config.algo in ("td3", "ddpg") and config.settings.action_noise_std > 0:
         from stable_baselines3.common.noise import NormalActionNoise
 
         kwargs["action_noise"] = NormalActionNoise(
@@ -168,7 +169,7 @@ def train(
         body: the robot.
         task: an EvoGym task id (see :data:`morphcomp.tasks.TASKS`).
         out_dir: the run folder; it must not exist or be empty. It appears only once complete.
-        algo: ``ppo``, ``sac`` or ``td3``.
+        algo: ``ppo``, ``sac``, ``td3`` or ``ddpg``.
         preset: ``paper`` or ``sane`` (see :mod:`morphcomp.control.presets`).
         hidden: hidden sizes of the actor and the critic.
         timesteps: the training budget; None keeps the preset's (1e6).
