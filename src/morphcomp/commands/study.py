@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from morphcomp.control.batch_checkpoint import BatchProgress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -89,9 +93,28 @@ def status_command(args: argparse.Namespace) -> int:
             f"mean run {_duration(status.mean_run_s)}; ETA {_duration(status.eta_s or 0.0)} "
             f"for the remaining runs at {status.workers} workers"
         )
+    for batch in status.batches:
+        print(_batch_line(batch))
     for run_key, attempts, error in status.failures:
         print(f"failed  {run_key} (attempts {attempts}): {error}")
     return 0
+
+
+def _batch_line(batch: BatchProgress) -> str:
+    """One line on a batch in training (or cut short), from its progress file."""
+    import time
+
+    share = 100.0 * batch.update / batch.updates if batch.updates else 0.0
+    saved = (
+        "no checkpoint yet"
+        if batch.checkpoint_update is None
+        else f"checkpoint at update {batch.checkpoint_update}"
+    )
+    return (
+        f"batch   {batch.batch}: update {batch.update:,} of {batch.updates:,} ({share:.0f} %), "
+        f"{batch.timesteps:,} of {batch.timesteps_total:,} steps for each of {batch.lanes} runs; {saved}; "
+        f"written {_duration(max(time.time() - batch.written_at, 0.0))} ago"
+    )
 
 
 def export_command(args: argparse.Namespace) -> int:

@@ -40,6 +40,7 @@ EVOGYM = training.BACKEND
 if TYPE_CHECKING:
     import gymnasium as gym
 
+    from morphcomp.control.batch_checkpoint import CheckpointSchedule
     from morphcomp.control.presets import TrainConfig
     from morphcomp.control.run_folder import RunResult
 
@@ -59,6 +60,8 @@ class BatchRequest:
         n_envs: environments per run.
         padding: the batched simulator's array sizes, or None to fit the batch.
         progress: show a progress bar.
+        checkpoints: the fast backend saves the batch's state on this schedule and resumes from
+            it (:mod:`morphcomp.control.batch_checkpoint`); the EvoGym backend has none.
     """
 
     runs: tuple[BatchRun, ...]
@@ -71,6 +74,7 @@ class BatchRequest:
     n_envs: int = 1
     padding: Mapping[str, int] | None = None
     progress: bool = True
+    checkpoints: CheckpointSchedule | None = None
 
     def training_options(self) -> dict[str, Any]:
         """The keyword arguments every trainer takes: task, algorithm, preset, architecture, budget."""
@@ -172,6 +176,7 @@ def _train_fast(request: BatchRequest) -> list[RunResult]:
         runs=list(request.runs),
         n_envs=request.n_envs,
         padding=None if request.padding is None else dict(request.padding),
+        checkpoints=request.checkpoints,
         **request.training_options(),
     )
 

@@ -14,6 +14,11 @@ folder written in a temporary sibling and renamed into place once complete:
 - ``progress.csv``: one row per update, in the columns SB3 writes (policy-gradient, value and
   entropy losses, approx-KL, clip fraction, explained variance, std, steps/s, episode means).
 
+With a :class:`~morphcomp.control.batch_checkpoint.CheckpointSchedule` the batch saves its whole
+state between updates every few minutes, and a batch started again with the same schedule folder
+resumes from its last checkpoint, to the same bits as a batch never stopped
+(:mod:`morphcomp.control.batch_checkpoint`).
+
 Evaluations run the saved policy's own NumPy forward pass (``PortablePolicy.predict``) against the
 batched simulator, all lanes in one vmapped step, so ``morphcomp evaluate RUN_DIR`` (``FastEnv``,
 one body) reproduces a run's fitness exactly. A lane whose observations or rewards stop being
@@ -23,7 +28,9 @@ finite fails alone, with its reason; the others go on.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +39,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from morphcomp.body import Body
+from morphcomp.control.batch_checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    CheckpointKeeper,
+    CheckpointSchedule,
+    load_checkpoint,
+)
 from morphcomp.control.episodes import Episode
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.presets import TrainConfig, resolve_config
@@ -165,6 +179,7 @@ def train_fast(
     n_envs: int = 1,
     padding: dict[str, int] | None = None,
     progress: bool = True,
+    checkpoints: CheckpointSchedule | None = None,
 ) -> list[RunResult]:
     """Trains every run of ``runs`` at once on the batched simulator; writes each run's folder.
 
@@ -181,6 +196,9 @@ def train_fast(
             the batch. A study passes its (task, architecture) group's, so that a batch retrained
             after an interruption runs the same arithmetic.
         progress: show a progress bar (aggregate env-steps/s) on stderr.
+        checkpoints: save the batch's state on this schedule, and resume from the checkpoint in
+            its folder if it holds this batch's (one that does not is reported on stderr and
+            training starts afresh). None: no checkpoints.
 
     Returns:
         One :class:`RunResult` per run, in order; each is also its folder's run.json.
@@ -239,7 +257,33 @@ def train_fast(
         started=started,
         started_at=started_at,
         task=task,
+        checkpoints=checkpoints,
+        identity=_batch_identity(task=task, config=config, ppo=ppo, runs=runs, sim=sim),
     )
+
+
+def _batch_identity(
+    *, task: str, config: TrainConfig, ppo: PPOConfig, runs: list[BatchRun], sim: Any
+) -> dict[str, Any]:
+    """What decides a batch's bits: a checkpoint is resumed only by a batch with the same identity.
+
+    Run folders are left out (a study trains each attempt in a new temporary folder), package
+    versions and the simulator's backend are in (another build may round otherwise).
+    """
+    import jax
+
+    identity = {
+        "task": task,
+        "algo": config.algo,
+        "preset": config.preset,
+        "ppo": {**dataclasses.asdict(ppo), "dtype": str(np.dtype(ppo.dtype))},
+        "settings": dataclasses.asdict(config.settings),
+        "lanes": [[run.body.key, run.seed] for run in runs],
+        "padding": {k: int(v) for k, v in sim.padding._asdict().items()},
+        "simulator": [sim.backend, jax.default_backend()],
+        "versions": package_versions("jax", "jaxlib", "optax", "numba"),
+    }
+    return json.loads(json.dumps(identity, default=str))  # as a checkpoint's JSON gives it back
 
 
 def _policies(states: Any, lanes: list[_Lane], rescale: bool) -> list[PortablePolicy]:
@@ -263,6 +307,8 @@ def _train_lanes(
     started: float,
     started_at: str,
     task: str,
+    checkpoints: CheckpointSchedule | None,
+    identity: dict[str, Any],
 ) -> list[RunResult]:
     import jax
     from tqdm import tqdm
@@ -274,9 +320,38 @@ def _train_lanes(
     rollout = trainer.config.rollout_size
     n_envs = trainer.config.n_envs
     states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
-    # Compiled ahead, so that the training rate excludes XLA's compilation (tens of seconds).
+    # Compiled ahead, so that the training rate excludes XLA's compilation (tens of seconds). Compiled
+    # for the fresh states, whose shapes and dtypes a resumed batch's restored states must have.
     update = trainer.update.lower(states).compile()
-    eval_time = 0.0
+    eval_time, learned_s = 0.0, 0.0
+    first_update, next_eval = 0, settings.eval_interval
+    resumed = (
+        None if checkpoints is None else _resume(checkpoints, identity, n_updates, states, lanes, trainer)
+    )
+    if resumed is not None:
+        states, first_update, next_eval = resumed.states, resumed.update, resumed.next_eval
+        for lane, saved in zip(lanes, resumed.lanes, strict=True):
+            lane.record, lane.best_policy = saved.record, saved.best_policy
+            lane.error, lane.failed_at = saved.error, saved.failed_at
+        # The clocks go on from the checkpoint's: the work a kill lost is not counted.
+        started, started_at = time.perf_counter() - resumed.clocks["wall_s"], resumed.started_at
+        eval_time, learned_s = resumed.clocks["eval_s"], resumed.clocks["learn_s"]
+        print(
+            f"morphcomp: resuming the batch from its checkpoint at update {first_update} of {n_updates} "
+            f"({checkpoints.path})",
+            file=sys.stderr,
+            flush=True,
+        )
+    keeper = None
+    if checkpoints is not None:
+        keeper = CheckpointKeeper(
+            checkpoints,
+            identity=identity,
+            n_updates=n_updates,
+            lanes=len(lanes),
+            steps_per_update=rollout,
+            start_update=first_update,
+        )
 
     def evaluate(timestep: int) -> None:
         nonlocal eval_time
@@ -297,16 +372,30 @@ def _train_lanes(
 
     bar = tqdm(
         total=n_updates * rollout * len(lanes),
+        initial=first_update * rollout * len(lanes),
         unit="step",
         desc=f"fast {config.algo} {config.preset} ×{len(lanes)}",
         disable=not progress,
         mininterval=1.0,
         dynamic_ncols=True,
     )
-    next_eval = settings.eval_interval
-    learn_start = time.perf_counter()
+    learn_start = time.perf_counter() - learned_s
+
+    def snapshot() -> Checkpoint:
+        """The batch as it stands after update ``done_updates`` and its evaluation."""
+        now = time.perf_counter()
+        clocks = {"wall_s": now - started, "learn_s": now - learn_start, "eval_s": eval_time}
+        return Checkpoint(
+            update=done_updates,
+            next_eval=next_eval,
+            states=states,
+            lanes=lanes,
+            clocks=clocks,
+            started_at=started_at,
+        )
+
     try:
-        for done_updates in range(1, n_updates + 1):
+        for done_updates in range(first_update + 1, n_updates + 1):
             states, stats, log = update(states)
             timestep = done_updates * rollout
             _record_rollout(lanes, jax.device_get(stats), first_timestep=timestep - rollout, n_envs=n_envs)
@@ -328,6 +417,8 @@ def _train_lanes(
                 best = [lane.record.best for lane in lanes if lane.record.best is not None]
                 if best:
                     bar.set_postfix(best=f"{max(best):.3f}", refresh=False)
+            if keeper is not None:
+                keeper.after_update(done_updates, snapshot)
         evaluate(n_updates * rollout)
     finally:
         bar.close()
@@ -351,6 +442,30 @@ def _train_lanes(
             lane.error = f"writing the run folder failed: {type(err).__name__}: {err}"
             results.append(_result(lane, **common))
     return results
+
+
+def _resume(
+    checkpoints: CheckpointSchedule,
+    identity: dict[str, Any],
+    n_updates: int,
+    template: Any,
+    lanes: list[_Lane],
+    trainer: Any,
+) -> Checkpoint | None:
+    """The batch's checkpoint, if its folder holds a usable one; a bad one is reported and ignored."""
+    try:
+        return load_checkpoint(
+            checkpoints.path,
+            identity=identity,
+            n_updates=n_updates,
+            template=template,
+            policy_sizes=[(lane.obs_dim, lane.act_dim) for lane in lanes],
+            hidden=trainer.config.hidden,
+            rescale_actions=trainer.config.rescale_actions,
+        )
+    except CheckpointError as err:
+        print(f"morphcomp: ignoring {err}; training the batch from the start", file=sys.stderr, flush=True)
+        return None
 
 
 def _record_update(
