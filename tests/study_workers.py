@@ -31,3 +31,20 @@ def study_run_dying_after_the_first_run_folder(argv: list[str]) -> None:
 
     store.StudyStore._write_run_dir = write_then_die
     main(["study", "run", *argv])
+
+
+def study_run_dying_after_the_first_outcome(argv: list[str]) -> None:
+    """``morphcomp study run ARGV`` whose driver SIGKILLs itself right after the outcome stage commits
+    its first outcome group: the other group of that run is computed but not committed, and the
+    other runs' outcomes are in flight in their workers."""
+    from morphcomp import store
+    from morphcomp.cli import main
+
+    record_outcome = store.StudyStore.record_outcome
+
+    def record_then_die(self: store.StudyStore, *args: object, **kwargs: object) -> None:
+        record_outcome(self, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    store.StudyStore.record_outcome = record_then_die
+    main(["study", "run", *argv])

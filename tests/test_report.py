@@ -196,6 +196,7 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
         "## Regression: fitness on morphological and control complexity",
         "## Trade-off between morphological and control complexity",
         "## Sensitivity to each morphology metric",
+        "## Outcomes beyond fitness: cost and robustness",
         "## Learning curves",
         "## MAP-Elites archive",
         "## Best robot per task",
@@ -208,6 +209,8 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
         in markdown
     )
     assert "Each body-controller pair was trained once" in markdown
+    # The synthetic study has no outcome columns: the section says how a study computes them.
+    assert "an \\[outcomes\\] table with energy = true and robustness = true" in markdown
     assert "| statsmodels |" in markdown
     for metric in METRIC_NAMES:
         assert f"| {metric} |" in markdown

@@ -44,6 +44,10 @@ _LOG2_ATOL = 1e-6
 # about 1e154 a square overflows to inf (coefficients near 1e308, R² nan). 1e150 leaves room for
 # sums over many runs.
 MAX_ABS_VALUE = 1e150
+# The outcomes a regression can take as its response besides fitness (docs/outcomes.md): the
+# numeric energy columns, and every robustness_* column but the settings of its measurement.
+ENERGY_OUTCOMES = ("effort", "work", "distance", "cost_of_transport", "control_energy", "energy_return")
+ROBUSTNESS_SETTINGS = ("robustness_episodes", "robustness_seed", "robustness_simulator", "robustness_error")
 
 
 @dataclass(frozen=True)
@@ -497,14 +501,67 @@ _X2_HINT = (
 )
 
 
-def regress(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False) -> dict[str, OlsFit]:
-    """The paper's regression per task: ``fitness ~ composite + x2`` (``+ composite:x2``)."""
+def available_outcomes(frame: pd.DataFrame) -> list[str]:
+    """The columns of ``frame`` that :func:`regress` can take as its outcome, in column order."""
+    return [
+        column
+        for column in frame.columns
+        if column in ("fitness", "final_return", *ENERGY_OUTCOMES)
+        or (column.startswith("robustness_") and column not in ROBUSTNESS_SETTINGS)
+    ]
+
+
+def select_outcome(dataset: Dataset, outcome: str) -> tuple[Dataset, tuple[str, ...]]:
+    """The dataset's rows that have a value of ``outcome``, and a note of any rows dropped.
+
+    A NaN outcome is one that is undefined for that run (e.g. the cost of transport of a robot that
+    did not move forward, docs/outcomes.md), so the row is left out of that outcome's fit; the note
+    counts them and gives the commonest reason where the dataset has a ``<outcome>_reason`` column.
+
+    Raises:
+        MorphcompError: the dataset has no such outcome column (the message lists those it has), a
+            value is not a number, or no row has a value.
+    """
+    available = available_outcomes(dataset.frame)
+    if outcome not in available:
+        hint = ""
+        if outcome in ENERGY_OUTCOMES or outcome.startswith("robustness_"):
+            group = "energy" if outcome in ENERGY_OUTCOMES else "robustness"
+            hint = f" (a study computes it with [outcomes] {group} = true in its spec)"
+        raise MorphcompError(
+            f"unknown outcome {outcome!r}{hint}; {dataset.source} has: {', '.join(available)}"
+        )
+    frame = dataset.frame.copy()
+    frame[outcome] = _numeric(frame, outcome, dataset.source)
+    missing = frame[outcome].isna()
+    if not missing.any():
+        return replace(dataset, frame=frame), ()
+    if missing.all():
+        raise MorphcompError(f"{dataset.source}: no run has a value of {outcome!r} (every one is NaN)")
+    note = f"{outcome}: dropped {int(missing.sum())} of {len(frame)} rows where it is undefined (NaN)"
+    reasons = frame.loc[missing, f"{outcome}_reason"] if f"{outcome}_reason" in frame else None
+    if reasons is not None and reasons.notna().any():
+        reason = reasons.dropna().astype(str).mode().iloc[0]
+        note += f", most often because {reason}"
+    kept = frame[~missing].reset_index(drop=True)
+    return replace(dataset, frame=kept), (note,)
+
+
+def regress(
+    dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False, outcome: str = "fitness"
+) -> dict[str, OlsFit]:
+    """The paper's regression per task: ``outcome ~ composite + x2`` (``+ composite:x2``).
+
+    ``outcome`` is fitness (the paper's) or any column of :func:`available_outcomes`; the rows of a
+    task with a NaN outcome are left out (see :func:`select_outcome`).
+    """
     if x2 not in get_args(X2Column):
         raise MorphcompError(f"unknown x2 {x2!r}: choose one of {', '.join(get_args(X2Column))}")
+    dataset, _ = select_outcome(dataset, outcome)
     return {
         task: fit_ols(
             dataset.task_frame(task),
-            "fitness",
+            outcome,
             ("composite", x2),
             interaction=("composite", x2) if interaction else None,
             constant_hints={x2: _X2_HINT, "composite": "every run has the same composite complexity"},
@@ -647,6 +704,50 @@ def sensitivity(dataset: Dataset) -> dict[str, TaskSensitivity]:
 
 
 # --------------------------------------------------------------------------------------------------
+# Outcomes beyond fitness
+
+COST_OUTCOMES = ("cost_of_transport", "effort", "control_energy")
+"""The costs a fitness-cost Pareto front is drawn against, in the report's order."""
+
+
+def pareto_front(frame: pd.DataFrame, *, cost: str, fitness: str = "fitness") -> pd.DataFrame:
+    """The runs that no other run dominates: none reaches at least their fitness at most their cost,
+    better in one of the two. Rows with a NaN cost or fitness take no part.
+
+    Two runs with the same fitness and cost are both on the front (neither dominates the other).
+
+    Returns:
+        The front's rows of ``frame`` (its index kept), from the lowest cost up; along it, fitness
+        rises strictly with cost.
+    """
+    valid = frame[frame[cost].notna() & frame[fitness].notna()]
+    # From the cheapest up (the fittest first among equal costs), a run is on the front when it is
+    # fitter than every cheaper run: a cheaper or equally cheap run that is at least as fit dominates it.
+    ordered = valid.sort_values([cost, fitness], ascending=[True, False], kind="stable")
+    keep, best, best_cost = [], -math.inf, math.nan
+    for index, run_cost, run_fitness in zip(
+        ordered.index, ordered[cost].to_numpy(float), ordered[fitness].to_numpy(float), strict=True
+    ):
+        if run_fitness > best:
+            keep.append(index)
+            best, best_cost = run_fitness, run_cost
+        elif run_fitness == best and run_cost == best_cost:
+            keep.append(index)
+    return ordered.loc[keep]
+
+
+def robustness_ratio_columns(frame: pd.DataFrame) -> list[str]:
+    """The robustness ratios of ``frame`` (``robustness_<perturbation>``, not ``_mean`` or baseline)."""
+    return [
+        column
+        for column in available_outcomes(frame)
+        if column.startswith("robustness_")
+        and not column.endswith("_mean")
+        and column != "robustness_baseline"
+    ]
+
+
+# --------------------------------------------------------------------------------------------------
 # The whole analysis
 
 
@@ -659,13 +760,15 @@ class Analysis:
     interaction: bool
     regression: dict[str, OlsFit]
     sensitivity: dict[str, TaskSensitivity]
+    outcome: str = "fitness"
+    outcome_notes: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """The ``--json`` document (see docs/analysis.md)."""
         paper = {
             task: {"beta0": row.beta0, "beta1": row.beta1, "beta2": row.beta2, "r2": row.r2}
             for task in self.dataset.tasks
-            if (row := paper_row(task)) is not None
+            if (row := paper_row(task)) is not None and self.outcome == "fitness"
         }
         return {
             "dataset": {
@@ -674,7 +777,9 @@ class Analysis:
                 "tasks": self.dataset.tasks,
                 "notes": list(self.dataset.notes),
             },
-            "model": model_formula(self.x2, self.interaction),
+            "outcome": self.outcome,
+            "outcome_notes": list(self.outcome_notes),
+            "model": model_formula(self.x2, self.interaction, self.outcome),
             "x2": self.x2,
             "interaction": self.interaction,
             "regression": {task: fit.to_json() for task, fit in self.regression.items()},
@@ -683,19 +788,25 @@ class Analysis:
         }
 
 
-def model_formula(x2: X2Column, interaction: bool) -> str:
+def model_formula(x2: X2Column, interaction: bool, outcome: str = "fitness") -> str:
     """The fitted model as text, e.g. ``fitness ~ composite + log2_flops``."""
-    return f"fitness ~ composite + {x2}" + (f" + composite:{x2}" if interaction else "")
+    return f"{outcome} ~ composite + {x2}" + (f" + composite:{x2}" if interaction else "")
 
 
-def analyze(dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False) -> Analysis:
-    """Runs the regression and the sensitivity analysis on ``dataset``."""
+def analyze(
+    dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False, outcome: str = "fitness"
+) -> Analysis:
+    """Runs the regression of ``outcome`` (see :func:`regress`) and the sensitivity analysis (of
+    fitness, on every run) on ``dataset``."""
+    _, notes = select_outcome(dataset, outcome)
     return Analysis(
         dataset=dataset,
         x2=x2,
         interaction=interaction,
-        regression=regress(dataset, x2=x2, interaction=interaction),
+        regression=regress(dataset, x2=x2, interaction=interaction, outcome=outcome),
         sensitivity=sensitivity(dataset),
+        outcome=outcome,
+        outcome_notes=notes,
     )
 
 
@@ -751,7 +862,7 @@ def format_table(analysis: Analysis) -> list[str]:
         cells = [format_coefficient(None if fit.params is None else fit.params[i]) for i in range(k)]
         cells += [format_number(fit.r2), str(fit.n)]
         lines.append(f"{task:<24}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths[1:], strict=True)))
-        row = paper_row(task)
+        row = paper_row(task) if analysis.outcome == "fitness" else None  # the paper regresses fitness
         if row is not None:
             paper = [f"{row.beta0:.6f}", f"{row.beta1:.6f}", f"{row.beta2:.6f}", *(["-"] * len(extra))]
             paper += [f"{row.r2:.6f}", "-"]
@@ -789,9 +900,9 @@ def format_text(analysis: Analysis) -> str:
     dataset = analysis.dataset
     lines = [
         f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)",
-        *(f"note: {note}" for note in dataset.notes),
+        *(f"note: {note}" for note in (*dataset.notes, *analysis.outcome_notes)),
         "",
-        f"Regression per task (OLS): {model_formula(analysis.x2, analysis.interaction)}",
+        f"Regression per task (OLS): {model_formula(analysis.x2, analysis.interaction, analysis.outcome)}",
         *format_table(analysis),
     ]
     if (caveat := paper_comparability(analysis.x2, analysis.interaction)) is not None:

@@ -2,7 +2,8 @@
 
 The report holds the study spec, the software versions, the regression table beside the paper's
 with the full statistics, the trade-off and sensitivity figures, learning curves, the MAP-Elites
-archive figures, the best robot of each task (with a GIF where the controller renderer works), and
+archive figures, the fitness-cost Pareto fronts and robustness against complexity (where the study
+computed outcomes), the best robot of each task (with a GIF where the controller renderer works), and
 the caveats a reader needs to weigh the numbers: N, R², seeds, confounding.
 
 The report folder is built in a temporary folder beside its destination and exchanged with it in one
@@ -35,6 +36,7 @@ from tqdm import tqdm
 from morphcomp import __version__
 from morphcomp import store as study_store
 from morphcomp.analysis import (
+    COST_OUTCOMES,
     Analysis,
     Dataset,
     OlsFit,
@@ -48,6 +50,8 @@ from morphcomp.analysis import (
     model_formula,
     paper_comparability,
     paper_row,
+    pareto_front,
+    robustness_ratio_columns,
 )
 from morphcomp.errors import MorphcompError
 from morphcomp.executors import describe_exit
@@ -434,6 +438,58 @@ def _sensitivity_section(page: _Page, analysis: Analysis, out: _Outputs) -> None
         _fit_table(page, sens.metric_regression)
 
 
+def _outcomes_section(page: _Page, analysis: Analysis, out: _Outputs) -> None:
+    """The fitness-cost Pareto front per task and robustness against each complexity
+    (docs/outcomes.md); where the dataset has no outcome columns, how to get them."""
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.analysis import pareto_figure, robustness_figure
+
+    dataset = analysis.dataset
+    page.heading(2, "Outcomes beyond fitness: cost and robustness", "outcomes")
+    costs = [c for c in COST_OUTCOMES if c in dataset.frame and dataset.frame[c].notna().any()]
+    robustness = [c for c in robustness_ratio_columns(dataset.frame) if dataset.frame[c].notna().any()]
+    if not costs and not robustness:
+        page.paragraph(
+            "Not available: the dataset has no outcome columns. A study computes them for every run "
+            "when its spec has an [outcomes] table with energy = true and robustness = true (options "
+            "episodes and seed); see docs/outcomes.md. They can also be measured for one run with "
+            "morphcomp evaluate RUN_DIR --energy --robustness."
+        )
+        return
+    page.paragraph(
+        "Costs and robustness are measured on each run's deterministic evaluation episodes (docs/outcomes.md). "
+        "The Pareto front of a task holds the runs that no other run beats on both fitness and cost: "
+        "which bodies and controllers reach a fitness at the lowest cost. Runs whose cost is undefined "
+        "(e.g. the cost of transport of a robot that did not move forward) are left out of that front."
+    )
+    for task in dataset.tasks:
+        frame = dataset.task_frame(task)
+        page.heading(3, task)
+        task_costs = [c for c in costs if frame[c].notna().any()]
+        if task_costs:
+            paths = save_figure(pareto_figure(frame, task=task, costs=task_costs),
+                                page.figures / f"pareto-{_slug(task)}.png", formats=("png", "svg"))  # fmt: skip
+            out.files += paths
+            page.image(paths[0], f"{task}: fitness against cost, with the Pareto front")
+        for cost in task_costs:
+            front = pareto_front(frame, cost=cost)
+            page.paragraph(f"Pareto front of fitness against {cost}, from the lowest cost up:")
+            page.table(
+                ["body", "controller", "fitness", cost],
+                [[str(r["body"]), str(r["controller"]), _cell(r["fitness"]), _cell(r[cost])] for _, r in front.iterrows()],
+            )  # fmt: skip
+        task_robustness = [c for c in robustness if frame[c].notna().any()]
+        if task_robustness:
+            paths = save_figure(robustness_figure(frame, task=task, columns=task_robustness),
+                                page.figures / f"robustness-{_slug(task)}.png", formats=("png", "svg"))  # fmt: skip
+            out.files += paths
+            page.image(
+                paths[0], f"{task}: robustness (fraction of the unperturbed return kept) against complexity"
+            )
+        else:
+            page.paragraph("No robustness outcome is defined for this task's runs.")
+
+
 def _learning_curves_section(page: _Page, inputs: ReportInputs, out: _Outputs) -> None:
     from morphcomp.plots import save_figure
     from morphcomp.plots.analysis import learning_curves_figure
@@ -733,6 +789,7 @@ def write_report(
         _regression_section(page, analysis)
         _tradeoff_section(page, analysis, out)
         _sensitivity_section(page, analysis, out)
+        _outcomes_section(page, analysis, out)
         _learning_curves_section(page, inputs, out)
         _archive_section(page, inputs.study_dir, out)
         _best_section(page, inputs, render_gifs, out)

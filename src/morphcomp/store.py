@@ -14,6 +14,10 @@ Tables:
              (pending/running/done/failed), attempts, interruptions, error, times.
     results  one row per done run: fitness, final_return, dims, FLOPs, throughput, full run.json.
     evals    evaluation curve points (run_key, timestep, mean_return).
+    outcomes one row per done run and outcome group (``energy``, ``robustness``; see
+             docs/outcomes.md) once computed: status (done/failed), attempts, the group's flat
+             columns as JSON (null for NaN), error, wall time. A store made before outcomes
+             existed gains the (empty) table when its driver next opens it.
 """
 
 from __future__ import annotations
@@ -21,12 +25,13 @@ from __future__ import annotations
 import fcntl
 import functools
 import json
+import math
 import os
 import shutil
 import sqlite3
 import tarfile
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from io import BytesIO
@@ -43,12 +48,27 @@ DB_NAME = "study.sqlite"
 LOCK_NAME = ".lock"
 SCHEMA_VERSION = 1
 TABLES = ("meta", "bodies", "runs", "results", "evals")
+"""The tables every study store has; ``outcomes`` may be missing from one that predates it."""
+OUTCOMES_TABLE = """
+CREATE TABLE IF NOT EXISTS outcomes (
+    run_key TEXT NOT NULL REFERENCES runs(run_key),
+    outcome_group TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('done', 'failed')),
+    attempts INTEGER NOT NULL,
+    values_json TEXT,
+    error TEXT,
+    wall_time_s REAL,
+    computed_at REAL NOT NULL,
+    PRIMARY KEY (run_key, outcome_group)
+);
+"""
 _STAGING_TAG = "incoming"
 _NEW_DB_NAME = f".{DB_NAME}.new"
 # How often a run may be cut short by the driver stopping before that counts as a failed attempt.
 MAX_INTERRUPTIONS = 5
 
-SCHEMA = """
+SCHEMA = (
+    """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS bodies (
     body_key TEXT PRIMARY KEY,
@@ -93,6 +113,8 @@ CREATE TABLE IF NOT EXISTS evals (
     PRIMARY KEY (run_key, timestep)
 );
 """
+    + OUTCOMES_TABLE
+)
 
 
 @dataclass(frozen=True)
@@ -170,6 +192,7 @@ class StudyStore:
             with self._sqlite_errors("opening"):
                 self._db.execute("PRAGMA synchronous=FULL")
                 self._db.execute("PRAGMA foreign_keys=ON")
+                self._db.execute(OUTCOMES_TABLE)  # a no-op but on a store older than the table
             self._remove_stale_staging()
         except BaseException:
             self.close()
@@ -454,6 +477,8 @@ class StudyStore:
         with self.transaction() as db:
             db.execute("DELETE FROM evals WHERE run_key = ?", (run_key,))
             db.execute("DELETE FROM results WHERE run_key = ?", (run_key,))
+            # Outcomes belong to the folder being replaced (none exist unless the run was done).
+            db.execute("DELETE FROM outcomes WHERE run_key = ?", (run_key,))
             if failed:
                 db.execute(
                     "UPDATE runs SET status = 'failed', error = ?, finished_at = ? WHERE run_key = ?",
@@ -503,6 +528,62 @@ class StudyStore:
                 f"writing the run folder {final} failed ({err.strerror or err}); free space (or fix "
                 "the folder's permissions) and run the study again: it resumes with this run"
             ) from None
+
+    # --- outcomes --------------------------------------------------------------------------
+
+    @_reading
+    def outcomes_to_compute(self, groups: Sequence[str], max_attempts: int) -> list[tuple[str, str]]:
+        """(run_key, group) of each done run whose ``groups`` outcome is not done yet, with attempts
+        left, in run order. An outcome cut short by the driver stopping left no row: it is here again."""
+        if not groups:
+            return []
+        recorded = {
+            (row["run_key"], row["outcome_group"]): (row["status"], row["attempts"])
+            for row in self._db.execute("SELECT run_key, outcome_group, status, attempts FROM outcomes")
+        }
+        todo = []
+        for (run_key,) in self._db.execute("SELECT run_key FROM runs WHERE status = 'done' ORDER BY rowid"):
+            for group in groups:
+                status, attempts = recorded.get((run_key, group), ("failed", 0))
+                if status == "failed" and attempts < max_attempts:
+                    todo.append((run_key, group))
+        return todo
+
+    def record_outcome(
+        self,
+        run_key: str,
+        group: str,
+        *,
+        values: dict[str, Any] | None,
+        error: str | None,
+        wall_time_s: float | None,
+    ) -> None:
+        """Commits one computed outcome group of a run (``values``, or the ``error`` it failed with)."""
+        payload = None if values is None else json.dumps(_nan_to_null(values), allow_nan=False)
+        with self.transaction() as db:
+            db.execute(
+                "INSERT INTO outcomes (run_key, outcome_group, status, attempts, values_json, error, "
+                "wall_time_s, computed_at) VALUES (?, ?, ?, 1, ?, ?, ?, ?) "
+                "ON CONFLICT (run_key, outcome_group) DO UPDATE SET status = excluded.status, "
+                "attempts = attempts + 1, values_json = excluded.values_json, error = excluded.error, "
+                "wall_time_s = excluded.wall_time_s, computed_at = excluded.computed_at",
+                (run_key, group, "done" if values is not None else "failed", payload, error,
+                 wall_time_s, time.time()),
+            )  # fmt: skip
+
+    @_reading
+    def outcome_rows(self) -> list[dict[str, Any]]:
+        """Every outcomes row of a done run, in run order (none from a store that predates the table)."""
+        exists = self._db.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'outcomes'"
+        ).fetchone()
+        if exists is None:
+            return []
+        query = (
+            "SELECT outcomes.* FROM outcomes JOIN runs USING (run_key) WHERE runs.status = 'done' "
+            "ORDER BY runs.rowid, outcomes.outcome_group"
+        )
+        return [dict(row) for row in self._db.execute(query)]
 
     # --- reading ---------------------------------------------------------------------------
 
@@ -587,23 +668,48 @@ def dataset_records(store: StudyStore) -> list[dict[str, Any]]:
     return records
 
 
+def outcome_records(store: StudyStore) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """The outcome columns of each done run (keyed by run_key), and every such column in order.
+
+    A group's columns are its values' keys (docs/outcomes.md), then ``<group>_error``: empty where
+    the group was computed, the reason where it failed (its values are then missing). A group no
+    run has gives no columns, so a study without outcomes exports exactly :func:`dataset_columns`.
+    """
+    by_run: dict[str, dict[str, Any]] = {}
+    columns: dict[str, list[str]] = {}
+    for row in store.outcome_rows():
+        group = row["outcome_group"]
+        names = columns.setdefault(group, [])
+        record = by_run.setdefault(row["run_key"], {})
+        if row["values_json"] is not None:
+            values = json.loads(row["values_json"])
+            names += [name for name in values if name not in names]
+            record.update({k: math.nan if v is None else v for k, v in values.items()})
+        record[f"{group}_error"] = row["error"] or ""
+    ordered = [name for group in sorted(columns) for name in (*columns[group], f"{group}_error")]
+    return by_run, ordered
+
+
 def load_dataset(study_dir: Path):
-    """The study's dataset as a pandas DataFrame (columns of docs/architecture.md)."""
+    """The study's dataset as a pandas DataFrame (columns of docs/architecture.md), with the
+    outcome columns of docs/outcomes.md where the study computed outcomes."""
     import pandas as pd
 
     with StudyStore(study_dir) as store:
         records = dataset_records(store)
-    columns = dataset_columns()
-    return pd.DataFrame.from_records(records, columns=columns)
+        outcomes, outcome_columns = outcome_records(store)
+    for record in records:
+        record.update(outcomes.get(record["run_key"], {}))
+    return pd.DataFrame.from_records(records, columns=dataset_columns(outcome_columns))
 
 
-def dataset_columns() -> list[str]:
-    """Column order of the exported dataset."""
+def dataset_columns(outcome_columns: Sequence[str] = ()) -> list[str]:
+    """Column order of the exported dataset, then ``outcome_columns`` (see :func:`outcome_records`)."""
     return [
         "run_key", "task", "algo", "preset", "controller", "seed", "timesteps", "body_key", "body",
         *METRIC_NAMES, *(f"{m}_norm" for m in METRIC_NAMES), "composite",
         *(f"{m}_level" for m in METRIC_NAMES),
-        "obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return",
+        "obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return", *outcome_columns,
     ]  # fmt: skip
 
 
@@ -625,3 +731,8 @@ def load_spec_text(study_dir: Path) -> str:
     if text is None:
         raise MorphcompError(f"{study_dir}: the study has no spec recorded")
     return text
+
+
+def _nan_to_null(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` with NaN as None, so that the stored JSON is strict JSON (it has no NaN)."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in values.items()}

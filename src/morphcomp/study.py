@@ -2,8 +2,12 @@
 
 :func:`run_study` runs (or resumes) the runs a :class:`~morphcomp.study_spec.StudySpec` plans, in
 batches that its backend (:mod:`morphcomp.control.backends`) forms, and records each outcome in
-the study's store (:mod:`morphcomp.store`). :func:`study_status` reads the progress of a study,
-running or not; :func:`export_dataset` writes its dataset.
+the study's store (:mod:`morphcomp.store`). A fast batch checkpoints into
+``STUDY_DIR/.checkpoints/<batch>/`` (:mod:`morphcomp.control.batch_checkpoint`), so a batch cut
+short resumes where it was; the folder goes once the batch's runs are committed. Then, where the
+spec enables outcomes, :func:`~morphcomp.outcome_stage.run_outcome_stage` computes them per run.
+:func:`study_status` reads the progress of a study, running or not, down to the updates of a
+running batch; :func:`export_dataset` writes its dataset.
 """
 
 from __future__ import annotations
@@ -13,8 +17,10 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import tomllib
-from dataclasses import dataclass
+from contextlib import suppress
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +28,17 @@ import numpy as np
 from morphcomp import __version__
 from morphcomp.body import Body
 from morphcomp.control.backends import EVOGYM, TrainingBackend, get_backend
+from morphcomp.control.batch_checkpoint import (
+    DEFAULT_EVERY_S,
+    BatchProgress,
+    CheckpointSchedule,
+    read_progress,
+)
 from morphcomp.errors import MorphcompError
 from morphcomp.executors import LocalExecutor, RayExecutor
 from morphcomp.fileio import atomic_write_bytes
 from morphcomp.metrics import compute_metrics
+from morphcomp.outcome_stage import run_outcome_stage
 from morphcomp.store import StudyStore, load_dataset
 from morphcomp.study_spec import (
     ExecutorSpec,
@@ -35,7 +48,18 @@ from morphcomp.study_spec import (
     parse_executor,
     plan_runs,
 )
-from morphcomp.workers import BatchOutcome, BatchTask, RunOutcome, RunTask, Worker, execute
+from morphcomp.workers import (
+    BatchOutcome,
+    BatchTask,
+    RunOutcome,
+    RunTask,
+    Worker,
+    compute_outcomes,
+    execute,
+)
+
+CHECKPOINTS_DIR = ".checkpoints"
+"""The folder of a study holding one checkpoint folder per batch in training, named by its key."""
 
 
 @dataclass(frozen=True)
@@ -123,11 +147,21 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
     return OpenStudy(store, planned)
 
 
-def batch_runs(backend: TrainingBackend, tasks: list[RunTask], planned: list[RunTask]) -> list[BatchTask]:
+def batch_runs(
+    backend: TrainingBackend,
+    tasks: list[RunTask],
+    planned: list[RunTask],
+    *,
+    checkpoints_dir: Path | None = None,
+    checkpoint_every_s: float = DEFAULT_EVERY_S,
+) -> list[BatchTask]:
     """The batches ``backend`` trains ``tasks`` in (see :meth:`TrainingBackend.batch_key`).
 
     A batch's simulator is padded for every planned run of its group, not only for the runs still
     to do, so that a batch retrained after an interruption runs the same arithmetic as the first.
+    With ``checkpoints_dir``, a batched backend's batch checkpoints into its own folder there,
+    named by the batch's key: a digest of its runs' keys, so a retry of the same runs resumes from
+    it and a batch of other runs never sees it.
     """
 
     def key(task: RunTask) -> tuple[str, ...]:
@@ -151,12 +185,16 @@ def batch_runs(backend: TrainingBackend, tasks: list[RunTask], planned: list[Run
             batch_key = (
                 f"batch-{first.task}-{first.algo}-{controller_name(first.hidden)}-{len(runs)}runs-{digest}"
             )
+        checkpoints = None
+        if backend.batched and checkpoints_dir is not None:
+            checkpoints = CheckpointSchedule(folder=checkpoints_dir / batch_key, every_s=checkpoint_every_s)
         batches.append(
             BatchTask(
                 run_key=batch_key,
                 backend=backend.name,
                 runs=tuple(runs),
                 padding=backend.padding(first.task, planned_grids[group_key]),
+                checkpoints=checkpoints,
             )
         )
     return batches
@@ -224,9 +262,17 @@ def run_study(
             else:
                 bar.write(f"run {outcome.run_key} failed: {outcome.error}")
 
+        checkpoints_dir = study_dir / CHECKPOINTS_DIR
+
         def on_outcome(outcome: BatchOutcome) -> None:
             for run in outcome.outcomes:
                 on_run_outcome(run)
+            # Every run trained to its end and is committed: the batch's checkpoint has served. (A
+            # batch whose worker died keeps it, for its retry to resume from.)
+            if all(run.result is not None for run in outcome.outcomes):
+                shutil.rmtree(checkpoints_dir / outcome.run_key, ignore_errors=True)
+                with suppress(OSError):  # not empty while other batches train
+                    checkpoints_dir.rmdir()
             bar.set_postfix_str(_postfix(store), refresh=True)
 
         try:
@@ -234,8 +280,24 @@ def run_study(
                 todo = [by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts)]
                 if not todo:
                     break
-                batches = batch_runs(backend, todo, opened.planned)
+                batches = batch_runs(
+                    backend,
+                    todo,
+                    opened.planned,
+                    checkpoints_dir=checkpoints_dir,
+                    checkpoint_every_s=executor.checkpoint_every_s,
+                )
                 make_executor(executor, worker).run(batches, on_start=on_start, on_outcome=on_outcome)
+            if spec.outcomes.groups:
+                bar.set_description_str(f"study {spec.name}: outcomes")
+                run_outcome_stage(
+                    store,
+                    spec.outcomes,
+                    schedule=make_executor(executor, compute_outcomes).run,
+                    max_attempts=executor.max_attempts,
+                    batched=backend.batched,
+                    write=bar.write,
+                )
         finally:
             bar.close()
         return store.counts()
@@ -259,6 +321,8 @@ class StudyStatus:
             first done run.
         workers: the worker count the ETA assumes.
         failures: (run_key, attempts, error) of failed runs.
+        batches: the progress of each batch with a checkpoint folder: one training, or one cut
+            short that will resume from its last checkpoint.
     """
 
     name: str
@@ -267,6 +331,7 @@ class StudyStatus:
     eta_s: float | None
     workers: int
     failures: list[tuple[str, int, str | None]]
+    batches: list[BatchProgress] = field(default_factory=list)
 
 
 def study_status(study_dir: Path) -> StudyStatus:
@@ -290,7 +355,18 @@ def study_status(study_dir: Path) -> StudyStatus:
         }
     )
     eta = None if mean is None else remaining * mean / workers
-    return StudyStatus(spec_json.get("name", "?"), counts, mean, eta, workers, failures)
+    return StudyStatus(
+        spec_json.get("name", "?"), counts, mean, eta, workers, failures, batch_progress(Path(study_dir))
+    )
+
+
+def batch_progress(study_dir: Path) -> list[BatchProgress]:
+    """How far each batch with a checkpoint folder in the study is, by batch key."""
+    folder = Path(study_dir) / CHECKPOINTS_DIR
+    if not folder.is_dir():
+        return []
+    found = (read_progress(path) for path in sorted(folder.iterdir()) if path.is_dir())
+    return [progress for progress in found if progress is not None]
 
 
 def _recorded_executor(spec_text: str) -> ExecutorSpec:

@@ -29,6 +29,13 @@ A spec looks like ``studies/demo.toml``::
     kind = "local"           # or "ray"
     workers = 2              # default: one per core
     max_attempts = 3         # a failed or interrupted run is retried up to this many times in all
+    checkpoint_every_s = 300 # fast backend: a batch saves its state this often (wall seconds)
+
+    [outcomes]               # optional: outcomes beyond fitness, computed for each done run
+    energy = true            # effort, work, cost of transport, control energy (docs/outcomes.md)
+    robustness = true        # return under seeded perturbations
+    episodes = 10            # robustness: perturbed episodes per perturbation
+    seed = 0                 # robustness: seeds the perturbations
 
 The executor section says how to run, not what to run, so it is not part of the spec's identity
 (:attr:`StudySpec.spec_hash`): a study started locally may be resumed on Ray.
@@ -66,7 +73,10 @@ TOP_LEVEL_KEYS = {
     "overrides",
     "executor",
     "backend",
+    "outcomes",
 }
+OUTCOME_GROUPS = ("energy", "robustness")
+"""The outcome groups a spec's ``[outcomes]`` table can enable, in the order they are computed."""
 
 
 # How much of a bad value a message quotes.
@@ -87,12 +97,45 @@ class ExecutorSpec:
         workers: concurrent runs; default one per core (local) or the cluster's CPUs (ray).
         ray_address: an existing Ray cluster to connect to; default a local instance.
         max_attempts: how many times a run may be started before it stays failed.
+        checkpoint_every_s: wall seconds between a fast batch's checkpoints (see
+            :mod:`morphcomp.control.batch_checkpoint`); they change no result.
     """
 
     kind: ExecutorKind = "local"
     workers: int | None = None
     ray_address: str | None = None
     max_attempts: int = 3
+    checkpoint_every_s: float = 300.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutcomesSpec:
+    """Which outcomes beyond fitness a study computes for each done run (docs/outcomes.md).
+
+    Args:
+        energy: :func:`morphcomp.control.outcomes.energy_outcomes` on the run's evaluation episodes.
+        robustness: :func:`morphcomp.control.outcomes.robustness_outcomes` with its default
+            perturbations.
+        episodes: the robustness outcomes' perturbed episodes per perturbation.
+        seed: the seed of the robustness outcomes' perturbations.
+    """
+
+    energy: bool = False
+    robustness: bool = False
+    episodes: int = 10
+    seed: int = 0
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        """The enabled groups, in :data:`OUTCOME_GROUPS` order."""
+        return tuple(g for g in OUTCOME_GROUPS if getattr(self, g))
+
+    def identity(self) -> dict[str, Any]:
+        """What decides the outcomes' values (the robustness settings only where it is enabled)."""
+        out: dict[str, Any] = {"energy": self.energy, "robustness": self.robustness}
+        if self.robustness:
+            out.update(episodes=self.episodes, seed=self.seed)
+        return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,6 +170,7 @@ class StudySpec:
     overrides: dict[str, Any] = field(default_factory=dict)
     backend: str = EVOGYM
     executor: ExecutorSpec = field(default_factory=ExecutorSpec)
+    outcomes: OutcomesSpec = field(default_factory=OutcomesSpec)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> StudySpec:
@@ -174,13 +218,18 @@ class StudySpec:
             overrides=_parse_overrides(data.get("overrides", {})),
             backend=_parse_str(data, "backend", EVOGYM),
             executor=parse_executor(data.get("executor", {})),
+            outcomes=_parse_outcomes(data.get("outcomes", {})),
         )
         _check_training_fields(spec)
         return spec
 
     def identity(self) -> dict[str, Any]:
-        """Everything that decides which runs exist and what they compute (no executor)."""
-        return {
+        """Everything that decides which runs exist and what they compute (no executor).
+
+        The outcomes appear only where some are enabled, so a spec without them keeps the hash
+        it had before outcomes existed.
+        """
+        identity = {
             "name": self.name,
             "bodies": {
                 "source": self.bodies.source,
@@ -197,6 +246,9 @@ class StudySpec:
             "overrides": self.overrides,
             "backend": self.backend,
         }
+        if self.outcomes.groups:
+            identity["outcomes"] = self.outcomes.identity()
+        return identity
 
     @property
     def spec_hash(self) -> str:
@@ -360,7 +412,9 @@ def parse_executor(value: Any) -> ExecutorSpec:
     """Validates a spec's ``[executor]`` table (also read back from a stored spec's text)."""
     if not isinstance(value, dict):
         raise SpecError('section "executor" must be a table')
-    _reject_unknown_fields("executor", value, {"kind", "workers", "ray_address", "max_attempts"})
+    _reject_unknown_fields(
+        "executor", value, {"kind", "workers", "ray_address", "max_attempts", "checkpoint_every_s"}
+    )
     kind = value.get("kind", "local")
     if kind not in EXECUTOR_KINDS:
         raise SpecError(f'field "executor.kind" must be one of {list(EXECUTOR_KINDS)}, got {kind!r}')
@@ -372,7 +426,41 @@ def parse_executor(value: Any) -> ExecutorSpec:
         workers=_parse_positive_int(value, "workers", None, section="executor"),
         ray_address=address,
         max_attempts=_parse_positive_int(value, "max_attempts", 3, section="executor") or 3,
+        checkpoint_every_s=_parse_checkpoint_interval(value.get("checkpoint_every_s", 300.0)),
     )
+
+
+def _parse_outcomes(value: Any) -> OutcomesSpec:
+    if not isinstance(value, dict):
+        raise SpecError('section "outcomes" must be a table such as energy = true, robustness = true')
+    _reject_unknown_fields("outcomes", value, {*OUTCOME_GROUPS, "episodes", "seed"})
+    for group in OUTCOME_GROUPS:
+        if not isinstance(value.get(group, False), bool):
+            raise SpecError(f'field "outcomes.{group}" must be true or false, got {_shown(value[group])}')
+    robustness = value.get("robustness", False)
+    for key in ("episodes", "seed"):
+        if key in value and not robustness:
+            raise SpecError(
+                f'field "outcomes.{key}" sets the robustness outcomes\' {key}: add robustness = true, '
+                f"or remove {key}"
+            )
+    seed = value.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise SpecError(f'field "outcomes.seed" must be an integer in 0..2**32-1, got {_shown(seed)}')
+    return OutcomesSpec(
+        energy=value.get("energy", False),
+        robustness=robustness,
+        episodes=_parse_positive_int(value, "episodes", 10, section="outcomes") or 10,
+        seed=seed,
+    )
+
+
+def _parse_checkpoint_interval(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < float("inf"):
+        raise SpecError(
+            f'field "executor.checkpoint_every_s" must be a positive number of seconds, got {value!r}'
+        )
+    return float(value)
 
 
 def _check_training_fields(spec: StudySpec) -> None:

@@ -4,9 +4,16 @@ A study's unit of work is a :class:`BatchTask`: the runs of one task, algorithm,
 architecture and budget that its backend (:mod:`morphcomp.control.backends`) trains together. For
 the ``evogym`` backend a batch is a single run; for ``fast`` it is every body and seed of a task
 and architecture. :func:`execute` trains a batch into a private temporary folder and returns each
-run's result and files (as a tar); it writes nothing into the study, so the driver stays the only
-writer and workers on other machines need no shared file system. The executors
+run's result and files (as a tar). Of the study it writes only a fast batch's checkpoint folder
+(``STUDY_DIR/.checkpoints/<batch>/``, :mod:`morphcomp.control.batch_checkpoint`), which no one
+else writes and the driver removes once it has committed the batch's runs; so the driver stays the
+only writer of the store, and workers on other machines need no shared file system (without one,
+a worker's checkpoints land on its own disk, and a retry resumes from them only there). The executors
 (:mod:`morphcomp.executors`) only schedule batches.
+
+The outcome stage (:mod:`morphcomp.outcome_stage`) uses the same executors with another task:
+:func:`compute_outcomes` gets an :class:`OutcomeTask` (committed run folders, as tars, and the
+outcome groups to compute) and returns an :class:`OutcomeResults`; it writes nothing in the study.
 """
 
 from __future__ import annotations
@@ -14,13 +21,19 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import tarfile
 import tempfile
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from morphcomp.control.batch_checkpoint import CheckpointSchedule
 
 WORKER_LOG = "worker.log"
 
@@ -75,12 +88,15 @@ class BatchTask:
         runs: the runs.
         padding: the batched simulator's array sizes (those of the whole planned group, so that
             a retrained batch computes the same), or None.
+        checkpoints: where and how often a batched backend's batch saves its state, so that a
+            retried batch resumes (the one folder a worker writes in the study), or None.
     """
 
     run_key: str
     backend: str
     runs: tuple[RunTask, ...]
     padding: dict[str, int] | None = None
+    checkpoints: CheckpointSchedule | None = None
 
     def failed(self, reason: str) -> BatchOutcome:
         """The outcome of a batch whose worker died or failed: every run fails with ``reason``."""
@@ -95,7 +111,62 @@ class BatchOutcome:
     outcomes: tuple[RunOutcome, ...]
 
 
-Worker = Callable[[BatchTask], BatchOutcome]
+@dataclass(frozen=True, kw_only=True)
+class OutcomeRun:
+    """One done run of an :class:`OutcomeTask`.
+
+    Args:
+        run_key: the run's id in the store.
+        groups: the outcome groups still to compute (``energy`` and/or ``robustness``).
+        artefacts: the committed run folder as a tar (so that a worker needs no shared file system).
+    """
+
+    run_key: str
+    groups: tuple[str, ...]
+    artefacts: bytes
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutcomeTask:
+    """Done runs whose outcome groups (docs/outcomes.md) one worker computes; picklable.
+
+    Args:
+        runs: the runs: one, or for a batched backend a training batch's, whose simulator the
+            worker then compiles once for all of them.
+        episodes: the robustness outcomes' perturbed episodes per perturbation.
+        seed: the robustness outcomes' seed.
+    """
+
+    runs: tuple[OutcomeRun, ...]
+    episodes: int
+    seed: int
+
+    def failed(self, reason: str) -> OutcomeResults:
+        """The results of a task whose worker died: every group of every run fails with ``reason``."""
+        return OutcomeResults(
+            tuple(GroupOutcome(run.run_key, g, None, reason, None) for run in self.runs for g in run.groups)
+        )
+
+
+@dataclass(frozen=True)
+class GroupOutcome:
+    """One outcome group of a run: its flat columns (``to_dict()``), or the one-line ``error``."""
+
+    run_key: str
+    group: str
+    values: dict[str, Any] | None
+    error: str | None
+    wall_time_s: float | None
+
+
+@dataclass(frozen=True)
+class OutcomeResults:
+    """What :func:`compute_outcomes` returns: one :class:`GroupOutcome` per run and group of the task."""
+
+    groups: tuple[GroupOutcome, ...]
+
+
+Worker = Callable[[BatchTask], BatchOutcome] | Callable[[OutcomeTask], OutcomeResults]
 
 
 @contextmanager
@@ -153,6 +224,7 @@ def execute(batch: BatchTask) -> BatchOutcome:
             overrides=first.overrides,
             padding=batch.padding,
             progress=False,
+            checkpoints=batch.checkpoints,
         )
         try:
             with _output_to(log_path):
@@ -169,3 +241,33 @@ def execute(batch: BatchTask) -> BatchOutcome:
             error = payload.get("error") if payload.get("status") != "done" else None
             outcomes.append(RunOutcome(task.run_key, payload, artefacts, error))
         return BatchOutcome(batch.run_key, tuple(outcomes))
+
+
+def compute_outcomes(task: OutcomeTask) -> OutcomeResults:
+    """Computes each run's outcome groups in this process, each in the simulator the run was trained
+    on. Never raises: a group that fails (a diverged baseline, an unreadable run folder) fails alone."""
+    from morphcomp.control import outcomes
+
+    compute = {
+        "energy": lambda run_dir: outcomes.energy_outcomes(run_dir),
+        "robustness": lambda run_dir: outcomes.robustness_outcomes(
+            run_dir, episodes=task.episodes, seed=task.seed
+        ),
+    }
+    results = []
+    with tempfile.TemporaryDirectory(prefix="morphcomp-outcomes-") as tmp:
+        for run in task.runs:
+            run_dir = Path(tmp) / run.run_key
+            with tarfile.open(fileobj=BytesIO(run.artefacts), mode="r:") as tar:
+                tar.extractall(run_dir, filter="data")
+            for group in run.groups:
+                start = time.perf_counter()
+                try:
+                    # EvoGym prints from C++; in a study that would cross the driver's progress bar.
+                    with _output_to(Path(tmp) / WORKER_LOG):
+                        values = compute[group](run_dir).to_dict()
+                except Exception as err:  # one group's failure must not lose the others' values
+                    results.append(GroupOutcome(run.run_key, group, None, failure_reason(err), None))
+                    continue
+                results.append(GroupOutcome(run.run_key, group, values, None, time.perf_counter() - start))
+    return OutcomeResults(tuple(results))

@@ -1,5 +1,6 @@
-"""``morphcomp analyze STUDY_DIR|DATA.csv [--json] [--x2 ...] [--interaction]``: the paper's regression
-table per task beside the paper's, and the sensitivity analysis."""
+"""``morphcomp analyze STUDY_DIR|DATA.csv [--json] [--x2 ...] [--interaction] [--outcome ...]``: the
+paper's regression table per task beside the paper's (of fitness, or of any outcome column), and the
+sensitivity analysis."""
 
 from __future__ import annotations
 
@@ -30,13 +31,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="control-complexity regressor (default: log2_flops, as in the paper)",
     )
     parser.add_argument("--interaction", action="store_true", help="add the composite·x2 interaction term")
+    parser.add_argument(
+        "--outcome",
+        default="fitness",
+        metavar="COLUMN",
+        help="the response: fitness (default, the paper's) or an outcome column of docs/outcomes.md, "
+        "e.g. effort, cost_of_transport, robustness_action_0.1; runs where it is NaN are left out",
+    )
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from morphcomp.analysis import analyze, format_text, load_dataset
 
-    analysis = analyze(load_dataset(args.data), x2=args.x2, interaction=args.interaction)
+    analysis = analyze(
+        load_dataset(args.data), x2=args.x2, interaction=args.interaction, outcome=args.outcome
+    )
     if args.json:
         print(json.dumps(analysis.to_json(), indent=2, allow_nan=False))
     else:

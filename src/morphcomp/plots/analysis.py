@@ -1,5 +1,6 @@
 """Figures of the analysis: the trade-off scatter over its fitted plane, the sensitivity box plots,
-learning curves, and a body drawn in EvoGym's colours.
+learning curves, the fitness-cost Pareto fronts and robustness against complexity (outcomes beyond
+fitness, docs/outcomes.md), and a body drawn in EvoGym's colours.
 
 Each function returns a matplotlib :class:`~matplotlib.figure.Figure` built without pyplot (no global
 state, nothing to close); save it with :func:`morphcomp.plots.save_figure`.
@@ -18,7 +19,7 @@ from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from morphcomp.analysis import LEVEL_COLUMNS, OlsFit
+from morphcomp.analysis import LEVEL_COLUMNS, OlsFit, pareto_front
 from morphcomp.metrics import METRIC_NAMES
 from morphcomp.plots import MATERIAL_COLORS
 
@@ -281,6 +282,79 @@ def learning_curves_figure(curves: pd.DataFrame, *, tasks: list[str] | None = No
             ncols=min(4, len(handles)) or 1,
         )
         figure.suptitle("Learning curves of all runs")
+    return figure
+
+
+COST_LABELS = {
+    "cost_of_transport": "cost of transport (work / (m g d), dimensionless)",
+    "effort": "actuation effort (Σ |a − 1| per episode)",
+    "control_energy": "control energy (FLOPs per episode)",
+}
+COMPLEXITY_LABELS = {"composite": X1_LABEL, "log2_flops": X2_LABELS["log2_flops"]}
+
+
+def pareto_figure(frame: pd.DataFrame, *, task: str, costs: list[str]) -> Figure:
+    """Fitness against each cost, one panel per cost, every run a point coloured by its controller,
+    and the fitness-cost Pareto front (:func:`morphcomp.analysis.pareto_front`) as a step line.
+
+    Args:
+        frame: the task's runs (``fitness``, ``controller`` and the ``costs`` columns).
+        task: the task name, for the title.
+        costs: the cost columns, each with at least one value.
+    """
+    controllers = _controller_order(frame["controller"])
+    colors = dict(zip(controllers, _palette(len(controllers)), strict=True))
+    with _style():
+        figure = Figure(figsize=(5.0 * len(costs), 4.4), layout="constrained")
+        axes = np.atleast_1d(figure.subplots(1, len(costs), squeeze=False)).ravel()
+        for ax, cost in zip(axes, costs, strict=True):
+            runs = frame[frame[cost].notna()]
+            for controller in controllers:
+                mine = runs[runs["controller"].astype(str) == controller]
+                ax.scatter(mine[cost], mine["fitness"], s=30, color=colors[controller], edgecolors="black",
+                           linewidths=0.5, label=controller, zorder=3)  # fmt: skip
+            front = pareto_front(runs, cost=cost)
+            ax.step(front[cost], front["fitness"], where="post", color="black", lw=1.4, zorder=2,
+                    label="Pareto front")  # fmt: skip
+            undefined = len(frame) - len(runs)
+            ax.set_title(f"{len(front)} of {len(runs)} runs on the front"
+                         + (f" ({undefined} undefined)" if undefined else ""), fontsize=10)  # fmt: skip
+            ax.set_xlabel(COST_LABELS.get(cost, cost))
+            ax.set_ylabel(FITNESS_LABEL)
+        axes[0].legend(title="controller", loc="best")
+        figure.suptitle(f"{task}: fitness against cost (higher and further left is better)")
+    return figure
+
+
+def robustness_figure(frame: pd.DataFrame, *, task: str, columns: list[str]) -> Figure:
+    """Each robustness ratio against composite morphological and against control complexity: one
+    row of panels per perturbation, every run a point coloured by its controller.
+
+    Args:
+        frame: the task's runs (``composite``, ``log2_flops``, ``controller`` and ``columns``).
+        task: the task name, for the title.
+        columns: robustness ratio columns (``robustness_<perturbation>``).
+    """
+    controllers = _controller_order(frame["controller"])
+    colors = dict(zip(controllers, _palette(len(controllers)), strict=True))
+    with _style():
+        figure = Figure(figsize=(10.0, 2.6 * len(columns) + 0.8), layout="constrained")
+        axes = figure.subplots(len(columns), 2, squeeze=False)
+        for row, column in zip(axes, columns, strict=True):
+            runs = frame[frame[column].notna()]
+            for ax, complexity in zip(row, COMPLEXITY_LABELS, strict=True):
+                for controller in controllers:
+                    mine = runs[runs["controller"].astype(str) == controller]
+                    ax.scatter(mine[complexity], mine[column], s=24, color=colors[controller],
+                               edgecolors="black", linewidths=0.4, label=controller)  # fmt: skip
+                ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+                ax.set_ylabel(f"{column.removeprefix('robustness_')}\n(fraction of return kept)")
+                if not len(runs):
+                    ax.text(0.5, 0.5, "undefined for every run", transform=ax.transAxes, ha="center")
+        for ax, complexity in zip(axes[-1], COMPLEXITY_LABELS, strict=True):
+            ax.set_xlabel(COMPLEXITY_LABELS[complexity])
+        axes[0][0].legend(title="controller", loc="best", fontsize=8)
+        figure.suptitle(f"{task}: robustness against morphological (left) and control (right) complexity")
     return figure
 
 
