@@ -38,12 +38,42 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the response: fitness (default, the paper's) or an outcome column of docs/outcomes.md, "
         "e.g. effort, cost_of_transport, robustness_action_0.1; runs where it is NaN are left out",
     )
+    _add_extra_analyses(parser)
     parser.set_defaults(run=run)
+
+
+def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
+    """The analyses of morphcomp.analysis_budget (docs/analysis.md); any of them replaces the table."""
+    extra = parser.add_argument_group("analyses beyond the paper's (morphcomp.analysis_budget)")
+    extra.add_argument(
+        "--budget-sensitivity",
+        action="store_true",
+        help="refit the regression at every evaluation checkpoint of the learning curves",
+    )
+    extra.add_argument("--curves", type=Path, metavar="CURVES.csv", help="learning curves for a dataset file")
+    extra.add_argument(
+        "--figure", type=Path, metavar="PATH", help="write the budget-sensitivity figure (png, svg)"
+    )
+    extra.add_argument(
+        "--noise-ceiling",
+        type=Path,
+        metavar="REPLICATES",
+        help="seed noise and noise ceiling from the runs of this study or dataset repeated over seeds",
+    )
+    extra.add_argument(
+        "--interaction-comparison",
+        action="store_true",
+        help="fit the paper's model and the composite·x2 interaction model side by side",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from morphcomp.analysis import analyze, format_text, load_dataset
 
+    if args.budget_sensitivity or args.noise_ceiling is not None or args.interaction_comparison:
+        from morphcomp.analysis_budget import run_cli
+
+        return run_cli(args)
     analysis = analyze(
         load_dataset(args.data), x2=args.x2, interaction=args.interaction, outcome=args.outcome
     )

@@ -1,0 +1,377 @@
+"""morphcomp.analysis_budget: budget sensitivity, noise ceiling and the interaction model, on
+constructed data whose answers are known exactly or computed by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from morphcomp.analysis import fit_ols, prepare_dataset
+from morphcomp.analysis_budget import (
+    budget_sensitivity,
+    conclusion,
+    fitness_at_checkpoints,
+    half_budget_conclusions,
+    interaction_comparison,
+    noise_ceiling,
+    r2_confidence_interval,
+)
+from morphcomp.errors import MorphcompError
+from morphcomp.plots.budget import budget_sensitivity_figure
+from tests.cli_helpers import assert_one_line_error, morphcomp
+
+STEPS = (1000, 2000, 3000, 4000)
+# Per checkpoint: (β0, β1, β2) of the exact plane the constructed returns lie on; each rises with the
+# step, and composite and log2 FLOPs are positive, so every run's return rises too and the best
+# evaluation so far is the latest one.
+PLANES = {1000: (-2.0, 0.5, 0.10), 2000: (-1.5, 0.8, 0.15), 3000: (-1.0, 1.1, 0.20), 4000: (-0.5, 1.4, 0.30)}
+
+
+def _runs(n: int = 24, task: str = "Walker-v0", seed: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    return pd.DataFrame(
+        {
+            "run_key": [f"{task}-r{i}" for i in range(n)],
+            "task": task,
+            "body_key": [f"b{i}" for i in range(n)],
+            "controller": "256x256",
+            "composite": rng.uniform(0.2, 0.9, n),
+            "log2_flops": rng.uniform(11.0, 17.5, n),
+        }
+    )
+
+
+def _exact_study(tasks: tuple[str, ...] = ("Walker-v0", "ObstacleTraverser-v1")):
+    """A dataset and learning curves whose returns at every checkpoint lie exactly on PLANES."""
+    runs = pd.concat([_runs(task=task, seed=i) for i, task in enumerate(tasks)], ignore_index=True)
+    curves = []
+    for step in STEPS:
+        b0, b1, b2 = PLANES[step]
+        curves.append(
+            pd.DataFrame(
+                {
+                    "run_key": runs["run_key"],
+                    "timestep": step,
+                    "mean_return": b0 + b1 * runs["composite"] + b2 * runs["log2_flops"],
+                }
+            )
+        )
+    curves = pd.concat(curves, ignore_index=True)
+    runs["fitness"] = curves.groupby("run_key")["mean_return"].max().loc[runs["run_key"]].to_numpy()
+    return prepare_dataset(runs, source="constructed"), curves
+
+
+# --- budget sensitivity ---------------------------------------------------------------------------
+
+
+def test_budget_sensitivity_recovers_the_plane_of_every_checkpoint() -> None:
+    dataset, curves = _exact_study()
+    frame = budget_sensitivity(curves, dataset)
+    assert list(dict.fromkeys(frame["task"])) == dataset.tasks
+    assert len(frame) == 2 * len(STEPS) * 3
+    for step, (_, b1, b2) in PLANES.items():
+        at = frame[frame["timestep"] == step].set_index(["task", "quantity"])
+        for task in dataset.tasks:
+            assert at.loc[(task, "beta1"), "estimate"] == pytest.approx(b1, abs=1e-9)
+            assert at.loc[(task, "beta2"), "estimate"] == pytest.approx(b2, abs=1e-9)
+            assert at.loc[(task, "r2"), "estimate"] == pytest.approx(1.0, abs=1e-12)
+            assert (at.loc[(task, "r2"), "ci_low"], at.loc[(task, "r2"), "ci_high"]) == (1.0, 1.0)
+            assert at.loc[(task, "beta1"), "n"] == 24
+            assert at.loc[(task, "beta2"), "term"] == "log2_flops"
+
+
+def test_the_last_checkpoint_is_the_datasets_fitness() -> None:
+    dataset, curves = _exact_study(("Walker-v0",))
+    at = fitness_at_checkpoints(curves, dataset)
+    last = at[at["timestep"] == max(STEPS)].set_index("run_key")["fitness"]
+    expected = dataset.frame.set_index("run_key")["fitness"]
+    np.testing.assert_array_equal(last.loc[expected.index].to_numpy(), expected.to_numpy())
+
+
+def test_best_and_last_by_hand() -> None:
+    runs = _runs(n=2)
+    runs["fitness"] = [3.0, 5.0]
+    dataset = prepare_dataset(runs, source="constructed")
+    # Run 0: evaluations 1, 3, 2 at 10, 20, 30; run 1 stopped training after 20, and its first
+    # evaluation was at 20, so it has no value at 10 or at 30.
+    curves = pd.DataFrame(
+        {
+            "run_key": ["Walker-v0-r0"] * 3 + ["Walker-v0-r1"],
+            "timestep": [10, 20, 30, 20],
+            "mean_return": [1.0, 3.0, 2.0, 5.0],
+        }
+    )
+    for statistic, expected in (("best", [1.0, 3.0, 5.0, 3.0]), ("last", [1.0, 3.0, 5.0, 2.0])):
+        at = fitness_at_checkpoints(curves, dataset, statistic=statistic)
+        assert at["timestep"].tolist() == [10, 20, 20, 30]
+        assert at["run_key"].tolist() == ["Walker-v0-r0", "Walker-v0-r0", "Walker-v0-r1", "Walker-v0-r0"]
+        assert at["fitness"].tolist() == expected
+    # A checkpoint between evaluations takes the value of the latest one before it (run 1's
+    # training ended at 20, before 25).
+    at = fitness_at_checkpoints(curves, dataset, statistic="last", checkpoints=[25])
+    assert at["run_key"].tolist() == ["Walker-v0-r0"] and at["fitness"].tolist() == [3.0]
+
+
+def test_a_checkpoint_with_too_few_runs_is_refused_not_fitted() -> None:
+    dataset, curves = _exact_study(("Walker-v0",))
+    curves = curves[(curves["timestep"] > 1000) | curves["run_key"].isin(["Walker-v0-r0", "Walker-v0-r1"])]
+    frame = budget_sensitivity(curves, dataset)
+    first = frame[frame["timestep"] == 1000]
+    assert first["estimate"].isna().all()
+    assert "too few" in first["note"].iloc[0]
+    assert frame[frame["timestep"] == 2000]["estimate"].notna().all()
+
+
+def test_bad_curves_are_one_clear_error() -> None:
+    dataset, curves = _exact_study(("Walker-v0",))
+    with pytest.raises(MorphcompError, match="missing column"):
+        fitness_at_checkpoints(curves.drop(columns="timestep"), dataset)
+    with pytest.raises(MorphcompError, match="no learning curve belongs"):
+        fitness_at_checkpoints(curves.assign(run_key="other"), dataset)
+    with pytest.raises(MorphcompError, match="not a finite number"):
+        fitness_at_checkpoints(curves.assign(mean_return="x"), dataset)
+    with pytest.raises(MorphcompError, match="unknown statistic"):
+        fitness_at_checkpoints(curves, dataset, statistic="mean")  # type: ignore[arg-type]
+
+
+def _budget_row(task: str, step: int, quantity: str, estimate: float, lo: float, hi: float) -> dict:
+    return {"task": task, "timestep": step, "n": 30, "quantity": quantity, "term": "", "estimate": estimate,
+            "ci_low": lo, "ci_high": hi, "p": math.nan, "note": ""}  # fmt: skip
+
+
+def test_half_budget_conclusions_by_hand() -> None:
+    rows = []
+    for step in (100, 250, 400, 600):
+        # β1 is negative at every checkpoint; β2 only becomes significant after 250 steps.
+        rows.append(_budget_row("T", step, "beta1", -1.0, -1.5, -0.5))
+        rows.append(_budget_row("T", step, "beta2", 0.2, 0.1 if step > 250 else -0.1, 0.3))
+        rows.append(_budget_row("T", step, "r2", 0.3, 0.1, 0.5))
+    checks = half_budget_conclusions(pd.DataFrame(rows))
+    by = {c.quantity: c for c in checks}
+    # Half of 600 is 300; the latest checkpoint at or before it is 250.
+    assert by["beta1"].half_step == 250 and by["beta1"].final_step == 600
+    assert (by["beta1"].final, by["beta1"].half, by["beta1"].holds) == ("negative", "negative", True)
+    assert (by["beta2"].final, by["beta2"].half, by["beta2"].holds) == ("positive", "not significant", False)
+    assert "does not hold" in by["beta2"].sentence() and "holds" in by["beta1"].sentence()
+
+
+def test_conclusion_categories() -> None:
+    assert conclusion(1.0, 0.5, 1.5) == "positive"
+    assert conclusion(-1.0, -1.5, -0.5) == "negative"
+    assert conclusion(0.1, -0.5, 0.7) == "not significant"
+    assert conclusion(math.nan, math.nan, math.nan) == "not estimated"
+
+
+def test_r2_interval_solves_its_defining_equations() -> None:
+    n, k, r2 = 40, 2, 0.35
+    lo, hi = r2_confidence_interval(r2, n, k)
+    df2 = n - k - 1
+    f = (r2 / k) / ((1 - r2) / df2)
+    # ρ² = λ / (λ + n)  <=>  λ = n ρ² / (1 − ρ²)
+    for rho2, probability in ((lo, 0.975), (hi, 0.025)):
+        lam = n * rho2 / (1 - rho2)
+        assert stats.ncf.cdf(f, k, df2, lam) == pytest.approx(probability, abs=1e-8)
+    lo90, hi90 = r2_confidence_interval(r2, n, k, level=0.90)
+    assert 0 < lo < lo90 < hi90 < hi < 1
+
+
+def test_r2_interval_edges() -> None:
+    # F = 0: P(F' <= 0) = 0 for every λ, so both limits are at λ = 0.
+    assert r2_confidence_interval(0.0, 20, 2) == (0.0, 0.0)
+    # A small R²: even λ = 0 leaves P(F' <= F) below 0.975, so the lower limit is 0.
+    assert r2_confidence_interval(0.01, 20, 2)[0] == 0.0
+    with pytest.raises(MorphcompError, match="n > k"):
+        r2_confidence_interval(0.5, 3, 2)
+
+
+def test_budget_figure_draws_every_task_and_quantity(tmp_path) -> None:
+    from morphcomp.plots import save_figure
+
+    dataset, curves = _exact_study()
+    frame = budget_sensitivity(curves, dataset)
+    figure = budget_sensitivity_figure(frame)
+    axes = figure.get_axes()
+    assert len(axes) == 3 * 2
+    # Row-major: the first row is β1; its line holds the four checkpoints' estimates.
+    line = axes[0].get_lines()[0]
+    np.testing.assert_allclose(line.get_ydata(), [PLANES[s][1] for s in STEPS], atol=1e-9)
+    assert axes[0].get_title() == "Walker-v0 (N = 24)"
+    written = save_figure(figure, tmp_path / "budget.png")
+    assert written[0].stat().st_size > 10_000
+
+
+# --- noise ceiling --------------------------------------------------------------------------------
+
+
+def _replicates(
+    fitness: list[float], bodies: list[str], controllers: list[str] | None = None
+) -> pd.DataFrame:
+    n = len(fitness)
+    return pd.DataFrame(
+        {
+            "run_key": [f"r{i}" for i in range(n)],
+            "task": "Walker-v0",
+            "body_key": bodies,
+            "controller": controllers or ["256x256"] * n,
+            "composite": [0.5] * n,
+            "log2_flops": [17.0] * n,
+            "fitness": fitness,
+        }
+    )
+
+
+def test_noise_ceiling_by_hand() -> None:
+    # Groups: a = {1, 3} (SS 2), b = {4, 6, 8} (SS 8), c = {5} (one run, left out).
+    # N = 5, G = 2: s_w² = 10 / 3. The five runs' mean is 4.4, SS_T = 29.2, s_T² = 7.3.
+    frame = _replicates([1, 3, 4, 6, 8, 5], ["a", "a", "b", "b", "b", "c"])
+    result = noise_ceiling(prepare_dataset(frame, source="constructed"))["Walker-v0"]
+    assert (result.groups, result.runs, result.within_dof, result.total_runs) == (2, 5, 3, 5)
+    assert result.within_variance == pytest.approx(10 / 3, abs=1e-12)
+    assert result.between_seed_sd == pytest.approx(math.sqrt(10 / 3), abs=1e-12)
+    assert result.total_variance == pytest.approx(7.3, abs=1e-12)
+    assert result.ceiling == pytest.approx(1 - (10 / 3) / 7.3, abs=1e-12)
+    assert result.r2_cell_means == pytest.approx(1 - 10 / 29.2, abs=1e-12)
+    assert not result.reference
+
+
+def test_noise_ceiling_against_a_reference_study() -> None:
+    frame = _replicates([1, 3, 4, 6, 8], ["a", "a", "b", "b", "b"])
+    # The reference's six runs: mean 5, SS 70, s_T² = 14.
+    reference = _replicates([0, 2, 4, 6, 8, 10], list("uvwxyz"))
+    result = noise_ceiling(
+        prepare_dataset(frame, source="constructed"), reference=prepare_dataset(reference, source="ref")
+    )["Walker-v0"]
+    assert (result.total_variance, result.total_runs, result.reference) == (pytest.approx(14.0), 6, True)
+    assert result.ceiling == pytest.approx(1 - (10 / 3) / 14, abs=1e-12)
+
+
+def test_runs_of_other_controllers_or_presets_are_not_replicates() -> None:
+    frame = _replicates([1, 3, 4, 6], ["a", "a", "a", "a"], ["16x16", "16x16", "64x64", "64x64"])
+    result = noise_ceiling(prepare_dataset(frame, source="constructed"))["Walker-v0"]
+    assert result.groups == 2 and result.within_variance == pytest.approx((2 + 2) / 2)
+    frame = frame.assign(controller="16x16", preset=["sane", "paper", "sane", "paper"])
+    result = noise_ceiling(prepare_dataset(frame, source="constructed"))["Walker-v0"]
+    # Groups {1, 4} (sane) and {3, 6} (paper): SS 4.5 each, s_w² = 9 / 2.
+    assert result.groups == 2 and result.within_variance == pytest.approx(4.5)
+
+
+def test_noise_ceiling_without_replicates_is_one_clear_error() -> None:
+    frame = _replicates([1, 2, 3], ["a", "b", "c"])
+    with pytest.raises(MorphcompError, match="no task has two runs of one body and controller"):
+        noise_ceiling(prepare_dataset(frame, source="constructed"))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.integers(min_value=2, max_value=4), min_size=3, max_size=8),
+    st.integers(min_value=0, max_value=2**32 - 1),
+)
+def test_ceiling_is_the_adjusted_r2_of_cell_means_and_bounds_any_body_controller_model(
+    sizes: list[int], seed: int
+) -> None:
+    """Invariants, proved so:
+
+    - R²_cells = 1 − SS_w/SS_T is in [0, 1], since 0 ≤ SS_w ≤ SS_T (group means minimise the
+      squared error within each group, and the grand mean is one candidate for each).
+    - ceiling = 1 − (SS_w/(N − G)) / (SS_T/(N − 1)) = 1 − (1 − R²_cells)(N − 1)/(N − G), and as
+      N − 1 ≥ N − G it is at most R²_cells (it can be negative, so [0, 1] is not an invariant).
+    - Every predictor of the paper's model is constant within a group, so its design's columns lie
+      in the span of the group indicators: its least-squares residual is at least SS_w, so its
+      R² is at most R²_cells.
+    """
+    rng = np.random.default_rng(seed)
+    groups = len(sizes)
+    # Two controllers and several bodies: each group one body × controller, composite the body's.
+    bodies = [f"b{g // 2}" for g in range(groups)]
+    controllers = ["16x16" if g % 2 else "64x64" for g in range(groups)]
+    composite = {b: rng.uniform(0, 1) for b in set(bodies)}
+    rows = []
+    for g, size in enumerate(sizes):
+        log2_flops = 12.0 + 2.0 * (g % 2) + composite[bodies[g]]
+        for _ in range(size):
+            rows.append(
+                {"task": "T", "body_key": bodies[g], "controller": controllers[g],
+                 "composite": composite[bodies[g]], "log2_flops": log2_flops,
+                 "fitness": rng.normal(g % 3, 1.0)}
+            )  # fmt: skip
+    frame = pd.DataFrame(rows)
+    result = noise_ceiling(prepare_dataset(frame, source="constructed"))["T"]
+    n = len(frame)
+    assert 0.0 <= result.r2_cell_means <= 1.0
+    assert result.ceiling <= result.r2_cell_means + 1e-12
+    adjusted = 1 - (1 - result.r2_cell_means) * (n - 1) / (n - groups)
+    assert result.ceiling == pytest.approx(adjusted, abs=1e-9)
+    fit = fit_ols(frame, "fitness", ("composite", "log2_flops"))
+    assume(fit.ok)
+    assert fit.r2 is not None and fit.r2 <= result.r2_cell_means + 1e-9
+
+
+# --- interaction model ----------------------------------------------------------------------------
+
+
+def test_interaction_model_recovers_the_slope_at_the_mean() -> None:
+    runs = _runs(n=40)
+    c = runs["composite"] - runs["composite"].mean()
+    f = runs["log2_flops"] - runs["log2_flops"].mean()
+    runs["fitness"] = 0.5 + 2.0 * c + 3.0 * f + 4.0 * c * f
+    result = interaction_comparison(prepare_dataset(runs, source="constructed")).set_index("model")
+    assert result.loc["interaction", "beta2"] == pytest.approx(3.0, abs=1e-9)
+    assert result.loc["interaction", "beta3"] == pytest.approx(4.0, abs=1e-9)
+    assert result.loc["interaction", "r2"] == pytest.approx(1.0, abs=1e-12)
+    assert math.isnan(result.loc["paper", "beta3"])
+    expected = np.corrcoef(runs["composite"], runs["log2_flops"])[0, 1]
+    assert result.loc["paper", "corr_composite_x2"] == pytest.approx(expected, abs=1e-12)
+
+
+def test_without_interaction_both_models_give_the_same_beta2() -> None:
+    runs = _runs(n=40)
+    runs["fitness"] = -7.0 + 0.6 * runs["composite"] + 0.58 * runs["log2_flops"]
+    result = interaction_comparison(prepare_dataset(runs, source="constructed")).set_index("model")
+    assert result.loc["paper", "beta2"] == pytest.approx(0.58, abs=1e-9)
+    assert result.loc["interaction", "beta2"] == pytest.approx(0.58, abs=1e-9)
+    assert result.loc["interaction", "beta3"] == pytest.approx(0.0, abs=1e-9)
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+
+def test_cli_prints_the_three_analyses_as_json(tmp_path) -> None:
+    dataset, curves = _exact_study(("Walker-v0",))
+    data, curves_csv, figure = tmp_path / "data.csv", tmp_path / "curves.csv", tmp_path / "budget.png"
+    frame = dataset.frame.copy()
+    # Two seeds of every body, the second 0.5 higher: s_w² = 0.125 in every group.
+    seeds = frame.assign(fitness=frame["fitness"] + 0.5, run_key=frame["run_key"] + "-s1")
+    replicates = tmp_path / "seeds.csv"
+    pd.concat([frame, seeds]).to_csv(replicates, index=False)
+    frame.to_csv(data, index=False)
+    curves.to_csv(curves_csv, index=False)
+    result = morphcomp(
+        "analyze", str(data), "--budget-sensitivity", "--curves", str(curves_csv), "--figure", str(figure),
+        "--noise-ceiling", str(replicates), "--interaction-comparison", "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    rows = document["budget_sensitivity"]["rows"]
+    beta2 = {r["timestep"]: r["estimate"] for r in rows if r["quantity"] == "beta2"}
+    assert beta2 == {s: pytest.approx(PLANES[s][2], abs=1e-9) for s in STEPS}
+    assert [c["quantity"] for c in document["budget_sensitivity"]["half_budget"]] == ["beta1", "beta2"]
+    ceiling = document["noise_ceiling"]["Walker-v0"]
+    assert ceiling["within_variance"] == pytest.approx(0.125, abs=1e-12)
+    assert ceiling["total_variance"] == pytest.approx(float(np.var(frame["fitness"], ddof=1)), abs=1e-12)
+    assert ceiling["r2"] == pytest.approx(1.0, abs=1e-12)
+    assert [r["model"] for r in document["interaction_comparison"]] == ["paper", "interaction"]
+    assert figure.with_suffix(".png").stat().st_size > 10_000 and figure.with_suffix(".svg").exists()
+
+
+def test_cli_needs_curves_for_a_dataset_file(tmp_path) -> None:
+    dataset, _ = _exact_study(("Walker-v0",))
+    data = tmp_path / "data.csv"
+    dataset.frame.to_csv(data, index=False)
+    assert_one_line_error(morphcomp("analyze", str(data), "--budget-sensitivity"), "--curves")
