@@ -35,6 +35,7 @@ from morphcomp.control.outcomes import (
     robustness_columns,
     robustness_outcomes,
     robustness_ratio,
+    transfer_outcomes,
 )
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
@@ -374,3 +375,16 @@ def _assert_one_line_error(capsys, args: list[str], needle: str) -> None:
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.startswith("morphcomp evaluate: error: ")
     assert len(captured.err.strip().splitlines()) == 1 and needle in captured.err
+
+
+def test_transfer_outcomes_replay_the_fitness_episode_in_evogym(runs) -> None:
+    # An EvoGym-trained run's re-evaluation is its fitness episode again, bit for bit.
+    own = transfer_outcomes(runs.sb3)
+    assert own.evogym_fitness == runs.fitness and own.fitness == runs.fitness and own.episodes == 1
+    # The fast copy holds the same policy: in EvoGym it scores what the SB3 run scored there, and its
+    # ratio is that over its fast-simulator fitness (NaN unless that is positive).
+    moved = transfer_outcomes(runs.fast).to_dict()
+    assert moved["evogym_fitness"] == pytest.approx(runs.fitness, abs=1e-9)
+    expected = moved["evogym_fitness"] / runs.fast_fitness if runs.fast_fitness > 0 else math.nan
+    assert moved["transfer_ratio"] == pytest.approx(expected, nan_ok=True)
+    assert moved["transfer_episodes"] == 1

@@ -53,6 +53,7 @@ workers = 1
 [outcomes]
 energy = true
 robustness = true
+transfer = true
 episodes = 1
 seed = 3
 """
@@ -77,6 +78,9 @@ def test_outcomes_in_the_spec_and_its_identity() -> None:
     assert both.identity()["outcomes"] == {"energy": True, "robustness": True, "episodes": 4, "seed": 9}
     assert both.spec_hash != plain.spec_hash
     assert StudySpec.from_dict(_spec_dict(energy=True)).outcomes.groups == ("energy",)
+    moved = StudySpec.from_dict(_spec_dict(transfer=True))
+    assert moved.outcomes.groups == ("transfer",)
+    assert moved.identity()["outcomes"] == {"energy": False, "robustness": False, "transfer": True}
 
 
 @pytest.mark.parametrize(
@@ -217,7 +221,7 @@ def test_a_study_killed_in_its_outcome_stage_resumes_with_nothing_recomputed_or_
     assert result.returncode == 0, result.stderr
     after = _outcome_rows(study)
     assert {key: after[key] for key in before} == before  # the committed group was not computed again
-    assert sorted(after) == [(run_key, "energy"), (run_key, "robustness")]
+    assert sorted(after) == [(run_key, "energy"), (run_key, "robustness"), (run_key, "transfer")]
     assert all(row[:2] == ("done", 1) for row in after.values())  # each computed once, none failed
     assert _done_runs(study) == trained and study_fingerprints(study) == folders  # no run trained again
 
@@ -227,11 +231,13 @@ def test_a_study_killed_in_its_outcome_stage_resumes_with_nothing_recomputed_or_
         json.loads(after[run_key, "energy"][-1]), energy_outcomes(study / "runs" / run_key).to_dict()
     )
     frame = pd.read_csv(_export(study, tmp_path / "data.csv"))
-    outcome_columns = [*ENERGY_COLUMNS, "energy_error", *robustness_columns(), "robustness_error"]
+    outcome_columns = [*ENERGY_COLUMNS, "energy_error", *robustness_columns(), "robustness_error",
+                       "evogym_fitness", "transfer_ratio", "transfer_episodes", "transfer_error"]  # fmt: skip
     assert list(frame.columns) == dataset_columns(outcome_columns)
     # In EvoGym both groups replay the fitness episodes exactly (docs/outcomes.md).
     assert (frame["energy_return"] == frame["fitness"]).all()
     assert (frame["robustness_baseline"] == frame["fitness"]).all()
+    assert (frame["evogym_fitness"] == frame["fitness"]).all()
     assert frame["robustness_action_0.1_mean"].notna().all() and frame["robustness_push"].isna().all()
     capsys.readouterr()
     assert main(["analyze", str(study), "--outcome", "effort"]) == 0

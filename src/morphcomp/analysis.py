@@ -506,7 +506,7 @@ def available_outcomes(frame: pd.DataFrame) -> list[str]:
     return [
         column
         for column in frame.columns
-        if column in ("fitness", "final_return", *ENERGY_OUTCOMES)
+        if column in ("fitness", "final_return", "evogym_fitness", "transfer_ratio", *ENERGY_OUTCOMES)
         or (column.startswith("robustness_") and column not in ROBUSTNESS_SETTINGS)
     ]
 
@@ -525,8 +525,11 @@ def select_outcome(dataset: Dataset, outcome: str) -> tuple[Dataset, tuple[str, 
     available = available_outcomes(dataset.frame)
     if outcome not in available:
         hint = ""
-        if outcome in ENERGY_OUTCOMES or outcome.startswith("robustness_"):
+        if outcome in (*ENERGY_OUTCOMES, "evogym_fitness", "transfer_ratio") or outcome.startswith(
+            "robustness_"
+        ):
             group = "energy" if outcome in ENERGY_OUTCOMES else "robustness"
+            group = "transfer" if outcome in ("evogym_fitness", "transfer_ratio") else group
             hint = f" (a study computes it with [outcomes] {group} = true in its spec)"
         raise MorphcompError(
             f"unknown outcome {outcome!r}{hint}; {dataset.source} has: {', '.join(available)}"

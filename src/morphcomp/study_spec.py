@@ -75,7 +75,7 @@ TOP_LEVEL_KEYS = {
     "backend",
     "outcomes",
 }
-OUTCOME_GROUPS = ("energy", "robustness")
+OUTCOME_GROUPS = ("energy", "robustness", "transfer")
 """The outcome groups a spec's ``[outcomes]`` table can enable, in the order they are computed."""
 
 
@@ -116,12 +116,15 @@ class OutcomesSpec:
         energy: :func:`morphcomp.control.outcomes.energy_outcomes` on the run's evaluation episodes.
         robustness: :func:`morphcomp.control.outcomes.robustness_outcomes` with its default
             perturbations.
+        transfer: :func:`morphcomp.control.outcomes.transfer_outcomes`: the best policy re-evaluated
+            in real EvoGym (``evogym_fitness``), for runs trained on the fast backend.
         episodes: the robustness outcomes' perturbed episodes per perturbation.
         seed: the seed of the robustness outcomes' perturbations.
     """
 
     energy: bool = False
     robustness: bool = False
+    transfer: bool = False
     episodes: int = 10
     seed: int = 0
 
@@ -135,6 +138,8 @@ class OutcomesSpec:
         out: dict[str, Any] = {"energy": self.energy, "robustness": self.robustness}
         if self.robustness:
             out.update(episodes=self.episodes, seed=self.seed)
+        if self.transfer:  # only where enabled, so that specs from before the group keep their hash
+            out["transfer"] = True
         return out
 
 
@@ -450,6 +455,7 @@ def _parse_outcomes(value: Any) -> OutcomesSpec:
     return OutcomesSpec(
         energy=value.get("energy", False),
         robustness=robustness,
+        transfer=value.get("transfer", False),
         episodes=_parse_positive_int(value, "episodes", 10, section="outcomes") or 10,
         seed=seed,
     )

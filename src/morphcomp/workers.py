@@ -253,6 +253,7 @@ def compute_outcomes(task: OutcomeTask) -> OutcomeResults:
         "robustness": lambda run_dir: outcomes.robustness_outcomes(
             run_dir, episodes=task.episodes, seed=task.seed
         ),
+        "transfer": outcomes.transfer_outcomes,
     }
     results = []
     with tempfile.TemporaryDirectory(prefix="morphcomp-outcomes-") as tmp:

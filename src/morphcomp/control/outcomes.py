@@ -37,7 +37,14 @@ import numpy as np
 
 from morphcomp.body import Body
 from morphcomp.control.episodes import NonFiniteObservation, run_episode
-from morphcomp.control.evaluation import POLICY_KINDS, load_policy, one_torch_thread, run_env, trained_on
+from morphcomp.control.evaluation import (
+    POLICY_KINDS,
+    evaluate_run,
+    load_policy,
+    one_torch_thread,
+    run_env,
+    trained_on,
+)
 from morphcomp.control.run_folder import check_seed, load_run
 from morphcomp.control.spec import flops
 from morphcomp.errors import MorphcompError
@@ -223,6 +230,48 @@ def _work_kernel(first_column: int, window: int, max_contacts: int) -> Callable[
         return work, overflow
 
     return jax.jit(jax.vmap(step_work, in_axes=(None, None, 0, 0)))
+
+
+# --- transfer --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class TransferOutcomes:
+    """The run's best policy re-evaluated in real EvoGym (its deterministic evaluation episodes).
+
+    Args:
+        fitness: the run's fitness in the simulator it was trained in (run.json's ``fitness``).
+        evogym_fitness: the mean return of the same episodes in EvoGym; for an EvoGym-trained run
+            this is its fitness again, exactly.
+        episodes: evaluation episodes played (episode ``k`` reset with ``eval_seed + k``).
+    """
+
+    fitness: float
+    evogym_fitness: float
+    episodes: int
+
+    def to_dict(self) -> dict[str, float | int]:
+        """``evogym_fitness``, ``transfer_ratio`` (EvoGym over trained-in fitness: NaN unless that
+        fitness is positive, as :func:`robustness_ratio`) and ``transfer_episodes``."""
+        return {
+            "evogym_fitness": self.evogym_fitness,
+            "transfer_ratio": robustness_ratio(self.evogym_fitness, self.fitness),
+            "transfer_episodes": self.episodes,
+        }
+
+
+def transfer_outcomes(run_dir: Path) -> TransferOutcomes:
+    """Re-evaluates a run's best policy in real EvoGym, over the run's own evaluation episodes.
+
+    Raises:
+        MorphcompError: an unreadable run folder, or an episode that diverged.
+    """
+    run = load_run(Path(run_dir))
+    episodes = _episode_count(run["settings"].get("eval_episodes", 1))
+    returns = evaluate_run(Path(run_dir), episodes=episodes, which="best", simulator=EVOGYM)
+    return TransferOutcomes(
+        fitness=float(run["fitness"]), evogym_fitness=float(np.mean(returns)), episodes=episodes
+    )
 
 
 # --- energy ----------------------------------------------------------------------------------
