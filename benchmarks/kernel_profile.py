@@ -2,6 +2,11 @@
 threads), the contact neighbour lists' skin sweep, and the per-part split.
 
 Run: .venv/bin/python benchmarks/kernel_profile.py [--robots 64] [--steps 10] [--reps 5]
+         [--baseline KERNEL_FILE]
+
+``--baseline`` times another version of ``sim/kernel_numba.py`` on the same robots, interleaved with
+this one, and prints the ratio; e.g. the kernel before the neighbour lists:
+``git show 6cc6c10:src/morphcomp/sim/kernel_numba.py > /tmp/kernel_before.py``.
 
 The robots are random valid 5×5 bodies (``benchmarks/sim_throughput.py``'s), stepped 40 env steps
 with seeded random actions first so that they are mid-gait and in contact. The kernel is called
@@ -14,6 +19,7 @@ RK4 bookkeeping) is the remainder. Nothing else should run at the same time.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import platform
 import time
@@ -73,7 +79,15 @@ def _best(fn, reps: int) -> float:
     return best
 
 
-def profile(task: str, robots: int, steps: int, reps: int) -> None:
+def load_kernel(path: str):
+    """Another version of the kernel module, imported from its file."""
+    spec = importlib.util.spec_from_file_location("kernel_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def profile(task: str, robots: int, steps: int, reps: int, baseline=None) -> None:
     grids = _bodies(robots, 123)
     worlds = [task_world(task, g) for g in grids]
     pad = padding_for(worlds)
@@ -94,12 +108,25 @@ def profile(task: str, robots: int, steps: int, reps: int) -> None:
         for t in range(steps):
             p, v, w, _ = kn.env_step(body, terrain, p, v, w, actions[t], skin=skin)
 
+    def run_baseline() -> None:
+        p, v, w = pos, vel, vel_true
+        for t in range(steps):
+            p, v, w, _ = baseline.env_step(body, terrain, p, v, w, actions[t])
+
     per_substep = robots * steps * c.SUBSTEPS
-    totals = {}
+    totals, baseline_totals = {}, {}
     for threads in (1, 2):
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         run(kn.DEFAULT_SKIN)
-        totals[threads] = _best(lambda: run(kn.DEFAULT_SKIN), reps) / per_substep * 1e6
+        if baseline is not None:
+            run_baseline()
+        best, best_baseline = np.inf, np.inf
+        for _ in range(reps):  # interleaved, so that both see the same machine
+            best = min(best, _best(lambda: run(kn.DEFAULT_SKIN), 1))
+            if baseline is not None:
+                best_baseline = min(best_baseline, _best(run_baseline, 1))
+        totals[threads] = best / per_substep * 1e6
+        baseline_totals[threads] = best_baseline / per_substep * 1e6
     numba.set_num_threads(1)
     print(
         f"\n{task}: {robots} robots, {steps} env steps, padded to {pad.points} points / {pad.edges} springs"
@@ -109,6 +136,10 @@ def profile(task: str, robots: int, steps: int, reps: int) -> None:
     )
     print(f"  kernel, 2 threads: {totals[2]:6.2f} µs per robot substep ({1e6 / (totals[2] * c.SUBSTEPS):7.0f} env-steps/s, "
           f"{totals[1] / totals[2]:.2f}× one thread)")  # fmt: skip
+    if baseline is not None:
+        for threads in (1, 2):
+            print(f"  baseline kernel, {threads} thread(s): {baseline_totals[threads]:6.2f} µs per robot substep; "
+                  f"this one is {baseline_totals[threads] / totals[threads]:.2f}× as fast")  # fmt: skip
     print("  skin sweep (1 thread; the lists are exact at every skin, only the speed changes):")
     for skin in SKINS:
         print(
@@ -153,13 +184,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--baseline", help="another kernel_numba.py to time against, interleaved")
     args = parser.parse_args()
+    baseline = load_kernel(args.baseline) if args.baseline else None
     bt.enable_x64()
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, Numba {numba.__version__}"
     )
     for task in args.tasks:
-        profile(task, args.robots, args.steps, args.reps)
+        profile(task, args.robots, args.steps, args.reps, baseline)
 
 
 if __name__ == "__main__":
