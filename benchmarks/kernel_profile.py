@@ -27,6 +27,7 @@ import time
 import numba
 import numpy as np
 from numba import njit
+from sim_throughput import random_valid_bodies  # the same bodies, from the script beside this one
 
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
@@ -36,20 +37,6 @@ from morphcomp.sim.tasks import task_world
 
 TASKS = ("Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1")
 SKINS = (1e-4, 0.002, 0.005, 0.01, 0.02, 0.05)
-
-
-def _bodies(count: int, seed: int) -> list[np.ndarray]:
-    from morphcomp.body import Body, InvalidBodyError
-
-    rng = np.random.default_rng(seed)
-    out: list[np.ndarray] = []
-    while len(out) < count:
-        grid = np.where(rng.random((5, 5)) < 0.3, 0, rng.integers(1, 5, (5, 5)))
-        try:
-            out.append(Body.from_grid(grid).grid.astype(np.int64))
-        except InvalidBodyError:
-            continue
-    return out
 
 
 @njit(cache=True)
@@ -88,7 +75,7 @@ def load_kernel(path: str):
 
 
 def profile(task: str, robots: int, steps: int, reps: int, baseline=None) -> None:
-    grids = _bodies(robots, 123)
+    grids = random_valid_bodies(robots, 123)
     worlds = [task_world(task, g) for g in grids]
     pad = padding_for(worlds)
     stacked = bt.stack([bt.body_params(w, pad) for w in worlds])

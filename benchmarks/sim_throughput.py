@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 
-def _bodies(count: int, seed: int) -> list[np.ndarray]:
+def random_valid_bodies(count: int, seed: int) -> list[np.ndarray]:
     from morphcomp.body import Body, InvalidBodyError
 
     rng = np.random.default_rng(seed)
@@ -40,7 +40,7 @@ def _evogym_worker(args: tuple[str, int, int]) -> tuple[int, float]:
     import evogym.envs  # noqa: F401
     import gymnasium as gym
 
-    grids = _bodies(8, seed)
+    grids = random_valid_bodies(8, seed)
     rng = np.random.default_rng(seed)
     done_steps = 0
     start = time.perf_counter()
@@ -73,7 +73,7 @@ def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[floa
 
     n_bodies = min(size, 64)
     n_envs = size // n_bodies
-    sim = BatchedTask.build(task, _bodies(n_bodies, 123), backend=backend)
+    sim = BatchedTask.build(task, random_valid_bodies(n_bodies, 123), backend=backend)
     params = jax.tree.map(lambda x: jnp.repeat(x, n_envs, axis=0), sim.params)
     keys = jax.random.split(jax.random.key(0), size)
     state, _ = jax.jit(jax.vmap(sim.reset))(keys, params)

@@ -9,13 +9,38 @@ import os
 import shutil
 import sys
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
+
 # Read once: os.umask can only be read by setting it, which is not safe while threads write files.
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
+
+
+class UnreadableArchive(ValueError):
+    """A file that is not a readable ``.npz`` archive of plain arrays."""
+
+
+def read_plain_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file, read without unpickling anything (``allow_pickle=False``).
+
+    Raises:
+        UnreadableArchive: the file cannot be read, is not an ``.npz`` archive (a bare ``.npy``, a
+            truncated or garbage zip), or holds an object array; the message says which.
+    """
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("a single array, not an .npz archive")
+        with data:
+            return {key: data[key] for key in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        raise UnreadableArchive(str(err)) from None
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -40,8 +40,6 @@ import json
 import math
 import sys
 import time
-import zipfile
-import zlib
 from collections.abc import Callable, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, fields
@@ -53,7 +51,7 @@ import numpy as np
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import EvalPoint, RunRecord
 from morphcomp.errors import MorphcompError, first_line
-from morphcomp.fileio import atomic_write_bytes, atomic_write_text
+from morphcomp.fileio import UnreadableArchive, atomic_write_bytes, atomic_write_text, read_plain_npz
 
 CHECKPOINT_FILE = "checkpoint.npz"
 PROGRESS_FILE = "progress.json"
@@ -310,12 +308,8 @@ def load_checkpoint(
         return CheckpointError(f"{path}: {reason}")
 
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError("a single array, not an .npz archive")
-        with data:
-            arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        arrays = read_plain_npz(path)
+    except UnreadableArchive as err:
         raise refuse(f"not a readable checkpoint ({first_line(err)})") from None
     try:
         metadata = json.loads(str(arrays.pop("metadata")[()]))

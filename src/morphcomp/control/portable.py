@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ import numpy as np
 
 from morphcomp.control.spec import ACTIVATION, TORCH_ACTIVATIONS
 from morphcomp.errors import MorphcompError
+from morphcomp.fileio import UnreadableArchive, read_plain_npz
 from morphcomp.sim.constants import ACTION_HIGH, ACTION_LOW
 
 FORMAT = "morphcomp.portable_policy"
@@ -185,12 +184,8 @@ class PortablePolicy:
         if not path.is_file():
             raise MorphcompError(f"{path}: no such policy file")
         try:
-            data = np.load(path, allow_pickle=False)
-            if not isinstance(data, np.lib.npyio.NpzFile):
-                raise ValueError("a single array, not an .npz archive")
-            with data:
-                arrays = {key: data[key] for key in data.files}
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            arrays = read_plain_npz(path)
+        except UnreadableArchive as err:
             raise MorphcompError(f"{path}: not a readable policy file ({err}); train the run again") from None
         try:
             metadata = json.loads(str(arrays.pop("metadata")[()]))
