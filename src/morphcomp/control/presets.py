@@ -118,17 +118,10 @@ _TD3 = {
     "target_policy_noise": 0.2,
     "target_noise_clip": 0.5,
 }
-# SB3's DDPG.__init__ has no policy_delay or target-policy noise: it fixes them to DDPG's (1, 0, 0).
-_DDPG = {
-    "learning_rate": 1e-3,
-    "buffer_size": 1_000_000,
-    "learning_starts": 100,
-    "batch_size": 256,
-    "tau": 0.005,
-    "gamma": 0.99,
-    "train_freq": 1,
-    "gradient_steps": 1,
-}
+# TD3's settings less what TD3 adds to DDPG: SB3's DDPG.__init__ has no policy_delay or
+# target-policy noise, and fixes them to DDPG's (1, 0, 0).
+_TD3_ONLY = ("policy_delay", "target_policy_noise", "target_noise_clip")
+_DDPG = {key: value for key, value in _TD3.items() if key not in _TD3_ONLY}
 
 _TABLE: dict[tuple[str, str], tuple[dict[str, Any], RunSettings]] = {
     ("ppo", "paper"): (_PPO_PAPER, RunSettings()),
