@@ -658,6 +658,40 @@ def test_interaction_adds_beta3_and_text_has_no_paper_value_for_it(tmp_path) -> 
     assert paper_line.split()[4] == "-"
 
 
+def test_the_paper_agreement_lines_follow_our_intervals_signs_and_p_values() -> None:
+    # Walker-v0 made with the paper's β0 and β2 but β1 = -3 and little noise: the paper's β1 is far
+    # outside our interval and of the other sign; its β0 and β2 are the truth, so inside.
+    b0, _, b2 = PAPER_COEFFICIENTS["Walker-v0"]
+    runs, _ = synthetic_study(tasks=("Walker-v0",), coefficients={"Walker-v0": (b0, -3.0, b2)}, noise=0.05)
+    analysis = analyze(prepare_dataset(runs, source="t"))
+    fit = analysis.regression["Walker-v0"]
+    lines = format_text(analysis).splitlines()
+    start = lines.index("  Walker-v0:")
+    assert lines[start - 1].startswith("Against the paper's Table 2")
+    verdicts = [line.split(": ", 1)[1] for line in lines[start + 1 : start + 4]]
+    assert verdicts == [
+        "inside our CI; same sign; ours significant",
+        "outside our CI; opposite sign; ours significant",
+        "inside our CI; same sign; ours significant",
+    ]
+    for line, i in zip(lines[start + 1 : start + 4], range(3), strict=True):
+        lo, hi = fit.ci95[i]
+        assert f"[{lo:.4g}, {hi:.4g}]" in line and f"{fit.params[i]:.6f}" in line
+    assert lines[start + 4].split() == ["R²", f"{fit.r2:.6f}", "paper", "0.193674"]
+
+
+def test_no_paper_agreement_for_a_model_that_is_not_the_papers() -> None:
+    runs, _ = synthetic_study(n_bodies=30, tasks=("Walker-v0",), rng_seed=8)
+    dataset = prepare_dataset(runs, source="t")
+    assert "Against the paper" in format_text(analyze(dataset))
+    for analysis in (
+        analyze(dataset, interaction=True),
+        analyze(dataset, x2="flops"),
+        analyze(dataset, outcome="final_return"),
+    ):
+        assert "Against the paper" not in format_text(analysis)
+
+
 def test_tasks_outside_the_paper_have_no_paper_row() -> None:
     assert paper_row("Climber-v0") is None
     assert paper_row("ObstacleTraverser-v1") is PAPER_REGRESSION["ObstacleTraverser"]

@@ -22,6 +22,7 @@ from morphcomp.analysis_budget import (
     interaction_comparison,
     noise_ceiling,
     r2_confidence_interval,
+    transfer_summary,
 )
 from morphcomp.errors import MorphcompError
 from morphcomp.plots.budget import budget_sensitivity_figure
@@ -337,6 +338,58 @@ def test_without_interaction_both_models_give_the_same_beta2() -> None:
     assert result.loc["paper", "beta2"] == pytest.approx(0.58, abs=1e-9)
     assert result.loc["interaction", "beta2"] == pytest.approx(0.58, abs=1e-9)
     assert result.loc["interaction", "beta3"] == pytest.approx(0.0, abs=1e-9)
+
+
+# --- transfer -------------------------------------------------------------------------------------
+
+
+def _transfer_dataset() -> object:
+    """Five Walker-v0 runs, one with a negative training fitness, and an NaN EvoGym value left out."""
+    frame = _runs(n=6)
+    frame["fitness"] = [1.0, 2.0, 3.0, 4.0, -1.0, 2.5]
+    frame["evogym_fitness"] = [0.5, 2.0, 2.7, 4.4, 0.2, math.nan]
+    return prepare_dataset(frame, source="constructed")
+
+
+def test_transfer_summary_by_hand() -> None:
+    summary = transfer_summary(_transfer_dataset())["Walker-v0"]
+    assert summary.n == 5
+    assert summary.fitness_mean == pytest.approx(9.0 / 5, abs=1e-12)
+    assert summary.evogym_mean == pytest.approx(9.8 / 5, abs=1e-12)
+    # Differences -0.5, 0, -0.3, 0.4, 1.2: mean 0.16, sample variance 1.812 / 4 = 0.453, 5 runs.
+    assert summary.difference == pytest.approx(0.16, abs=1e-12)
+    half = 2.7764451051977987 * math.sqrt(0.453 / 5)  # t(0.975, 4), from tables
+    assert summary.difference_ci == pytest.approx((0.16 - half, 0.16 + half), abs=1e-9)
+    # Ranks: fitness 2 3 4 5 1, EvoGym 2 3 4 5 1: the same order.
+    assert summary.spearman == pytest.approx(1.0, abs=1e-12)
+    fast, evogym = np.array([1.0, 2.0, 3.0, 4.0, -1.0]), np.array([0.5, 2.0, 2.7, 4.4, 0.2])
+    expected = ((fast - fast.mean()) * (evogym - evogym.mean())).sum() / math.sqrt(
+        ((fast - fast.mean()) ** 2).sum() * ((evogym - evogym.mean()) ** 2).sum()
+    )
+    assert summary.pearson == pytest.approx(expected, abs=1e-12)
+    # Ratios over the four positive fitness values: 0.5, 1.0, 0.9, 1.1.
+    assert summary.ratio_runs == 4
+    assert summary.ratio_median == pytest.approx(0.95, abs=1e-12)
+    assert summary.kept_80 == pytest.approx(0.75, abs=1e-12)
+
+
+def test_transfer_needs_the_evogym_column(tmp_path) -> None:
+    dataset, _ = _exact_study(("Walker-v0",))
+    with pytest.raises(MorphcompError, match=r"\[outcomes\] transfer = true"):
+        transfer_summary(dataset)
+    data = tmp_path / "data.csv"
+    dataset.frame.to_csv(data, index=False)
+    assert_one_line_error(morphcomp("analyze", str(data), "--transfer"), "evogym_fitness")
+
+
+def test_cli_prints_the_transfer_table(tmp_path) -> None:
+    data = tmp_path / "data.csv"
+    _transfer_dataset().frame.to_csv(data, index=False)
+    result = morphcomp("analyze", str(data), "--transfer")
+    assert result.returncode == 0, result.stderr
+    row = next(line for line in result.stdout.splitlines() if line.startswith("Walker-v0"))
+    assert row.split()[:5] == ["Walker-v0", "5", "1.8000", "1.9600", "0.1600"]
+    assert row.split()[-3:] == ["4", "0.950", "0.750"]
 
 
 # --- command line ---------------------------------------------------------------------------------

@@ -6,12 +6,14 @@ line and the batch trains afresh."""
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
 import re
 import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -28,11 +30,12 @@ from morphcomp.control.batch_checkpoint import (
     load_checkpoint,
     read_progress,
     save_checkpoint,
+    write_progress,
 )
 from morphcomp.control.fast_training import train_fast
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import BatchRun, EvalPoint, RunRecord
-from morphcomp.study import CHECKPOINTS_DIR, batch_runs, open_study, run_study
+from morphcomp.study import CHECKPOINTS_DIR, BatchTicker, batch_runs, open_study, run_study
 from morphcomp.study_spec import StudySpec, plan_runs
 from morphcomp.workers import WORKER_LOG, BatchTask, execute
 from tests.cli_helpers import morphcomp
@@ -147,6 +150,25 @@ def test_study_status_shows_how_far_a_batch_cut_short_is(killed) -> None:
         r"checkpoint at update 2; written \d+m \d\ds ago"
     )
     assert re.search(pattern, result.stdout), result.stdout
+
+
+def test_the_study_bar_shows_each_training_batchs_update(tmp_path) -> None:
+    from tqdm import tqdm
+
+    folder = tmp_path / CHECKPOINTS_DIR / "batch-Walker-v0-ppo-8-4runs-0123456789ab"
+    folder.mkdir(parents=True)
+    write_progress(folder, update=3, updates=10, lanes=4, steps_per_update=128, checkpoint_update=None)
+    bar = tqdm(total=4, file=io.StringIO())
+    ticker = BatchTicker(bar, tmp_path / CHECKPOINTS_DIR, every_s=0.01)
+    ticker.show("running=4 failed=0 pending=0")
+    assert bar.postfix == "running=4 failed=0 pending=0 | Walker-v0-ppo-8-4runs: update 3/10"
+    ticker.start()  # the thread rereads the progress file while the batch trains
+    write_progress(folder, update=7, updates=10, lanes=4, steps_per_update=128, checkpoint_update=5)
+    deadline = time.monotonic() + 10
+    while bar.postfix.endswith("3/10") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    ticker.stop()
+    assert bar.postfix == "running=4 failed=0 pending=0 | Walker-v0-ppo-8-4runs: update 7/10"
 
 
 def test_a_study_resumes_a_killed_batch_to_the_uninterrupted_bits_losing_one_interval_at_most(

@@ -216,9 +216,21 @@ def test_a_worker_that_dies_fails_only_its_run(tmp_path) -> None:
 
 
 def _export(study: Path, out: Path) -> Path:
-    result = morphcomp("study", "export", str(study), "--out", str(out))
+    """``study export --out --curves``, checked: one row per done run, and every done run's evaluations."""
+    curves = out.with_name("curves.csv")
+    result = morphcomp("study", "export", str(study), "--out", str(out), "--curves", str(curves))
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == f"wrote {len(_results(study))} rows to {out}"
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        evals = conn.execute(
+            "SELECT e.run_key, e.timestep, e.mean_return FROM evals e JOIN runs r USING (run_key) "
+            "WHERE r.status = 'done' ORDER BY e.run_key, e.timestep"
+        ).fetchall()
+    assert result.stdout.splitlines() == [
+        f"wrote {len(_results(study))} rows to {out}",
+        f"wrote {len(evals)} learning-curve points to {curves}",
+    ]
+    exported = pd.read_csv(curves).sort_values(["run_key", "timestep"])
+    assert list(exported[["run_key", "timestep", "mean_return"]].itertuples(index=False, name=None)) == evals
     return out
 
 

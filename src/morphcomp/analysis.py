@@ -875,6 +875,41 @@ def format_table(analysis: Analysis) -> list[str]:
     return lines
 
 
+def paper_agreement(analysis: Analysis) -> list[str]:
+    """Each task's β0–β2 against the paper's: whether the paper's value lies in our 95 % CI, whether
+    the signs agree, and whether ours is significant (differs from zero at p < 0.05); then R² beside
+    the paper's.
+
+    Empty unless the model is the paper's (fitness ~ composite + log2_flops, no interaction).
+    """
+    if analysis.outcome != "fitness" or paper_comparability(analysis.x2, analysis.interaction) is not None:
+        return []
+    lines = []
+    for task, fit in analysis.regression.items():
+        row = paper_row(task)
+        if row is None or not fit.ok:
+            continue
+        assert fit.params is not None and fit.ci95 is not None and fit.p is not None and fit.r2 is not None
+        lines.append(f"  {task}:")
+        for i, (term, paper) in enumerate(zip(fit.terms, (row.beta0, row.beta1, row.beta2), strict=True)):
+            lo, hi = fit.ci95[i]
+            estimate, p = fit.params[i], fit.p[i]
+            inside = lo is not None and hi is not None and lo <= paper <= hi
+            verdict = [
+                "inside our CI" if inside else "outside our CI",
+                "same sign" if math.copysign(1, estimate) == math.copysign(1, paper) else "opposite sign",
+                "ours significant" if p is not None and p < 0.05 else "ours not significant",
+            ]
+            ci = f"[{format_number(lo, '.4g')}, {format_number(hi, '.4g')}]"
+            lines.append(
+                f"    {f'β{i} {term}':<16}{format_coefficient(estimate):>12} {ci:<22} paper "
+                f"{format_coefficient(paper):>10}: {'; '.join(verdict)}"
+            )
+        lines.append(f"    {'R²':<16}{fit.r2:>12.6f} {'':<22} paper {row.r2:>10.6f}")
+    header = "Against the paper's Table 2 (ours, our 95% CI, the paper's value: is it inside our CI)"
+    return ["", header, *lines] if lines else []
+
+
 def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
     """The coefficient table of one fit: estimate, SE, 95% CI, p and standardised coefficient."""
     if not fit.ok:
@@ -898,18 +933,34 @@ def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
     return lines
 
 
+def _response_notes(analysis: Analysis) -> list[str]:
+    """Which fitness the table regresses, where the dataset also holds the EvoGym re-evaluation."""
+    if "evogym_fitness" not in analysis.dataset.frame:
+        return []
+    if analysis.outcome == "fitness":
+        return [
+            "the table regresses fitness as the training backend measured it; evogym_fitness holds the "
+            "same best policies re-evaluated in real EvoGym (--outcome evogym_fitness regresses it, "
+            "--transfer compares the two)"
+        ]
+    if analysis.outcome == "evogym_fitness":
+        return ["the table regresses evogym_fitness: each run's best policy re-evaluated in real EvoGym"]
+    return []
+
+
 def format_text(analysis: Analysis) -> str:
     """What ``morphcomp analyze`` prints: the table beside the paper's, then the details."""
     dataset = analysis.dataset
     lines = [
         f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)",
-        *(f"note: {note}" for note in (*dataset.notes, *analysis.outcome_notes)),
+        *(f"note: {note}" for note in (*dataset.notes, *analysis.outcome_notes, *_response_notes(analysis))),
         "",
         f"Regression per task (OLS): {model_formula(analysis.x2, analysis.interaction, analysis.outcome)}",
         *format_table(analysis),
     ]
     if (caveat := paper_comparability(analysis.x2, analysis.interaction)) is not None:
         lines.append(f"note: {caveat}")
+    lines += paper_agreement(analysis)
     for task, fit in analysis.regression.items():
         lines += ["", f"{task}:", *format_fit(fit)]
     if not analysis.sensitivity:

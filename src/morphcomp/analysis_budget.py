@@ -1,4 +1,5 @@
-"""Analyses the paper lacks: budget sensitivity, the seed-noise ceiling, and the interaction model.
+"""Analyses the paper lacks: budget sensitivity, the seed-noise ceiling, transfer to EvoGym, and the
+interaction model.
 
 - :func:`budget_sensitivity` refits the paper's per-task regression (:func:`morphcomp.analysis.fit_ols`)
   at every evaluation checkpoint of the learning curves, on the fitness each run had at that step,
@@ -9,12 +10,15 @@
 - :func:`noise_ceiling` estimates, from runs that share body × task × controller and differ in
   the seed, the between-seed variance of fitness and from it the highest R² any model of body and
   controller could reach.
+- :func:`transfer_summary` sets, per task, the training backend's fitness beside the same best
+  policies' fitness in real EvoGym (the ``[outcomes] transfer`` group): means, the paired
+  difference with its CI, Pearson and Spearman correlations and the ratio kept.
 - :func:`interaction_comparison` fits the paper's model and the model with a composite × x2
   interaction, side by side, for a design (such as ``studies/control-sweep.toml``) in which x2
   varies independently of the body.
 
 docs/analysis.md gives the formulas and the commands (``morphcomp analyze --budget-sensitivity``,
-``--noise-ceiling``, ``--interaction-comparison``).
+``--noise-ceiling``, ``--transfer``, ``--interaction-comparison``).
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ from morphcomp.errors import MorphcompError
 Statistic = Literal["best", "last"]
 STATISTICS: tuple[Statistic, ...] = ("best", "last")
 CURVE_COLUMNS = ("run_key", "timestep", "mean_return")
-"""The learning-curve columns :func:`budget_sensitivity` needs (``study export`` has no curves file;
+"""The learning-curve columns :func:`budget_sensitivity` needs (``study export --curves`` writes them;
 :func:`morphcomp.store.load_eval_curves` reads them from a study directory)."""
 QUANTITIES = ("beta1", "beta2", "r2")
 """What :func:`budget_sensitivity` reports at each checkpoint, in its rows' order."""
@@ -514,6 +518,91 @@ def interaction_comparison(dataset: Dataset, *, x2: X2Column = "log2_flops") -> 
 
 
 # --------------------------------------------------------------------------------------------------
+# Transfer: the training backend's fitness against the same policies' fitness in real EvoGym
+
+TRANSFER_COLUMNS = ("fitness", "evogym_fitness")
+"""What :func:`transfer_summary` compares: the training backend's fitness and the ``[outcomes]
+transfer`` group's re-evaluation of the same best policy in real EvoGym (docs/outcomes.md)."""
+
+
+@dataclass(frozen=True)
+class TransferSummary:
+    """How one task's fitness carries over from the training backend to real EvoGym.
+
+    Attributes:
+        task: the task.
+        n: runs with both fitness values finite.
+        fitness_mean: mean training-backend fitness of those runs.
+        evogym_mean: mean EvoGym fitness of the same runs.
+        difference: mean of ``evogym_fitness − fitness`` (negative: EvoGym gives less).
+        difference_ci: its 95 % confidence interval (paired t), NaN with fewer than 2 runs.
+        pearson: Pearson correlation of the two fitness values.
+        spearman: Spearman rank correlation (does EvoGym rank the runs as the training backend did).
+        ratio_runs: runs with a positive training fitness, where the ratio is defined.
+        ratio_median: median of ``evogym_fitness / fitness`` over those runs.
+        kept_80: share of those runs whose EvoGym fitness is at least 80 % of their training fitness.
+    """
+
+    task: str
+    n: int
+    fitness_mean: float
+    evogym_mean: float
+    difference: float
+    difference_ci: tuple[float, float]
+    pearson: float
+    spearman: float
+    ratio_runs: int
+    ratio_median: float
+    kept_80: float
+
+
+def transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
+    """Per task, the training backend's fitness against the EvoGym re-evaluation of the same runs.
+
+    Args:
+        dataset: a study's dataset with the ``evogym_fitness`` column (``[outcomes] transfer = true``).
+
+    Raises:
+        MorphcompError: the dataset has no ``evogym_fitness`` column.
+    """
+    from scipy import stats
+
+    if "evogym_fitness" not in dataset.frame:
+        raise MorphcompError(
+            f"{dataset.source}: no evogym_fitness column; run the study with [outcomes] transfer = true"
+        )
+    summaries = {}
+    for task in dataset.tasks:
+        frame = dataset.task_frame(task)
+        both = frame[list(TRANSFER_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+        both = both[np.isfinite(both).all(axis=1)]
+        fast, evogym = both["fitness"].to_numpy(float), both["evogym_fitness"].to_numpy(float)
+        n = len(both)
+        difference = evogym - fast
+        ci = (math.nan, math.nan)
+        if n >= 2:
+            half = stats.t.ppf(0.975, n - 1) * difference.std(ddof=1) / math.sqrt(n)
+            ci = (float(difference.mean() - half), float(difference.mean() + half))
+        varied = n >= 3 and np.ptp(fast) > 0 and np.ptp(evogym) > 0
+        positive = fast > 0
+        ratio = evogym[positive] / fast[positive]
+        summaries[task] = TransferSummary(
+            task=task,
+            n=n,
+            fitness_mean=float(fast.mean()) if n else math.nan,
+            evogym_mean=float(evogym.mean()) if n else math.nan,
+            difference=float(difference.mean()) if n else math.nan,
+            difference_ci=ci,
+            pearson=float(stats.pearsonr(fast, evogym)[0]) if varied else math.nan,
+            spearman=float(stats.spearmanr(fast, evogym)[0]) if varied else math.nan,
+            ratio_runs=int(positive.sum()),
+            ratio_median=float(np.median(ratio)) if len(ratio) else math.nan,
+            kept_80=float((ratio >= 0.8).mean()) if len(ratio) else math.nan,
+        )
+    return summaries
+
+
+# --------------------------------------------------------------------------------------------------
 # Command line (``morphcomp analyze --budget-sensitivity | --noise-ceiling | --interaction-comparison``)
 
 
@@ -604,6 +693,30 @@ def format_interaction(frame: pd.DataFrame) -> list[str]:
     return lines
 
 
+def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
+    """The transfer table: training-backend fitness against EvoGym fitness, per task."""
+
+    def num(value: float, spec: str) -> str:
+        return format_number(None if math.isnan(value) else value, spec)
+
+    lines = [
+        "Transfer: the training backend's fitness against the same best policies re-evaluated in real EvoGym",
+        f"{'task':<24}{'N':>5}{'fitness':>10}{'EvoGym':>10}{'difference':>12}{'95% CI':>22}"
+        f"{'Pearson':>9}{'Spearman':>10}{'ratio N':>9}{'median':>9}{'≥80 %':>8}",
+    ]
+    for task, t in summaries.items():
+        lines.append(
+            f"{task:<24}{t.n:>5}{num(t.fitness_mean, '.4f'):>10}{num(t.evogym_mean, '.4f'):>10}"
+            f"{num(t.difference, '.4f'):>12}{_interval(*t.difference_ci):>22}{num(t.pearson, '.3f'):>9}"
+            f"{num(t.spearman, '.3f'):>10}{t.ratio_runs:>9}{num(t.ratio_median, '.3f'):>9}{num(t.kept_80, '.3f'):>8}"
+        )
+    lines.append(
+        "  difference: EvoGym − training fitness (paired 95 % CI); ratio N: runs with positive training "
+        "fitness; median: of EvoGym / training fitness over them; ≥80 %: the share keeping 80 % of it"
+    )
+    return lines
+
+
 def _records(frame: pd.DataFrame) -> list[dict[str, object]]:
     """Rows as JSON objects, NaN as null (strict JSON)."""
     return [
@@ -613,7 +726,7 @@ def _records(frame: pd.DataFrame) -> list[dict[str, object]]:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``morphcomp analyze`` with ``--budget-sensitivity``, ``--noise-ceiling`` or
+    """``morphcomp analyze`` with ``--budget-sensitivity``, ``--noise-ceiling``, ``--transfer`` or
     ``--interaction-comparison``: prints those analyses (text, or one JSON object with ``--json``)."""
     from morphcomp.analysis import regress
 
@@ -640,6 +753,13 @@ def run_cli(args: argparse.Namespace) -> int:
         document["noise_ceiling"] = {
             task: {**asdict(c), "between_seed_sd": c.between_seed_sd, "r2": r2[task]}
             for task, c in ceilings.items()
+        }
+    if args.transfer:
+        summaries = transfer_summary(dataset)
+        text += ["", *format_transfer(summaries)]
+        document["transfer"] = {
+            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(t).items()}
+            for task, t in summaries.items()
         }
     if args.interaction_comparison:
         frame = interaction_comparison(dataset, x2=args.x2)

@@ -18,10 +18,12 @@ import io
 import json
 import os
 import shutil
+import threading
 import tomllib
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,7 +41,7 @@ from morphcomp.executors import LocalExecutor, RayExecutor
 from morphcomp.fileio import atomic_write_bytes
 from morphcomp.metrics import compute_metrics
 from morphcomp.outcome_stage import run_outcome_stage
-from morphcomp.store import StudyStore, load_dataset
+from morphcomp.store import StudyStore, load_dataset, load_eval_curves
 from morphcomp.study_spec import (
     ExecutorSpec,
     SpecError,
@@ -57,6 +59,9 @@ from morphcomp.workers import (
     compute_outcomes,
     execute,
 )
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 CHECKPOINTS_DIR = ".checkpoints"
 """The folder of a study holding one checkpoint folder per batch in training, named by its key."""
@@ -247,10 +252,13 @@ def run_study(
             dynamic_ncols=True,
         )
 
+        checkpoints_dir = study_dir / CHECKPOINTS_DIR
+        ticker = BatchTicker(bar, checkpoints_dir)
+
         def on_start(batch: BatchTask) -> None:
             for task in batch.runs:
                 store.mark_running(task.run_key)
-            bar.set_postfix_str(_postfix(store), refresh=True)
+            ticker.show(_postfix(store))
 
         def on_run_outcome(outcome: RunOutcome) -> None:
             if outcome.result is not None:
@@ -262,8 +270,6 @@ def run_study(
             else:
                 bar.write(f"run {outcome.run_key} failed: {outcome.error}")
 
-        checkpoints_dir = study_dir / CHECKPOINTS_DIR
-
         def on_outcome(outcome: BatchOutcome) -> None:
             for run in outcome.outcomes:
                 on_run_outcome(run)
@@ -273,9 +279,11 @@ def run_study(
                 shutil.rmtree(checkpoints_dir / outcome.run_key, ignore_errors=True)
                 with suppress(OSError):  # not empty while other batches train
                     checkpoints_dir.rmdir()
-            bar.set_postfix_str(_postfix(store), refresh=True)
+            ticker.show(_postfix(store))
 
         try:
+            if progress:
+                ticker.start()
             while True:
                 todo = [by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts)]
                 if not todo:
@@ -299,8 +307,62 @@ def run_study(
                     write=bar.write,
                 )
         finally:
+            ticker.stop()
             bar.close()
         return store.counts()
+
+
+class BatchTicker:
+    """Keeps the study bar's postfix current with the training batches' updates.
+
+    A batch of a batched backend trains all its runs together for many minutes, so the bar, which
+    counts finished runs, would otherwise stand still; a thread rereads the batches' progress files
+    (:func:`batch_progress`) every ``every_s`` seconds and appends them to the run counts.
+
+    Args:
+        bar: the study's tqdm bar.
+        checkpoints_dir: the study's checkpoint folder, one subfolder per batch.
+        every_s: seconds between two refreshes.
+    """
+
+    def __init__(self, bar: tqdm, checkpoints_dir: Path, *, every_s: float = 5.0) -> None:
+        self._bar, self._checkpoints_dir, self._every_s = bar, Path(checkpoints_dir), every_s
+        self._counts = ""
+        self._stopped = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def line(self) -> str:
+        """The run counts, then each batch as ``<task>-<algo>-<controller>: update U/N``."""
+        batches = [
+            f"{_batch_label(p.batch)}: update {p.update}/{p.updates}"
+            for p in batch_progress(self._checkpoints_dir.parent)
+        ]
+        return " | ".join([self._counts, *batches]) if self._counts else " | ".join(batches)
+
+    def show(self, counts: str) -> None:
+        """Records the run counts (from the store, on the caller's thread) and refreshes the bar."""
+        self._counts = counts
+        self._bar.set_postfix_str(self.line(), refresh=True)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._tick, name="study-progress", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopped.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _tick(self) -> None:
+        while not self._stopped.wait(self._every_s):
+            self._bar.set_postfix_str(self.line(), refresh=True)
+
+
+def _batch_label(batch_key: str) -> str:
+    """``batch-Walker-v0-ppo-256x256-81runs-ebf0b3c09af9`` as ``Walker-v0-ppo-256x256-81runs``."""
+    label = batch_key.removeprefix("batch-")
+    stem, _, digest = label.rpartition("-")
+    return stem if stem and all(c in "0123456789abcdef" for c in digest) else label
 
 
 def _postfix(store: StudyStore) -> str:
@@ -388,8 +450,23 @@ def export_dataset(study_dir: Path, out: Path) -> int:
         frame.to_csv(buffer, index=False)
     else:
         frame.to_parquet(buffer, index=False)
+    _write_atomically(out, buffer.getvalue())
+    return len(frame)
+
+
+def export_curves(study_dir: Path, out: Path) -> int:
+    """Writes the done runs' learning curves (``run_key``, ``task``, ``controller``, ``body_key``,
+    ``seed``, ``timestep``, ``mean_return``) as CSV, atomically; returns the points written."""
+    out = Path(out)
+    if out.suffix != ".csv":
+        raise MorphcompError(f"cannot export learning curves to {out.name}: use a .csv file name")
+    frame = load_eval_curves(Path(study_dir))
+    _write_atomically(out, frame.to_csv(index=False).encode())
+    return len(frame)
+
+
+def _write_atomically(out: Path, data: bytes) -> None:
     try:
-        atomic_write_bytes(out, buffer.getvalue())
+        atomic_write_bytes(out, data)
     except OSError as err:
         raise MorphcompError(f"cannot write {out}: {err.strerror}") from None
-    return len(frame)

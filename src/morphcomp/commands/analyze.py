@@ -61,6 +61,11 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
         help="seed noise and noise ceiling from the runs of this study or dataset repeated over seeds",
     )
     extra.add_argument(
+        "--transfer",
+        action="store_true",
+        help="the training backend's fitness against the EvoGym re-evaluation (evogym_fitness) per task",
+    )
+    extra.add_argument(
         "--interaction-comparison",
         action="store_true",
         help="fit the paper's model and the composite·x2 interaction model side by side",
@@ -70,7 +75,12 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from morphcomp.analysis import analyze, format_text, load_dataset
 
-    if args.budget_sensitivity or args.noise_ceiling is not None or args.interaction_comparison:
+    if (
+        args.budget_sensitivity
+        or args.noise_ceiling is not None
+        or args.transfer
+        or args.interaction_comparison
+    ):
         from morphcomp.analysis_budget import run_cli
 
         return run_cli(args)

@@ -31,6 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export = actions.add_parser("export", help="write one row per done run as CSV or Parquet")
     export.add_argument("study_dir", type=Path, metavar="STUDY_DIR")
     export.add_argument("--out", type=Path, required=True, help="data.csv or data.parquet")
+    export.add_argument(
+        "--curves",
+        type=Path,
+        metavar="CURVES.csv",
+        help="also write the done runs' learning curves (what analyze and report take as --curves)",
+    )
     export.set_defaults(run=export_command)
 
 
@@ -118,8 +124,11 @@ def _batch_line(batch: BatchProgress) -> str:
 
 
 def export_command(args: argparse.Namespace) -> int:
-    from morphcomp.study import export_dataset
+    from morphcomp.study import export_curves, export_dataset
 
     rows = export_dataset(args.study_dir, args.out)
     print(f"wrote {rows} rows to {args.out}")
+    if args.curves is not None:
+        points = export_curves(args.study_dir, args.curves)
+        print(f"wrote {points} learning-curve points to {args.curves}")
     return 0
