@@ -1,0 +1,411 @@
+"""Runs issue 15's four studies and publishes their results in ``results/``.
+
+    python scripts/publish_results.py run      [--studies DIR]   # run or resume every study, then publish
+    python scripts/publish_results.py publish  [--studies DIR]   # export, report and write README.md
+    python scripts/publish_results.py check                      # README.md against fresh analyses
+
+``run`` is resumable: stop it at any moment and run it again (each study resumes from its store and
+its batches from their last checkpoint). Each start and stop of a study is appended to
+``DIR/segments.jsonl`` with the machine it ran on, which ``publish`` copies into ``results/``.
+
+``publish`` exports each study's runs and learning curves as CSV, writes its report (Markdown and
+PNG figures) and then ``results/README.md``. Every table in the README is the printed output of the
+``morphcomp analyze`` command shown above it, run on the published CSVs, so anyone can reproduce it;
+``check`` re-runs those commands and fails if any output differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import platform
+import re
+import shlex
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+REPO = Path(__file__).resolve().parent.parent
+STUDIES = ("reproduction", "reproduction-paper-preset", "reproduction-seeds", "control-sweep")
+"""The specs in studies/ that make up the published results, in the order ``run`` runs them."""
+GIF_STUDIES = ("reproduction",)
+"""The studies whose reports keep their best robots' GIFs (the others' would only add megabytes)."""
+SIZE_LIMIT_BYTES = 5_000_000
+SEGMENTS = "segments.jsonl"
+PROVENANCE = "provenance.json"
+COMMAND_PROMPT = "$ "
+
+
+def _morphcomp(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "morphcomp", *args], cwd=cwd, capture_output=True, text=True, check=False
+    )
+
+
+def _machine() -> dict[str, object]:
+    """The machine facts a reader needs to compare wall times: CPU model, cores, memory."""
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        found = re.search(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), re.MULTILINE)
+        model = found.group(1).strip() if found else model
+    memory_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return {"cpu": model, "cores": os.cpu_count(), "memory_gib": round(memory_gib, 1)}
+
+
+def _commit() -> str:
+    found = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    return found.stdout.strip() or "unknown"
+
+
+def _log_segment(studies_dir: Path, record: dict[str, object]) -> None:
+    with (studies_dir / SEGMENTS).open("a") as log:
+        log.write(json.dumps(record) + "\n")
+        log.flush()
+        os.fsync(log.fileno())
+
+
+def run_studies(studies_dir: Path) -> int:
+    """Runs or resumes every study in :data:`STUDIES`; returns the first non-zero exit status."""
+    studies_dir.mkdir(parents=True, exist_ok=True)
+    for name in STUDIES:
+        spec = REPO / "studies" / f"{name}.toml"
+        start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
+        _log_segment(studies_dir, {**start, "event": "start"})
+        try:
+            status = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "morphcomp",
+                    "study",
+                    "run",
+                    str(spec),
+                    "--out",
+                    str(studies_dir / name),
+                ],
+                check=False,
+            ).returncode
+        except KeyboardInterrupt:
+            status = 130
+        _log_segment(studies_dir, {**start, "event": "stop", "stopped": time.time(), "returncode": status})
+        if status != 0:
+            print(f"study {name} stopped with exit status {status}; run the same command again to resume")
+            return status
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+
+
+def _study_clocks(study_dir: Path) -> dict[str, object]:
+    """Training wall time per batch (its clock survives checkpoints, so work lost to a kill is not in
+    it) and the outcome stage's wall time, read from the study's store."""
+    store = sqlite3.connect(f"file:{study_dir / 'study.sqlite'}?mode=ro", uri=True)
+    try:
+        batches = store.execute(
+            "SELECT r.task, r.controller, COUNT(*), MAX(s.wall_time_s), SUM(s.timesteps) FROM runs r "
+            "JOIN results s USING (run_key) WHERE r.status = 'done' GROUP BY r.task, r.controller, r.algo"
+        ).fetchall()
+        outcome_s = store.execute("SELECT COALESCE(SUM(wall_time_s), 0) FROM outcomes").fetchone()[0]
+        counts = dict(store.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall())
+    finally:
+        store.close()
+    return {
+        "runs": counts,
+        "batches": [
+            {"task": t, "controller": c, "runs": n, "wall_s": w, "env_steps": steps}
+            for t, c, n, w, steps in batches
+        ],
+        "training_s": sum(w for *_, w, _ in batches),
+        "outcomes_s": outcome_s,
+    }
+
+
+def publish(studies_dir: Path, results_dir: Path) -> None:
+    """Exports every study in ``studies_dir`` into ``results_dir`` and writes its README.md."""
+    missing = [name for name in STUDIES if not (studies_dir / name / "study.sqlite").exists()]
+    if missing:
+        raise SystemExit(f"{studies_dir}: no study folder for {', '.join(missing)}; run `run` first")
+    provenance: dict[str, object] = {"studies": {}, "published_on": _machine(), "commit": _commit()}
+    for name in STUDIES:
+        study_dir, out = studies_dir / name, results_dir / name
+        out.mkdir(parents=True, exist_ok=True)
+        clocks = _study_clocks(study_dir)
+        if set(clocks["runs"]) != {"done"}:  # type: ignore[arg-type]
+            raise SystemExit(f"{study_dir}: not finished ({clocks['runs']}); run `run` again to finish it")
+        exported = _morphcomp(
+            "study", "export", str(study_dir), "--out", str(out / "runs.csv"), "--curves", str(out / "curves.csv"),
+            cwd=REPO,
+        )  # fmt: skip
+        report_args = [] if name in GIF_STUDIES else ["--no-gif"]
+        reported = _morphcomp("report", str(study_dir), "--out", str(out / "report"), *report_args, cwd=REPO)
+        for step in (exported, reported):
+            if step.returncode != 0:
+                raise SystemExit(f"{name}: {' '.join(map(str, step.args[2:]))} failed: {step.stderr.strip()}")
+        # The report's HTML embeds the same PNGs again; the Markdown and the PNGs are what is kept.
+        (out / "report" / "report.html").unlink(missing_ok=True)
+        provenance["studies"][name] = clocks  # type: ignore[index]
+    segments = studies_dir / SEGMENTS
+    if segments.exists():
+        shutil.copyfile(segments, results_dir / SEGMENTS)
+    (results_dir / PROVENANCE).write_text(json.dumps(provenance, indent=2) + "\n")
+    write_readme(results_dir)
+    size = sum(p.stat().st_size for p in results_dir.rglob("*") if p.is_file())
+    print(f"published {results_dir}: {size / 1e6:.2f} MB")
+    if size > SIZE_LIMIT_BYTES:
+        print(f"warning: {results_dir} is over {SIZE_LIMIT_BYTES / 1e6:.0f} MB; drop the GIFs or figures")
+
+
+# --------------------------------------------------------------------------------------------------
+# README
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """One ``morphcomp analyze`` command of the README and what the README says about it."""
+
+    title: str
+    args: tuple[str, ...]
+    intro: str
+
+
+def analyses(results: str) -> list[Analysis]:
+    """The README's analyses, with paths under ``results`` (relative to the repository root)."""
+    repro, seeds = f"{results}/reproduction", f"{results}/reproduction-seeds"
+    paper, sweep = f"{results}/reproduction-paper-preset", f"{results}/control-sweep"
+    return [
+        Analysis(
+            "Regression table beside the paper's (fast-simulator fitness)",
+            (f"{repro}/runs.csv",),
+            "The paper's model per task on all 81 bodies × 3 tasks (one 2×256 controller, preset `sane`, "
+            "1 seed). `fitness` is the best evaluation return in the fast simulator, where the "
+            "controllers were trained.",
+        ),
+        Analysis(
+            "The same table on EvoGym fitness",
+            (f"{repro}/runs.csv", "--outcome", "evogym_fitness"),
+            "Every run's best policy re-evaluated in real EvoGym (the `[outcomes] transfer` group).",
+        ),
+        Analysis(
+            "Transfer: fast-simulator fitness kept in EvoGym",
+            (f"{repro}/runs.csv", "--transfer"),
+            "How much of each run's fitness the same policy keeps in real EvoGym.",
+        ),
+        Analysis(
+            "Budget sensitivity",
+            (
+                f"{repro}/runs.csv",
+                "--budget-sensitivity",
+                "--curves",
+                f"{repro}/curves.csv",
+                "--figure",
+                f"{results}/figures/budget-sensitivity.png",
+            ),
+            "The regression refitted at every evaluation checkpoint (every 12,800 steps), on the best "
+            "fitness each run had reached by then.\n\n![budget sensitivity](figures/budget-sensitivity.png)",
+        ),
+        Analysis(
+            "Seed noise and the noise ceiling",
+            (f"{repro}/runs.csv", "--noise-ceiling", f"{seeds}/runs.csv"),
+            "9 bodies × Walker-v0 × seeds 0, 1, 2: the between-seed variance of fitness, and from it "
+            "the highest R² any model of body and controller could reach, beside the paper model's R².",
+        ),
+        Analysis(
+            "The paper's own preset",
+            (f"{paper}/runs.csv",),
+            "27 bodies × Walker-v0 at the same budget with preset `paper` (batch size 4, the paper's "
+            "Table 1), to show what the preset changes.",
+        ),
+        Analysis(
+            "Control complexity as its own variable",
+            (f"{sweep}/runs.csv", "--interaction-comparison"),
+            "27 bodies × Walker-v0 × hidden sizes 16 to 256 (two layers). Here x2 varies within each "
+            "body, so it is not confounded with morphology as in the paper's design.",
+        ),
+        Analysis(
+            "Control sweep: transfer",
+            (f"{sweep}/runs.csv", "--transfer"),
+            "The sweep's runs re-evaluated in real EvoGym.",
+        ),
+    ]
+
+
+def _fence(text: str) -> str:
+    return "```text\n" + text.rstrip("\n") + "\n```"
+
+
+def _render(args: tuple[str, ...], output: str) -> str:
+    return _fence(f"{COMMAND_PROMPT}morphcomp analyze {shlex.join(args)}\n{output}")
+
+
+def _run_analysis(args: tuple[str, ...], cwd: Path) -> str:
+    """What ``morphcomp analyze ARGS`` prints, run from ``cwd`` (in this process: the same entry
+    point as the command, without a second interpreter's start-up per analysis)."""
+    from morphcomp.cli import main as morphcomp_main
+
+    printed, errors = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(printed), contextlib.redirect_stderr(errors):
+        status = morphcomp_main(["analyze", *args])
+    if status != 0:
+        raise SystemExit(f"morphcomp analyze {shlex.join(args)} failed: {errors.getvalue().strip()}")
+    return printed.getvalue()
+
+
+def _preset_comparison(results_dir: Path) -> str:
+    """Walker-v0 fitness of the bodies trained with both presets, as a Markdown table."""
+    sane = pd.read_csv(results_dir / "reproduction" / "runs.csv")
+    paper = pd.read_csv(results_dir / "reproduction-paper-preset" / "runs.csv")
+    sane = sane[sane["task"] == "Walker-v0"]
+    both = paper.merge(sane, on=["body_key", "task", "controller", "seed"], suffixes=("_paper", "_sane"))
+    lines = ["| | preset `sane` | preset `paper` |", "|---|---:|---:|"]
+    for column, label in (("fitness", "fast-simulator fitness"), ("evogym_fitness", "EvoGym fitness")):
+        if f"{column}_paper" in both:
+            lines.append(
+                f"| mean {label} | {both[f'{column}_sane'].mean():.4f} | {both[f'{column}_paper'].mean():.4f} |"
+            )
+    better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
+    lines.append(f"| bodies where this preset is better (of {len(both)}) | {better} | {len(both) - better} |")
+    return (
+        "The same bodies and seed under both presets (Walker-v0; computed by "
+        "`scripts/publish_results.py` from the two CSVs):\n\n" + "\n".join(lines)
+    )
+
+
+def _wall_times(results_dir: Path) -> str:
+    provenance = json.loads((results_dir / PROVENANCE).read_text())
+    lines = [
+        "| study | runs | batches | training wall time | outcome stage (EvoGym re-evaluation) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    total = 0.0
+    for name, clocks in provenance["studies"].items():
+        runs = sum(clocks["runs"].values())
+        total += clocks["training_s"] + clocks["outcomes_s"]
+        lines.append(
+            f"| {name} | {runs} | {len(clocks['batches'])} | {clocks['training_s'] / 3600:.2f} h | "
+            f"{clocks['outcomes_s'] / 60:.1f} min |"
+        )
+    lines.append(f"| all | | | {total / 3600:.2f} h in all | |")
+    machines = set()
+    segments = results_dir / SEGMENTS
+    if segments.exists():
+        for line in segments.read_text().splitlines():
+            record = json.loads(line)
+            machines.add(f"{record['cpu']}, {record['cores']} cores, {record['memory_gib']} GiB")
+    published = provenance["published_on"]
+    machine_lines = [f"- {m}" for m in sorted(machines)] or ["- not recorded (no segments.jsonl)"]
+    return (
+        "Wall times from the study stores: a batch's training clock is kept in its checkpoints, so "
+        "work lost to a stop is not counted; the outcome stage is the sum over runs.\n\n"
+        + "\n".join(lines)
+        + "\n\nMachines the studies ran on (from `segments.jsonl`, one line per start of a study):\n\n"
+        + "\n".join(machine_lines)
+        + f"\n\nPublished at commit {provenance['commit']} on {published['cpu']}, {published['cores']} cores."
+    )
+
+
+HEADER = """# Results: the paper's study, run on the fast backend
+
+Produced by `scripts/publish_results.py` from the study folders; do not edit by hand
+(`python scripts/publish_results.py check` re-runs every command below and fails if its output
+differs). Commentary that a person wrote is in [NOTES.md](NOTES.md) where it exists.
+
+To reproduce, from the repository root after `make setup` (resumable: run it again after any stop):
+
+```bash
+.venv/bin/python scripts/publish_results.py run --studies out/results-studies
+```
+
+It runs `studies/reproduction.toml`, `studies/reproduction-paper-preset.toml`,
+`studies/reproduction-seeds.toml` and `studies/control-sweep.toml` (102,400 env steps per run, the
+paper's 1e6 being out of reach here; the arithmetic is in `studies/reproduction.toml`), and then
+publishes this folder. Each study's CSVs, report and figures are in its own folder:
+"""
+
+
+def write_readme(results_dir: Path) -> None:
+    """Runs the README's analyses on the CSVs in ``results_dir`` and writes ``results_dir/README.md``."""
+    (results_dir / "figures").mkdir(exist_ok=True)
+    sections = [HEADER]
+    sections.append(
+        "\n".join(f"- [{n}]({n}/report/report.md): `{n}/runs.csv`, `{n}/curves.csv`" for n in STUDIES)
+    )
+    for number, analysis in enumerate(analyses(results_dir.name), start=1):
+        output = _run_analysis(analysis.args, cwd=results_dir.parent)
+        sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
+        if analysis.title == "The paper's own preset":
+            sections.append(_preset_comparison(results_dir))
+    sections += ["## Wall times and machines", _wall_times(results_dir)]
+    (results_dir / "README.md").write_text("\n\n".join(sections) + "\n")
+
+
+def readme_blocks(text: str) -> list[tuple[tuple[str, ...], str]]:
+    """The ``morphcomp analyze`` commands of a README and the output printed under each."""
+    blocks = []
+    for body in re.findall(r"^```text\n(.*?)^```$", text, flags=re.MULTILINE | re.DOTALL):
+        first, _, output = body.partition("\n")
+        prefix = f"{COMMAND_PROMPT}morphcomp analyze "
+        if first.startswith(prefix):
+            blocks.append((tuple(shlex.split(first.removeprefix(prefix))), output))
+    return blocks
+
+
+def check(results_dir: Path) -> list[str]:
+    """Re-runs every analysis of ``results_dir/README.md``; returns the commands whose output differs.
+
+    A command that writes a figure writes it to a temporary folder, so the check changes nothing.
+    """
+    differing = []
+    with tempfile.TemporaryDirectory() as scratch:
+        for args, published in readme_blocks((results_dir / "README.md").read_text()):
+            rerun = list(args)
+            if "--figure" in rerun:
+                at = rerun.index("--figure") + 1
+                figure, rerun[at] = rerun[at], str(Path(scratch) / Path(rerun[at]).name)
+            output = _run_analysis(tuple(rerun), cwd=results_dir.parent)
+            if "--figure" in rerun:
+                output = output.replace(
+                    str(Path(rerun[at]).with_suffix("")), str(Path(figure).with_suffix(""))
+                )
+            if output.rstrip("\n") != published.rstrip("\n"):
+                differing.append(f"morphcomp analyze {shlex.join(args)}")
+    return differing
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("action", choices=("run", "publish", "check"))
+    parser.add_argument(
+        "--studies", type=Path, default=REPO / "out" / "results-studies", help="study folders"
+    )
+    parser.add_argument("--results", type=Path, default=REPO / "results", help="the published folder")
+    args = parser.parse_args()
+    if args.action == "run":
+        status = run_studies(args.studies)
+        if status != 0:
+            return status
+    if args.action in ("run", "publish"):
+        publish(args.studies, args.results)
+        return 0
+    differing = check(args.results)
+    for command in differing:
+        print(f"differs from {args.results / 'README.md'}: {command}")
+    if not differing:
+        print(f"every analysis in {args.results / 'README.md'} reproduces")
+    return 1 if differing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

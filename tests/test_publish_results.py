@@ -1,0 +1,127 @@
+"""scripts/publish_results.py: results/README.md is the printed output of the `morphcomp analyze`
+commands it shows, `check` catches a table edited by hand, and the published results/ (once it
+exists) reproduces from its own CSVs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tests.cli_helpers import morphcomp
+from tests.test_analysis import synthetic_study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("publish_results", ROOT / "scripts" / "publish_results.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["publish_results"] = module  # dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+publish_results = _load_script()
+
+
+def _with_evogym(runs: pd.DataFrame, rng_seed: int) -> pd.DataFrame:
+    """``runs`` with the transfer group's columns: EvoGym fitness a noisy 80 % of the fast one."""
+    rng = np.random.default_rng(rng_seed)
+    evogym = 0.8 * runs["fitness"] + rng.normal(0, 0.3, len(runs))
+    ratio = np.where(runs["fitness"] > 0, evogym / runs["fitness"], np.nan)
+    return runs.assign(evogym_fitness=evogym, transfer_ratio=ratio, transfer_episodes=1, transfer_error="")
+
+
+def _write(folder: Path, runs: pd.DataFrame, curves: pd.DataFrame) -> None:
+    folder.mkdir(parents=True)
+    runs.to_csv(folder / "runs.csv", index=False)
+    curves.to_csv(folder / "curves.csv", index=False)
+
+
+def _study(**kwargs) -> tuple[pd.DataFrame, pd.DataFrame]:
+    return synthetic_study(eval_every=12_800, timesteps=102_400, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> Path:
+    """A results/ folder of synthetic studies shaped as the four published ones, with its README."""
+    results = tmp_path_factory.mktemp("published") / "results"
+    runs, curves = _study(controllers=((256, 256),))
+    _write(results / "reproduction", _with_evogym(runs, 1), curves)
+    runs, curves = _study(n_bodies=9, tasks=("Walker-v0",), controllers=((256, 256),), seeds=(0, 1, 2))
+    _write(results / "reproduction-seeds", _with_evogym(runs, 2), curves)
+    runs, curves = _study(n_bodies=27, tasks=("Walker-v0",), controllers=((256, 256),), rng_seed=3)
+    _write(results / "reproduction-paper-preset", _with_evogym(runs, 3), curves)
+    controllers = ((16, 16), (32, 32), (64, 64), (128, 128), (256, 256))
+    runs, curves = _study(n_bodies=27, tasks=("Walker-v0",), controllers=controllers, rng_seed=4)
+    _write(results / "control-sweep", _with_evogym(runs, 4), curves)
+    clocks = {
+        name: {"runs": {"done": 81}, "batches": [{}] * 3, "training_s": 3600.0 * (i + 1), "outcomes_s": 60.0}
+        for i, name in enumerate(publish_results.STUDIES)
+    }
+    provenance = {"studies": clocks, "published_on": {"cpu": "a CPU", "cores": 2}, "commit": "abc1234"}
+    (results / publish_results.PROVENANCE).write_text(json.dumps(provenance))
+    publish_results.write_readme(results)
+    return results
+
+
+def test_every_table_is_the_commands_output(results: Path) -> None:
+    blocks = publish_results.readme_blocks((results / "README.md").read_text())
+    assert [args[0] for args in (b[0] for b in blocks)] == [
+        "results/reproduction/runs.csv", "results/reproduction/runs.csv", "results/reproduction/runs.csv",
+        "results/reproduction/runs.csv", "results/reproduction/runs.csv",
+        "results/reproduction-paper-preset/runs.csv", "results/control-sweep/runs.csv",
+        "results/control-sweep/runs.csv",
+    ]  # fmt: skip
+    # The main table, run as a user runs it, from the folder above results/.
+    args, published = blocks[0]
+    printed = morphcomp("analyze", *args, cwd=results.parent)
+    assert printed.returncode == 0, printed.stderr
+    assert printed.stdout.rstrip("\n") == published.rstrip("\n")
+    assert "Against the paper's Table 2" in published and "  paper " in published
+    assert (results / "figures" / "budget-sensitivity.png").stat().st_size > 10_000
+    assert publish_results.check(results) == []
+
+
+def test_check_names_a_table_edited_by_hand(results: Path, tmp_path: Path) -> None:
+    edited = tmp_path / "results"
+    for path in results.rglob("*"):
+        if path.is_file():
+            (edited / path.relative_to(results)).parent.mkdir(parents=True, exist_ok=True)
+            (edited / path.relative_to(results)).write_bytes(path.read_bytes())
+    text = (edited / "README.md").read_text()
+    walker = next(line for line in text.splitlines() if line.startswith("Walker-v0   "))
+    n = walker.split()[-1]
+    (edited / "README.md").write_text(text.replace(walker, walker.removesuffix(n) + str(int(n) + 1), 1))
+    assert publish_results.check(edited) == ["morphcomp analyze results/reproduction/runs.csv"]
+
+
+def test_the_preset_comparison_by_hand(results: Path) -> None:
+    sane = pd.read_csv(results / "reproduction" / "runs.csv")
+    paper = pd.read_csv(results / "reproduction-paper-preset" / "runs.csv")
+    both = paper.merge(sane[sane["task"] == "Walker-v0"], on="run_key", suffixes=("_paper", "_sane"))
+    assert len(both) == 27  # the first 27 bodies of the same archive, same task, controller and seed
+    text = (results / "README.md").read_text()
+    assert f"| mean fast-simulator fitness | {both['fitness_sane'].mean():.4f} | " in text
+    assert f"| {both['fitness_paper'].mean():.4f} |" in text
+    better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
+    assert f"| bodies where this preset is better (of 27) | {better} | {27 - better} |" in text
+
+
+def test_the_wall_times_table(results: Path) -> None:
+    text = (results / "README.md").read_text()
+    assert "| reproduction | 81 | 3 | 1.00 h | 1.0 min |" in text
+    assert "| control-sweep | 81 | 3 | 4.00 h | 1.0 min |" in text
+    assert "| all | | | 10.07 h in all | |" in text  # (1 + 2 + 3 + 4) h + 4 min
+
+
+@pytest.mark.skipif(not (ROOT / "results" / "README.md").exists(), reason="results/ is not published yet")
+def test_the_published_results_reproduce_from_their_csvs() -> None:
+    assert publish_results.check(ROOT / "results") == []
