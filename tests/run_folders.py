@@ -1,4 +1,5 @@
-"""Tampering with run folders as an attacker or a careless hand would, and a one-run report.
+"""Tampering with run folders as an attacker or a careless hand would, a one-run report, and a fast
+run folder copied from a real SB3 run.
 
 An SB3 zip holds ``data`` (JSON whose ``:serialized:`` values are base64 cloudpickles) and
 ``policy.pth`` (the policy's ``state_dict``, a torch zip). :func:`plant_pickle_payload` puts a pickle
@@ -163,3 +164,30 @@ def assert_matches_golden(run_dir: Path, name: str, *, new_files: tuple[str, ...
     actual = golden_fingerprint(run_dir)
     actual["files"] = [f for f in actual["files"] if f not in new_files]
     assert actual == expected
+
+
+def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Path, Path]:
+    """A real 256-step SB3 run (preset ``sane``, 2×16) in ``root/sb3``, and ``root/fast`` holding its
+    best and final policies as :class:`PortablePolicy` files, the way a fast-backend run keeps them.
+
+    ``root/fast`` has no run.json yet: what fitness it records is the caller's to measure. Returns the
+    SB3 run's RunResult and the two folders.
+    """
+    from morphcomp.body import Body
+    from morphcomp.control import train
+    from morphcomp.control.evaluation import load_policy
+    from morphcomp.control.portable import PortablePolicy
+    from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
+
+    sb3, fast = root / "sb3", root / "fast"
+    result = train(
+        body=Body.from_text(body), task=task, out_dir=sb3, preset="sane", hidden=(16, 16), timesteps=256,
+        progress=False,
+    )  # fmt: skip
+    fast.mkdir()
+    run = load_run(sb3)
+    assert run["settings"]["rescale_actions"]  # the sane preset
+    for which in ("best", "final"):
+        policy = PortablePolicy.from_sb3(load_policy(sb3, run, which), rescale_actions=True)
+        policy.save(fast / PORTABLE_POLICY_FILES[which])
+    return result, sb3, fast

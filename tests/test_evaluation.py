@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 
 from morphcomp.body import Body
-from morphcomp.control import RunResult, evaluate_run, train
+from morphcomp.control import RunResult, evaluate_run
 from morphcomp.control.evaluation import build_env, load_policy
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import make_env
 from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.run_folders import sb3_run_with_fast_copy
 
 TASK = "Walker-v0"
 BODY = "33333/30303/30303"
@@ -68,28 +69,10 @@ def _episode_by_hand(policy: PortablePolicy, seed: int, simulator: str) -> tuple
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Runs:
-    root = tmp_path_factory.mktemp("runs")
-    sb3 = root / "sb3"
-    result = train(
-        body=Body.from_text(BODY),
-        task=TASK,
-        out_dir=sb3,
-        preset="sane",
-        hidden=(16, 16),
-        timesteps=256,
-        progress=False,
-    )
-    fast = root / "fast"
-    fast.mkdir()
+    result, sb3, fast = sb3_run_with_fast_copy(tmp_path_factory.mktemp("runs"), body=BODY, task=TASK)
     run = load_run(sb3)
-    rescale, seed = run["settings"]["rescale_actions"], run["eval_seed"]
-    assert rescale  # the sane preset
-    best, final = (
-        PortablePolicy.from_sb3(load_policy(sb3, run, which), rescale_actions=rescale)
-        for which in ("best", "final")
-    )
-    best.save(fast / PORTABLE_POLICY_FILES["best"])
-    final.save(fast / PORTABLE_POLICY_FILES["final"])
+    seed = run["eval_seed"]
+    best, final = (PortablePolicy.load(fast / PORTABLE_POLICY_FILES[which]) for which in ("best", "final"))
     # 256 steps are evaluated once, at the end, so the best policy is the final one and one
     # evaluation gives both numbers.
     assert all(

@@ -19,7 +19,7 @@ import pytest
 
 from morphcomp.body import Body
 from morphcomp.cli import main
-from morphcomp.control import evaluate_run, train
+from morphcomp.control import evaluate_run
 from morphcomp.control.evaluation import load_policy
 from morphcomp.control.outcomes import (
     ENERGY_COLUMNS,
@@ -37,11 +37,11 @@ from morphcomp.control.outcomes import (
     robustness_ratio,
     transfer_outcomes,
 )
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
+from morphcomp.control.run_folder import load_run
 from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
 from morphcomp.tasks import make_env
+from tests.run_folders import sb3_run_with_fast_copy
 
 TASK = "Walker-v0"
 BODY = "33/34"  # 9 points, 4 actuators: short episodes
@@ -57,23 +57,7 @@ class Runs:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Runs:
-    root = tmp_path_factory.mktemp("outcomes")
-    sb3 = root / "sb3"
-    result = train(
-        body=Body.from_text(BODY),
-        task=TASK,
-        out_dir=sb3,
-        preset="sane",
-        hidden=(16, 16),
-        timesteps=256,
-        progress=False,
-    )
-    fast = root / "fast"
-    fast.mkdir()
-    run = load_run(sb3)
-    for which in ("best", "final"):
-        policy = PortablePolicy.from_sb3(load_policy(sb3, run, which), rescale_actions=True)
-        policy.save(fast / PORTABLE_POLICY_FILES[which])
+    result, sb3, fast = sb3_run_with_fast_copy(tmp_path_factory.mktemp("outcomes"), body=BODY, task=TASK)
     copy = dataclasses.replace(result, backend="fast", run_dir=str(fast))
     (fast / "run.json").write_text(json.dumps(copy.to_json()))
     [fast_fitness] = evaluate_run(fast)
