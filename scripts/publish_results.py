@@ -230,9 +230,10 @@ def analyses(results: str) -> list[Analysis]:
         ),
         Analysis(
             "Control complexity as its own variable",
-            (f"{sweep}/runs.csv", "--interaction-comparison"),
+            (f"{sweep}/runs.csv", "--interaction-comparison", "--confounded", f"{repro}/runs.csv"),
             "27 bodies × Walker-v0 × hidden sizes 16 to 256 (two layers). Here x2 varies within each "
-            "body, so it is not confounded with morphology as in the paper's design.",
+            "body, so it is not confounded with morphology as in the paper's design: the paper's model "
+            "and the interaction model, then this design's β2 against the reproduction's.",
         ),
         Analysis(
             "Control sweep: transfer",

@@ -17,6 +17,7 @@ from morphcomp.analysis import fit_ols, prepare_dataset
 from morphcomp.analysis_budget import (
     budget_sensitivity,
     conclusion,
+    design_comparison,
     fitness_at_checkpoints,
     half_budget_conclusions,
     interaction_comparison,
@@ -338,6 +339,36 @@ def test_without_interaction_both_models_give_the_same_beta2() -> None:
     assert result.loc["paper", "beta2"] == pytest.approx(0.58, abs=1e-9)
     assert result.loc["interaction", "beta2"] == pytest.approx(0.58, abs=1e-9)
     assert result.loc["interaction", "beta3"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_design_comparison_by_hand(tmp_path) -> None:
+    from tests.test_analysis import synthetic_study
+
+    sizes = ((16, 16), (32, 32), (64, 64), (128, 128), (256, 256))
+    free_runs, _ = synthetic_study(n_bodies=27, tasks=("Walker-v0",), controllers=sizes, rng_seed=11)
+    confounded_runs, _ = synthetic_study(
+        tasks=("Walker-v0", "ObstacleTraverser-v1"), controllers=((256, 256),)
+    )
+    free = prepare_dataset(free_runs, source="free")
+    confounded = prepare_dataset(confounded_runs, source="confounded")
+    [(task, c)] = design_comparison(free, confounded).items()  # the task both have
+    assert task == "Walker-v0"
+    fits = [fit_ols(d.task_frame(task), "fitness", ("composite", "log2_flops")) for d in (free, confounded)]
+    assert (c.free_n, c.confounded_n) == (135, 81)
+    assert (c.free_beta2, c.confounded_beta2) == (fits[0].params[2], fits[1].params[2])
+    assert c.difference == fits[0].params[2] - fits[1].params[2]
+    assert c.difference_se == pytest.approx(math.sqrt(fits[0].se[2] ** 2 + fits[1].se[2] ** 2), rel=1e-12)
+    z = c.difference / c.difference_se
+    assert c.p == pytest.approx(2 * (1 - stats.norm.cdf(abs(z))), rel=1e-9)
+    assert c.free_corr == pytest.approx(np.corrcoef(free_runs["composite"], free_runs["log2_flops"])[0, 1])
+    free_runs.to_csv(tmp_path / "free.csv", index=False)
+    confounded_runs.to_csv(tmp_path / "confounded.csv", index=False)
+    result = morphcomp(
+        "analyze", str(tmp_path / "free.csv"), "--confounded", str(tmp_path / "confounded.csv")
+    )
+    assert result.returncode == 0, result.stderr
+    verdict = "differ" if c.p < 0.05 else "do not differ"
+    assert f"  the two designs' β2 {verdict} at p < 0.05" in result.stdout.splitlines()
 
 
 # --- transfer -------------------------------------------------------------------------------------

@@ -10,6 +10,8 @@ interaction model.
 - :func:`noise_ceiling` estimates, from runs that share body × task × controller and differ in
   the seed, the between-seed variance of fitness and from it the highest R² any model of body and
   controller could reach.
+- :func:`design_comparison` sets that design's β2 beside the β2 of a confounded design (the
+  paper's, one controller size), with the difference and its normal-approximation p.
 - :func:`transfer_summary` sets, per task, the training backend's fitness beside the same best
   policies' fitness in real EvoGym (the ``[outcomes] transfer`` group): means, the paired
   difference with its CI, Pearson and Spearman correlations and the ratio kept.
@@ -517,6 +519,71 @@ def interaction_comparison(dataset: Dataset, *, x2: X2Column = "log2_flops") -> 
     return pd.DataFrame(rows)
 
 
+@dataclass(frozen=True)
+class DesignComparison:
+    """One task's β2 of the paper's model in a design where x2 varies within a body (``free``)
+    against a design where it moves only with the body (``confounded``).
+
+    Attributes:
+        task: the task.
+        free_n, confounded_n: runs in each fit.
+        free_corr, confounded_corr: Pearson r of composite and x2 in each (near ±1: confounded).
+        free_beta2, confounded_beta2: β2 of ``fitness ~ composite + x2`` in each.
+        free_se, confounded_se: their standard errors.
+        difference: ``free_beta2 − confounded_beta2``.
+        difference_se: ``√(free_se² + confounded_se²)`` (the designs' runs are independent).
+        p: two-sided normal p-value of ``difference / difference_se``.
+    """
+
+    task: str
+    free_n: int
+    confounded_n: int
+    free_corr: float
+    confounded_corr: float
+    free_beta2: float
+    confounded_beta2: float
+    free_se: float
+    confounded_se: float
+    difference: float
+    difference_se: float
+    p: float
+
+
+def design_comparison(
+    free: Dataset, confounded: Dataset, *, x2: X2Column = "log2_flops"
+) -> dict[str, DesignComparison]:
+    """β2 of the paper's model in two designs, per task that both have and both fit.
+
+    Args:
+        free: a design in which x2 varies within each body (``studies/control-sweep.toml``).
+        confounded: one in which x2 moves only through the body (the paper's, one controller size).
+        x2: the control-complexity regressor.
+    """
+    out = {}
+    for task in free.tasks:
+        if task not in confounded.tasks:
+            continue
+        fits = [fit_ols(d.task_frame(task), "fitness", ("composite", x2)) for d in (free, confounded)]
+        if not all(fit.ok for fit in fits):
+            continue
+        (b_free, b_conf), (se_free, se_conf) = (
+            [float(getattr(f, a)[2]) for f in fits] for a in ("params", "se")
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = [
+                float(d.task_frame(task)["composite"].corr(d.task_frame(task)[x2]))
+                for d in (free, confounded)
+            ]
+        difference, difference_se = b_free - b_conf, math.hypot(se_free, se_conf)
+        p = math.erfc(abs(difference / difference_se) / math.sqrt(2)) if difference_se > 0 else math.nan
+        out[task] = DesignComparison(
+            task=task, free_n=fits[0].n, confounded_n=fits[1].n, free_corr=corr[0], confounded_corr=corr[1],
+            free_beta2=b_free, confounded_beta2=b_conf, free_se=se_free, confounded_se=se_conf,
+            difference=difference, difference_se=difference_se, p=p,
+        )  # fmt: skip
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # Transfer: the training backend's fitness against the same policies' fitness in real EvoGym
 
@@ -693,6 +760,28 @@ def format_interaction(frame: pd.DataFrame) -> list[str]:
     return lines
 
 
+def format_designs(comparisons: dict[str, DesignComparison], confounded_source: str) -> list[str]:
+    """β2 in the two designs and their difference, one line per task."""
+    lines = [
+        f"β2 of the paper's model here (x2 varies within each body) against {confounded_source} "
+        "(x2 moves only with the body)",
+        f"{'':<24}{'here':^36}{'confounded':^37}".rstrip(),
+        f"{'task':<24}{'N':>5}{'r(x1,x2)':>10}{'β2':>11}{'SE':>10}{'N':>6}{'r(x1,x2)':>10}{'β2':>11}"
+        f"{'SE':>10}{'difference':>12}{'SE':>10}{'p':>9}",
+    ]
+    for task, c in comparisons.items():
+        lines.append(
+            f"{task:<24}{c.free_n:>5}{c.free_corr:>10.3f}{c.free_beta2:>11.5g}{c.free_se:>10.4g}"
+            f"{c.confounded_n:>6}{c.confounded_corr:>10.3f}{c.confounded_beta2:>11.5g}{c.confounded_se:>10.4g}"
+            f"{c.difference:>12.5g}{c.difference_se:>10.4g}{format_p(None if math.isnan(c.p) else c.p):>9}"
+        )
+        verdict = "differ" if c.p < 0.05 else "do not differ"
+        lines.append(f"  the two designs' β2 {verdict} at p < 0.05")
+    if not comparisons:
+        lines.append("  no task is in both datasets with both fits estimated")
+    return lines
+
+
 def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
     """The transfer table: training-backend fitness against EvoGym fitness, per task."""
 
@@ -765,5 +854,13 @@ def run_cli(args: argparse.Namespace) -> int:
         frame = interaction_comparison(dataset, x2=args.x2)
         text += ["", *format_interaction(frame)]
         document["interaction_comparison"] = _records(frame)
+    if args.confounded is not None:
+        confounded = load_dataset(args.confounded)
+        comparisons = design_comparison(dataset, confounded, x2=args.x2)
+        text += ["", *format_designs(comparisons, confounded.source)]
+        document["design_comparison"] = {
+            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(c).items()}
+            for task, c in comparisons.items()
+        }
     print(json.dumps(document, indent=2, allow_nan=False) if args.json else "\n".join(text))
     return 0

@@ -70,6 +70,12 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="fit the paper's model and the composite·x2 interaction model side by side",
     )
+    extra.add_argument(
+        "--confounded",
+        type=Path,
+        metavar="DATA",
+        help="compare β2 with that of a study or dataset whose x2 moves only with the body (the paper's design)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         or args.noise_ceiling is not None
         or args.transfer
         or args.interaction_comparison
+        or args.confounded is not None
     ):
         from morphcomp.analysis_budget import run_cli
 
