@@ -284,6 +284,24 @@ def _preset_comparison(results_dir: Path) -> str:
     )
 
 
+def _repeated_runs(results_dir: Path) -> str:
+    """The seeds study's seed-0 runs against the same runs of the reproduction, trained in a batch of
+    another size: whether the batch's composition changes a run's fitness."""
+    main = pd.read_csv(results_dir / "reproduction" / "runs.csv")
+    seeds = pd.read_csv(results_dir / "reproduction-seeds" / "runs.csv")
+    keys = ["body_key", "task", "controller", "seed"]
+    both = seeds.merge(main, on=keys, suffixes=("_seeds", "_main"))
+    if both.empty:
+        return "No run of the seeds study repeats one of the reproduction."
+    difference = (both["fitness_seeds"] - both["fitness_main"]).abs()
+    return (
+        f"{len(both)} runs of the seeds study (seed 0) repeat runs of the reproduction, trained in a batch "
+        f"of {len(seeds)} lanes instead of {int((main['task'] == both['task'].iloc[0]).sum())}: "
+        f"{int((difference == 0).sum())} of them have the same fitness to the bit, and the largest "
+        f"difference is {difference.max():.3g} (computed by `scripts/publish_results.py`)."
+    )
+
+
 def _wall_times(results_dir: Path) -> str:
     provenance = json.loads((results_dir / PROVENANCE).read_text())
     lines = [
@@ -348,6 +366,8 @@ def write_readme(results_dir: Path) -> None:
         sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
         if analysis.title == "The paper's own preset":
             sections.append(_preset_comparison(results_dir))
+        if analysis.title == "Seed noise and the noise ceiling":
+            sections.append(_repeated_runs(results_dir))
     sections += ["## Wall times and machines", _wall_times(results_dir)]
     (results_dir / "README.md").write_text("\n\n".join(sections) + "\n")
 

@@ -115,6 +115,23 @@ def test_the_preset_comparison_by_hand(results: Path) -> None:
     assert f"| bodies where this preset is better (of 27) | {better} | {27 - better} |" in text
 
 
+def test_the_repeated_runs_line_by_hand(results: Path) -> None:
+    # The synthetic seeds study's seed-0 runs share body, task and controller with the reproduction's
+    # first 9 Walker-v0 runs; their fitness is drawn from a generator seeded alike, so the first run's
+    # is the same and the others' are not.
+    main = pd.read_csv(results / "reproduction" / "runs.csv")
+    seeds = pd.read_csv(results / "reproduction-seeds" / "runs.csv")
+    both = seeds.merge(main, on=["body_key", "task", "controller", "seed"], suffixes=("_s", "_m"))
+    difference = (both["fitness_s"] - both["fitness_m"]).abs()
+    assert int((difference == 0).sum()) == 1
+    expected = (
+        "9 runs of the seeds study (seed 0) repeat runs of the reproduction, trained in a batch of 27 "
+        f"lanes instead of 81: 1 of them have the same fitness to the bit, and the largest difference is "
+        f"{difference.max():.3g}"
+    )
+    assert expected in (results / "README.md").read_text()
+
+
 def test_the_wall_times_table(results: Path) -> None:
     text = (results / "README.md").read_text()
     assert "| reproduction | 81 | 3 | 1.00 h | 1.0 min |" in text
