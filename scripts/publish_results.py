@@ -82,22 +82,13 @@ def run_studies(studies_dir: Path) -> int:
         spec = REPO / "studies" / f"{name}.toml"
         start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
         _log_segment(studies_dir, {**start, "event": "start"})
+        study = subprocess.Popen(
+            [sys.executable, "-m", "morphcomp", "study", "run", str(spec), "--out", str(studies_dir / name)]
+        )
         try:
-            status = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "morphcomp",
-                    "study",
-                    "run",
-                    str(spec),
-                    "--out",
-                    str(studies_dir / name),
-                ],
-                check=False,
-            ).returncode
-        except KeyboardInterrupt:
-            status = 130
+            status = study.wait()
+        except KeyboardInterrupt:  # the study got the same SIGINT: let it finish its own stop
+            status = study.wait()
         _log_segment(studies_dir, {**start, "event": "stop", "stopped": time.time(), "returncode": status})
         if status != 0:
             print(f"study {name} stopped with exit status {status}; run the same command again to resume")
@@ -110,12 +101,14 @@ def run_studies(studies_dir: Path) -> int:
 
 
 def _study_clocks(study_dir: Path) -> dict[str, object]:
-    """Training wall time per batch (its clock survives checkpoints, so work lost to a kill is not in
-    it) and the outcome stage's wall time, read from the study's store."""
+    """Training wall time per task × controller, read from the study's store: the longest clock of
+    its runs (a batch's clock is kept in its checkpoints, so work lost to a kill is not in it; where a
+    retry trained some of its runs in a second batch, only the longer batch counts). And the outcome
+    stage's time summed over runs (its runs may overlap on two workers, so it is no wall time)."""
     store = sqlite3.connect(f"file:{study_dir / 'study.sqlite'}?mode=ro", uri=True)
     try:
         batches = store.execute(
-            "SELECT r.task, r.controller, COUNT(*), MAX(s.wall_time_s), SUM(s.timesteps) FROM runs r "
+            "SELECT r.task, r.controller, COUNT(*), COALESCE(MAX(s.wall_time_s), 0), SUM(s.timesteps) FROM runs r "
             "JOIN results s USING (run_key) WHERE r.status = 'done' GROUP BY r.task, r.controller, r.algo"
         ).fetchall()
         outcome_s = store.execute("SELECT COALESCE(SUM(wall_time_s), 0) FROM outcomes").fetchone()[0]
@@ -133,30 +126,43 @@ def _study_clocks(study_dir: Path) -> dict[str, object]:
     }
 
 
+def publish_study(study_dir: Path, out: Path, *, gifs: bool) -> dict[str, object]:
+    """Exports one finished study into ``out`` (runs.csv, curves.csv, report/ with report.md and its
+    PNGs, and the best robots' GIFs if ``gifs``); returns its clocks (:func:`_study_clocks`)."""
+    clocks = _study_clocks(study_dir)
+    if set(clocks["runs"]) != {"done"}:  # type: ignore[arg-type]
+        raise SystemExit(f"{study_dir}: not finished ({clocks['runs']}); run `run` again to finish it")
+    out.mkdir(parents=True, exist_ok=True)
+    exported = _morphcomp(
+        "study", "export", str(study_dir), "--out", str(out / "runs.csv"), "--curves", str(out / "curves.csv"),
+        cwd=REPO,
+    )  # fmt: skip
+    reported = _morphcomp(
+        "report", str(study_dir), "--out", str(out / "report"), *([] if gifs else ["--no-gif"]), cwd=REPO
+    )
+    for step in (exported, reported):
+        if step.returncode != 0:
+            raise SystemExit(f"{' '.join(map(str, step.args[2:]))} failed: {step.stderr.strip()}")
+    # The report's HTML embeds the same PNGs again; the Markdown and the PNGs are what is kept.
+    (out / "report" / "report.html").unlink(missing_ok=True)
+    return clocks
+
+
 def publish(studies_dir: Path, results_dir: Path) -> None:
     """Exports every study in ``studies_dir`` into ``results_dir`` and writes its README.md."""
     missing = [name for name in STUDIES if not (studies_dir / name / "study.sqlite").exists()]
     if missing:
         raise SystemExit(f"{studies_dir}: no study folder for {', '.join(missing)}; run `run` first")
+    unfinished = {
+        name: runs for name in STUDIES if set(runs := _study_clocks(studies_dir / name)["runs"]) != {"done"}
+    }  # type: ignore[arg-type]
+    if unfinished:
+        raise SystemExit(f"not finished: {unfinished}; run `run` again to finish them")
     provenance: dict[str, object] = {"studies": {}, "published_on": _machine(), "commit": _commit()}
     for name in STUDIES:
-        study_dir, out = studies_dir / name, results_dir / name
-        out.mkdir(parents=True, exist_ok=True)
-        clocks = _study_clocks(study_dir)
-        if set(clocks["runs"]) != {"done"}:  # type: ignore[arg-type]
-            raise SystemExit(f"{study_dir}: not finished ({clocks['runs']}); run `run` again to finish it")
-        exported = _morphcomp(
-            "study", "export", str(study_dir), "--out", str(out / "runs.csv"), "--curves", str(out / "curves.csv"),
-            cwd=REPO,
-        )  # fmt: skip
-        report_args = [] if name in GIF_STUDIES else ["--no-gif"]
-        reported = _morphcomp("report", str(study_dir), "--out", str(out / "report"), *report_args, cwd=REPO)
-        for step in (exported, reported):
-            if step.returncode != 0:
-                raise SystemExit(f"{name}: {' '.join(map(str, step.args[2:]))} failed: {step.stderr.strip()}")
-        # The report's HTML embeds the same PNGs again; the Markdown and the PNGs are what is kept.
-        (out / "report" / "report.html").unlink(missing_ok=True)
-        provenance["studies"][name] = clocks  # type: ignore[index]
+        provenance["studies"][name] = publish_study(  # type: ignore[index]
+            studies_dir / name, results_dir / name, gifs=name in GIF_STUDIES
+        )
     segments = studies_dir / SEGMENTS
     if segments.exists():
         shutil.copyfile(segments, results_dir / SEGMENTS)
@@ -276,8 +282,12 @@ def _preset_comparison(results_dir: Path) -> str:
             lines.append(
                 f"| mean {label} | {both[f'{column}_sane'].mean():.4f} | {both[f'{column}_paper'].mean():.4f} |"
             )
-    better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
-    lines.append(f"| bodies where this preset is better (of {len(both)}) | {better} | {len(both) - better} |")
+    sane_better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
+    paper_better = int((both["fitness_sane"] < both["fitness_paper"]).sum())
+    ties = len(both) - sane_better - paper_better
+    lines.append(
+        f"| bodies where this preset is better (of {len(both)}; {ties} ties) | {sane_better} | {paper_better} |"
+    )
     return (
         "The same bodies and seed under both presets (Walker-v0; computed by "
         "`scripts/publish_results.py` from the two CSVs):\n\n" + "\n".join(lines)
@@ -305,18 +315,18 @@ def _repeated_runs(results_dir: Path) -> str:
 def _wall_times(results_dir: Path) -> str:
     provenance = json.loads((results_dir / PROVENANCE).read_text())
     lines = [
-        "| study | runs | batches | training wall time | outcome stage (EvoGym re-evaluation) |",
+        "| study | runs | task × controller | training wall time | outcome stage, summed over runs |",
         "|---|---:|---:|---:|---:|",
     ]
     total = 0.0
     for name, clocks in provenance["studies"].items():
         runs = sum(clocks["runs"].values())
-        total += clocks["training_s"] + clocks["outcomes_s"]
+        total += clocks["training_s"]
         lines.append(
             f"| {name} | {runs} | {len(clocks['batches'])} | {clocks['training_s'] / 3600:.2f} h | "
             f"{clocks['outcomes_s'] / 60:.1f} min |"
         )
-    lines.append(f"| all | | | {total / 3600:.2f} h in all | |")
+    lines.append(f"| all | | | {total / 3600:.2f} h | |")
     machines = set()
     segments = results_dir / SEGMENTS
     if segments.exists():
@@ -327,7 +337,8 @@ def _wall_times(results_dir: Path) -> str:
     machine_lines = [f"- {m}" for m in sorted(machines)] or ["- not recorded (no segments.jsonl)"]
     return (
         "Wall times from the study stores: a batch's training clock is kept in its checkpoints, so "
-        "work lost to a stop is not counted; the outcome stage is the sum over runs.\n\n"
+        "work lost to a stop is not counted; the outcome stage (each run's best policy re-evaluated "
+        "in EvoGym) is the sum of its runs' times.\n\n"
         + "\n".join(lines)
         + "\n\nMachines the studies ran on (from `segments.jsonl`, one line per start of a study):\n\n"
         + "\n".join(machine_lines)
@@ -354,22 +365,44 @@ publishes this folder. Each study's CSVs, report and figures are in its own fold
 """
 
 
-def write_readme(results_dir: Path) -> None:
-    """Runs the README's analyses on the CSVs in ``results_dir`` and writes ``results_dir/README.md``."""
-    (results_dir / "figures").mkdir(exist_ok=True)
+def _figure_output(args: tuple[str, ...], cwd: Path, scratch: Path | None) -> str:
+    """``_run_analysis``, with a ``--figure`` written into ``scratch`` where one is given and the
+    printed path put back, so that a check leaves the published figure as it is."""
+    if scratch is None or "--figure" not in args:
+        return _run_analysis(args, cwd)
+    rerun = list(args)
+    at = rerun.index("--figure") + 1
+    published, rerun[at] = rerun[at], str(scratch / Path(rerun[at]).name)
+    output = _run_analysis(tuple(rerun), cwd)
+    return output.replace(str(Path(rerun[at]).with_suffix("")), str(Path(published).with_suffix("")))
+
+
+def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
+    """The README of ``results_dir``: every analysis run afresh on its CSVs.
+
+    Args:
+        results_dir: the published folder (its CSVs and provenance.json).
+        scratch: where a figure goes instead of ``results_dir/figures`` (for :func:`check`).
+    """
+    (scratch or results_dir / "figures").mkdir(exist_ok=True)
     sections = [HEADER]
     sections.append(
         "\n".join(f"- [{n}]({n}/report/report.md): `{n}/runs.csv`, `{n}/curves.csv`" for n in STUDIES)
     )
     for number, analysis in enumerate(analyses(results_dir.name), start=1):
-        output = _run_analysis(analysis.args, cwd=results_dir.parent)
+        output = _figure_output(analysis.args, results_dir.parent, scratch)
         sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
         if analysis.title == "The paper's own preset":
             sections.append(_preset_comparison(results_dir))
         if analysis.title == "Seed noise and the noise ceiling":
             sections.append(_repeated_runs(results_dir))
     sections += ["## Wall times and machines", _wall_times(results_dir)]
-    (results_dir / "README.md").write_text("\n\n".join(sections) + "\n")
+    return "\n\n".join(sections) + "\n"
+
+
+def write_readme(results_dir: Path) -> None:
+    """Runs the README's analyses on the CSVs in ``results_dir`` and writes ``results_dir/README.md``."""
+    (results_dir / "README.md").write_text(readme_text(results_dir))
 
 
 def readme_blocks(text: str) -> list[tuple[tuple[str, ...], str]]:
@@ -384,25 +417,25 @@ def readme_blocks(text: str) -> list[tuple[tuple[str, ...], str]]:
 
 
 def check(results_dir: Path) -> list[str]:
-    """Re-runs every analysis of ``results_dir/README.md``; returns the commands whose output differs.
+    """Regenerates ``results_dir/README.md`` from its CSVs and compares the whole text.
 
-    A command that writes a figure writes it to a temporary folder, so the check changes nothing.
+    Returns:
+        What differs: each ``morphcomp analyze`` command whose published output is not what it
+        prints now (or that is missing), and a last line if text outside those outputs differs too.
+        Empty when the README reproduces. Figures go to a temporary folder, so nothing is changed.
     """
-    differing = []
+    published = (results_dir / "README.md").read_text()
     with tempfile.TemporaryDirectory() as scratch:
-        for args, published in readme_blocks((results_dir / "README.md").read_text()):
-            rerun = list(args)
-            if "--figure" in rerun:
-                at = rerun.index("--figure") + 1
-                figure, rerun[at] = rerun[at], str(Path(scratch) / Path(rerun[at]).name)
-            output = _run_analysis(tuple(rerun), cwd=results_dir.parent)
-            if "--figure" in rerun:
-                output = output.replace(
-                    str(Path(rerun[at]).with_suffix("")), str(Path(figure).with_suffix(""))
-                )
-            if output.rstrip("\n") != published.rstrip("\n"):
-                differing.append(f"morphcomp analyze {shlex.join(args)}")
-    return differing
+        fresh = readme_text(results_dir, scratch=Path(scratch))
+    if fresh == published:
+        return []
+    published_blocks = dict(readme_blocks(published))
+    differing = [
+        f"morphcomp analyze {shlex.join(args)}"
+        for args, output in readme_blocks(fresh)
+        if published_blocks.get(args, "").rstrip("\n") != output.rstrip("\n")
+    ]
+    return differing or ["the text outside the analyses' outputs (tables computed by this script, prose)"]
 
 
 def main() -> int:

@@ -680,6 +680,14 @@ def test_the_paper_agreement_lines_follow_our_intervals_signs_and_p_values() -> 
     assert lines[start + 4].split() == ["R²", f"{fit.r2:.6f}", "paper", "0.193674"]
 
 
+def test_the_paper_agreement_of_a_constant_fitness_says_what_is_not_estimated() -> None:
+    runs, _ = synthetic_study(n_bodies=30, tasks=("Walker-v0",), rng_seed=9)
+    text = format_text(analyze(prepare_dataset(runs.assign(fitness=2.0), source="t")))
+    lines = text.splitlines()
+    start = lines.index("  Walker-v0:")
+    assert lines[start + 4].split() == ["R²", "-", "paper", "0.193674"]
+
+
 def test_no_paper_agreement_for_a_model_that_is_not_the_papers() -> None:
     runs, _ = synthetic_study(n_bodies=30, tasks=("Walker-v0",), rng_seed=8)
     dataset = prepare_dataset(runs, source="t")

@@ -13,7 +13,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from morphcomp.analysis import fit_ols, prepare_dataset
+from morphcomp.analysis import Dataset, fit_ols, prepare_dataset
 from morphcomp.analysis_budget import (
     budget_sensitivity,
     conclusion,
@@ -341,6 +341,15 @@ def test_without_interaction_both_models_give_the_same_beta2() -> None:
     assert result.loc["interaction", "beta3"] == pytest.approx(0.0, abs=1e-9)
 
 
+def _beta2_and_se(frame: pd.DataFrame) -> tuple[float, float]:
+    """β2 of fitness ~ composite + log2_flops and its SE, by the normal equations in NumPy."""
+    design = np.column_stack([np.ones(len(frame)), frame["composite"], frame["log2_flops"]])
+    y = frame["fitness"].to_numpy()
+    beta = np.linalg.solve(design.T @ design, design.T @ y)
+    sigma2 = ((y - design @ beta) ** 2).sum() / (len(y) - 3)
+    return float(beta[2]), float(math.sqrt(sigma2 * np.linalg.inv(design.T @ design)[2, 2]))
+
+
 def test_design_comparison_by_hand(tmp_path) -> None:
     from tests.test_analysis import synthetic_study
 
@@ -353,28 +362,43 @@ def test_design_comparison_by_hand(tmp_path) -> None:
     confounded = prepare_dataset(confounded_runs, source="confounded")
     [(task, c)] = design_comparison(free, confounded).items()  # the task both have
     assert task == "Walker-v0"
-    fits = [fit_ols(d.task_frame(task), "fitness", ("composite", "log2_flops")) for d in (free, confounded)]
-    assert (c.free_n, c.confounded_n) == (135, 81)
-    assert (c.free_beta2, c.confounded_beta2) == (fits[0].params[2], fits[1].params[2])
-    assert c.difference == fits[0].params[2] - fits[1].params[2]
-    assert c.difference_se == pytest.approx(math.sqrt(fits[0].se[2] ** 2 + fits[1].se[2] ** 2), rel=1e-12)
-    z = c.difference / c.difference_se
+    # The free design's 27 bodies are the first 27 of the same archive: left out of the other fit.
+    walker = confounded_runs[confounded_runs["task"] == task]
+    disjoint = walker[~walker["body_key"].isin(set(free_runs["body_key"]))]
+    assert (c.free_n, c.confounded_n, c.shared_bodies) == (135, 54, 27) and len(disjoint) == 54
+    (b_free, se_free), (b_conf, se_conf) = _beta2_and_se(free_runs), _beta2_and_se(disjoint)
+    assert (c.free_beta2, c.free_se) == pytest.approx((b_free, se_free), rel=1e-9)
+    assert (c.confounded_beta2, c.confounded_se) == pytest.approx((b_conf, se_conf), rel=1e-9)
+    assert c.difference == pytest.approx(b_free - b_conf, rel=1e-9)
+    assert c.difference_se == pytest.approx(math.sqrt(se_free**2 + se_conf**2), rel=1e-9)
+    z = (b_free - b_conf) / math.sqrt(se_free**2 + se_conf**2)
     assert c.p == pytest.approx(2 * (1 - stats.norm.cdf(abs(z))), rel=1e-9)
     assert c.free_corr == pytest.approx(np.corrcoef(free_runs["composite"], free_runs["log2_flops"])[0, 1])
     free_runs.to_csv(tmp_path / "free.csv", index=False)
     confounded_runs.to_csv(tmp_path / "confounded.csv", index=False)
-    result = morphcomp(
-        "analyze", str(tmp_path / "free.csv"), "--confounded", str(tmp_path / "confounded.csv")
-    )
+    args = ("analyze", str(tmp_path / "free.csv"), "--confounded", str(tmp_path / "confounded.csv"))
+    result = morphcomp(*args)
     assert result.returncode == 0, result.stderr
     verdict = "differ" if c.p < 0.05 else "do not differ"
-    assert f"  the two designs' β2 {verdict} at p < 0.05" in result.stdout.splitlines()
+    line = (
+        f"  the two designs' β2 {verdict} at p < 0.05; the confounded fit leaves out the 27 bodies both train"
+    )
+    assert line in result.stdout.splitlines()
+    document = json.loads(morphcomp(*args, "--json").stdout)
+    assert document["design_comparison"][task]["confounded_n"] == 54
+
+
+def test_the_extra_analyses_refuse_outcome_and_interaction(tmp_path) -> None:
+    data = tmp_path / "data.csv"
+    _transfer_dataset().frame.to_csv(data, index=False)
+    for flag in (("--outcome", "evogym_fitness"), ("--interaction",)):
+        assert_one_line_error(morphcomp("analyze", str(data), "--transfer", *flag), "regression table only")
 
 
 # --- transfer -------------------------------------------------------------------------------------
 
 
-def _transfer_dataset() -> object:
+def _transfer_dataset() -> Dataset:
     """Five Walker-v0 runs, one with a negative training fitness, and an NaN EvoGym value left out."""
     frame = _runs(n=6)
     frame["fitness"] = [1.0, 2.0, 3.0, 4.0, -1.0, 2.5]
@@ -390,7 +414,9 @@ def test_transfer_summary_by_hand() -> None:
     # Differences -0.5, 0, -0.3, 0.4, 1.2: mean 0.16, sample variance 1.812 / 4 = 0.453, 5 runs.
     assert summary.difference == pytest.approx(0.16, abs=1e-12)
     half = 2.7764451051977987 * math.sqrt(0.453 / 5)  # t(0.975, 4), from tables
-    assert summary.difference_ci == pytest.approx((0.16 - half, 0.16 + half), abs=1e-9)
+    assert (summary.difference_ci_low, summary.difference_ci_high) == pytest.approx(
+        (0.16 - half, 0.16 + half), abs=1e-9
+    )
     # Ranks: fitness 2 3 4 5 1, EvoGym 2 3 4 5 1: the same order.
     assert summary.spearman == pytest.approx(1.0, abs=1e-12)
     fast, evogym = np.array([1.0, 2.0, 3.0, 4.0, -1.0]), np.array([0.5, 2.0, 2.7, 4.4, 0.2])
@@ -411,6 +437,23 @@ def test_transfer_needs_the_evogym_column(tmp_path) -> None:
     data = tmp_path / "data.csv"
     dataset.frame.to_csv(data, index=False)
     assert_one_line_error(morphcomp("analyze", str(data), "--transfer"), "evogym_fitness")
+
+
+def test_transfer_of_a_task_without_both_values_is_said_and_valid_json(tmp_path) -> None:
+    frame = _runs(n=4)
+    frame["fitness"] = [1.0, 2.0, 3.0, 4.0]
+    frame["evogym_fitness"] = [1.0, math.nan, math.nan, math.nan]  # one run: no CI, no correlation
+    other = _runs(n=3, task="ObstacleTraverser-v1")
+    other["fitness"], other["evogym_fitness"] = [1.0, 2.0, 3.0], math.nan  # none
+    data = tmp_path / "data.csv"
+    pd.concat([frame, other]).to_csv(data, index=False)
+    document = json.loads(morphcomp("analyze", str(data), "--transfer", "--json").stdout)
+    walker = document["transfer"]["Walker-v0"]
+    assert walker["n"] == 1 and walker["difference"] == 0.0 and walker["difference_ci_low"] is None
+    assert document["transfer"]["ObstacleTraverser-v1"]["n"] == 0
+    text = morphcomp("analyze", str(data), "--transfer").stdout
+    row = next(line for line in text.splitlines() if line.startswith("ObstacleTraverser-v1"))
+    assert row.split(None, 2)[1:] == ["0", "no run has both a finite fitness and a finite evogym_fitness"]
 
 
 def test_cli_prints_the_transfer_table(tmp_path) -> None:

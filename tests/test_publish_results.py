@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
+import sqlite3
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pandas as pd
@@ -19,7 +22,7 @@ from tests.test_analysis import synthetic_study
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_script():
+def _load_script() -> ModuleType:
     spec = importlib.util.spec_from_file_location("publish_results", ROOT / "scripts" / "publish_results.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
@@ -92,15 +95,28 @@ def test_every_table_is_the_commands_output(results: Path) -> None:
 
 def test_check_names_a_table_edited_by_hand(results: Path, tmp_path: Path) -> None:
     edited = tmp_path / "results"
-    for path in results.rglob("*"):
-        if path.is_file():
-            (edited / path.relative_to(results)).parent.mkdir(parents=True, exist_ok=True)
-            (edited / path.relative_to(results)).write_bytes(path.read_bytes())
+    shutil.copytree(results, edited)
     text = (edited / "README.md").read_text()
     walker = next(line for line in text.splitlines() if line.startswith("Walker-v0   "))
     n = walker.split()[-1]
     (edited / "README.md").write_text(text.replace(walker, walker.removesuffix(n) + str(int(n) + 1), 1))
     assert publish_results.check(edited) == ["morphcomp analyze results/reproduction/runs.csv"]
+
+
+def test_check_names_prose_or_a_computed_table_edited_by_hand(results: Path, tmp_path: Path) -> None:
+    edited = tmp_path / "results"
+    shutil.copytree(results, edited)
+    text = (edited / "README.md").read_text()
+    (edited / "README.md").write_text(text.replace("| 1.00 h |", "| 0.50 h |"))
+    assert publish_results.check(edited) == [
+        "the text outside the analyses' outputs (tables computed by this script, prose)"
+    ]
+    # A README with one analysis left out names that analysis.
+    blocks = text.split("## 2. ")
+    (edited / "README.md").write_text(blocks[0] + "## 3. " + blocks[1].split("## 3. ", 1)[1])
+    assert publish_results.check(edited) == [
+        "morphcomp analyze results/reproduction/runs.csv --outcome evogym_fitness"
+    ]
 
 
 def test_the_preset_comparison_by_hand(results: Path) -> None:
@@ -111,8 +127,13 @@ def test_the_preset_comparison_by_hand(results: Path) -> None:
     text = (results / "README.md").read_text()
     assert f"| mean fast-simulator fitness | {both['fitness_sane'].mean():.4f} | " in text
     assert f"| {both['fitness_paper'].mean():.4f} |" in text
-    better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
-    assert f"| bodies where this preset is better (of 27) | {better} | {27 - better} |" in text
+    sane, paper = (
+        int(c.sum())
+        for c in (both["fitness_sane"] > both["fitness_paper"], both["fitness_sane"] < both["fitness_paper"])
+    )
+    assert (
+        f"| bodies where this preset is better (of 27; {27 - sane - paper} ties) | {sane} | {paper} |" in text
+    )
 
 
 def test_the_repeated_runs_line_by_hand(results: Path) -> None:
@@ -136,7 +157,54 @@ def test_the_wall_times_table(results: Path) -> None:
     text = (results / "README.md").read_text()
     assert "| reproduction | 81 | 3 | 1.00 h | 1.0 min |" in text
     assert "| control-sweep | 81 | 3 | 4.00 h | 1.0 min |" in text
-    assert "| all | | | 10.07 h in all | |" in text  # (1 + 2 + 3 + 4) h + 4 min
+    assert "| all | | | 10.00 h | |" in text  # 1 + 2 + 3 + 4 h of training
+
+
+TINY_SPEC = """
+name = "tiny"
+tasks = ["Walker-v0"]
+controllers = [[8]]
+preset = "sane"
+timesteps = 128
+seeds = [0, 1]
+
+[bodies]
+source = "folder"
+path = "bodies"
+
+[overrides]
+eval_interval = 64
+
+[outcomes]
+transfer = true
+"""
+
+
+def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
+    from morphcomp.body import Body
+
+    (tmp_path / "bodies").mkdir()
+    Body.from_text("333/303").save(tmp_path / "bodies" / "a.json")
+    (tmp_path / "tiny.toml").write_text(TINY_SPEC)
+    study = tmp_path / "study"
+    ran = morphcomp("study", "run", str(tmp_path / "tiny.toml"), "--out", str(study), "--no-progress")
+    assert ran.returncode == 0, ran.stderr
+    clocks = publish_results.publish_study(study, tmp_path / "out", gifs=False)
+    with sqlite3.connect(study / "study.sqlite") as conn:
+        walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM results")]
+        outcome_walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM outcomes")]
+        evals = conn.execute("SELECT COUNT(*) FROM evals").fetchone()[0]
+    assert clocks["runs"] == {"done": 2}
+    assert clocks["batches"] == [
+        {"task": "Walker-v0", "controller": "8", "runs": 2, "wall_s": max(walls), "env_steps": 256}
+    ]
+    assert clocks["training_s"] == max(walls) and clocks["outcomes_s"] == pytest.approx(sum(outcome_walls))
+    runs = pd.read_csv(tmp_path / "out" / "runs.csv")
+    assert len(runs) == 2 and runs["evogym_fitness"].tolist() == runs["fitness"].tolist()  # trained in EvoGym
+    assert len(pd.read_csv(tmp_path / "out" / "curves.csv")) == evals
+    report = tmp_path / "out" / "report"
+    assert (report / "report.md").exists() and not (report / "report.html").exists()
+    assert list(report.rglob("*.png")) and not list(report.rglob("*.gif"))
 
 
 @pytest.mark.skipif(not (ROOT / "results" / "README.md").exists(), reason="results/ is not published yet")

@@ -889,23 +889,30 @@ def paper_agreement(analysis: Analysis) -> list[str]:
         row = paper_row(task)
         if row is None or not fit.ok:
             continue
-        assert fit.params is not None and fit.ci95 is not None and fit.p is not None and fit.r2 is not None
+        assert fit.params is not None and fit.ci95 is not None and fit.p is not None
         lines.append(f"  {task}:")
         for i, (term, paper) in enumerate(zip(fit.terms, (row.beta0, row.beta1, row.beta2), strict=True)):
             lo, hi = fit.ci95[i]
             estimate, p = fit.params[i], fit.p[i]
-            inside = lo is not None and hi is not None and lo <= paper <= hi
             verdict = [
-                "inside our CI" if inside else "outside our CI",
+                "CI not estimated"
+                if lo is None or hi is None
+                else "inside our CI"
+                if lo <= paper <= hi
+                else "outside our CI",
                 "same sign" if math.copysign(1, estimate) == math.copysign(1, paper) else "opposite sign",
-                "ours significant" if p is not None and p < 0.05 else "ours not significant",
+                "p not estimated"
+                if p is None
+                else "ours significant"
+                if p < 0.05
+                else "ours not significant",
             ]
             ci = f"[{format_number(lo, '.4g')}, {format_number(hi, '.4g')}]"
             lines.append(
                 f"    {f'β{i} {term}':<16}{format_coefficient(estimate):>12} {ci:<22} paper "
                 f"{format_coefficient(paper):>10}: {'; '.join(verdict)}"
             )
-        lines.append(f"    {'R²':<16}{fit.r2:>12.6f} {'':<22} paper {row.r2:>10.6f}")
+        lines.append(f"    {'R²':<16}{format_number(fit.r2):>12} {'':<22} paper {row.r2:>10.6f}")
     header = "Against the paper's Table 2 (ours, our 95% CI, the paper's value: is it inside our CI)"
     return ["", header, *lines] if lines else []
 

@@ -527,17 +527,20 @@ class DesignComparison:
     Attributes:
         task: the task.
         free_n, confounded_n: runs in each fit.
+        shared_bodies: bodies of the free design left out of the confounded fit, so that the two
+            fits share no body.
         free_corr, confounded_corr: Pearson r of composite and x2 in each (near ±1: confounded).
         free_beta2, confounded_beta2: β2 of ``fitness ~ composite + x2`` in each.
-        free_se, confounded_se: their standard errors.
+        free_se, confounded_se: their (OLS) standard errors.
         difference: ``free_beta2 − confounded_beta2``.
-        difference_se: ``√(free_se² + confounded_se²)`` (the designs' runs are independent).
-        p: two-sided normal p-value of ``difference / difference_se``.
+        difference_se: ``√(free_se² + confounded_se²)``: the fits share no body, so no run.
+        p: two-sided normal p-value of ``difference / difference_se`` (NaN where that SE is 0).
     """
 
     task: str
     free_n: int
     confounded_n: int
+    shared_bodies: int
     free_corr: float
     confounded_corr: float
     free_beta2: float
@@ -554,6 +557,12 @@ def design_comparison(
 ) -> dict[str, DesignComparison]:
     """β2 of the paper's model in two designs, per task that both have and both fit.
 
+    The confounded fit leaves out the bodies the free design also trains (``studies/control-sweep.toml``
+    repeats 27 of the reproduction's bodies, one of its runs per body the same configuration), so
+    that the two estimates come from disjoint runs and the SE of their difference is the root sum
+    of squares. The SEs are OLS's, as everywhere in the paper's model: the free design's runs of
+    one body share that body's effect, so its SE is, if anything, optimistic.
+
     Args:
         free: a design in which x2 varies within each body (``studies/control-sweep.toml``).
         confounded: one in which x2 moves only through the body (the paper's, one controller size).
@@ -563,23 +572,27 @@ def design_comparison(
     for task in free.tasks:
         if task not in confounded.tasks:
             continue
-        fits = [fit_ols(d.task_frame(task), "fitness", ("composite", x2)) for d in (free, confounded)]
+        free_frame, confounded_frame = free.task_frame(task), confounded.task_frame(task)
+        shared = 0
+        if "body_key" in free_frame and "body_key" in confounded_frame:
+            repeated = confounded_frame["body_key"].isin(set(free_frame["body_key"]))
+            shared = int(confounded_frame.loc[repeated, "body_key"].nunique())
+            confounded_frame = confounded_frame[~repeated]
+        frames = (free_frame, confounded_frame)
+        fits = [fit_ols(frame, "fitness", ("composite", x2)) for frame in frames]
         if not all(fit.ok for fit in fits):
             continue
         (b_free, b_conf), (se_free, se_conf) = (
             [float(getattr(f, a)[2]) for f in fits] for a in ("params", "se")
         )
         with np.errstate(invalid="ignore", divide="ignore"):
-            corr = [
-                float(d.task_frame(task)["composite"].corr(d.task_frame(task)[x2]))
-                for d in (free, confounded)
-            ]
+            corr = [float(frame["composite"].corr(frame[x2])) for frame in frames]
         difference, difference_se = b_free - b_conf, math.hypot(se_free, se_conf)
         p = math.erfc(abs(difference / difference_se) / math.sqrt(2)) if difference_se > 0 else math.nan
         out[task] = DesignComparison(
-            task=task, free_n=fits[0].n, confounded_n=fits[1].n, free_corr=corr[0], confounded_corr=corr[1],
-            free_beta2=b_free, confounded_beta2=b_conf, free_se=se_free, confounded_se=se_conf,
-            difference=difference, difference_se=difference_se, p=p,
+            task=task, free_n=fits[0].n, confounded_n=fits[1].n, shared_bodies=shared, free_corr=corr[0],
+            confounded_corr=corr[1], free_beta2=b_free, confounded_beta2=b_conf, free_se=se_free,
+            confounded_se=se_conf, difference=difference, difference_se=difference_se, p=p,
         )  # fmt: skip
     return out
 
@@ -602,7 +615,8 @@ class TransferSummary:
         fitness_mean: mean training-backend fitness of those runs.
         evogym_mean: mean EvoGym fitness of the same runs.
         difference: mean of ``evogym_fitness − fitness`` (negative: EvoGym gives less).
-        difference_ci: its 95 % confidence interval (paired t), NaN with fewer than 2 runs.
+        difference_ci_low, difference_ci_high: its 95 % confidence interval (paired t), NaN with
+            fewer than 2 runs.
         pearson: Pearson correlation of the two fitness values.
         spearman: Spearman rank correlation (does EvoGym rank the runs as the training backend did).
         ratio_runs: runs with a positive training fitness, where the ratio is defined.
@@ -615,7 +629,8 @@ class TransferSummary:
     fitness_mean: float
     evogym_mean: float
     difference: float
-    difference_ci: tuple[float, float]
+    difference_ci_low: float
+    difference_ci_high: float
     pearson: float
     spearman: float
     ratio_runs: int
@@ -659,7 +674,8 @@ def transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
             fitness_mean=float(fast.mean()) if n else math.nan,
             evogym_mean=float(evogym.mean()) if n else math.nan,
             difference=float(difference.mean()) if n else math.nan,
-            difference_ci=ci,
+            difference_ci_low=ci[0],
+            difference_ci_high=ci[1],
             pearson=float(stats.pearsonr(fast, evogym)[0]) if varied else math.nan,
             spearman=float(stats.spearmanr(fast, evogym)[0]) if varied else math.nan,
             ratio_runs=int(positive.sum()),
@@ -775,8 +791,13 @@ def format_designs(comparisons: dict[str, DesignComparison], confounded_source: 
             f"{c.confounded_n:>6}{c.confounded_corr:>10.3f}{c.confounded_beta2:>11.5g}{c.confounded_se:>10.4g}"
             f"{c.difference:>12.5g}{c.difference_se:>10.4g}{format_p(None if math.isnan(c.p) else c.p):>9}"
         )
-        verdict = "differ" if c.p < 0.05 else "do not differ"
-        lines.append(f"  the two designs' β2 {verdict} at p < 0.05")
+        verdict = "not compared (SE 0)" if math.isnan(c.p) else "differ" if c.p < 0.05 else "do not differ"
+        left_out = (
+            f"; the confounded fit leaves out the {c.shared_bodies} bodies both train"
+            if c.shared_bodies
+            else ""
+        )
+        lines.append(f"  the two designs' β2 {verdict} at p < 0.05{left_out}")
     if not comparisons:
         lines.append("  no task is in both datasets with both fits estimated")
     return lines
@@ -794,9 +815,12 @@ def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
         f"{'Pearson':>9}{'Spearman':>10}{'ratio N':>9}{'median':>9}{'≥80 %':>8}",
     ]
     for task, t in summaries.items():
+        if t.n == 0:
+            lines.append(f"{task:<24}    0  no run has both a finite fitness and a finite evogym_fitness")
+            continue
         lines.append(
             f"{task:<24}{t.n:>5}{num(t.fitness_mean, '.4f'):>10}{num(t.evogym_mean, '.4f'):>10}"
-            f"{num(t.difference, '.4f'):>12}{_interval(*t.difference_ci):>22}{num(t.pearson, '.3f'):>9}"
+            f"{num(t.difference, '.4f'):>12}{_interval(t.difference_ci_low, t.difference_ci_high):>22}{num(t.pearson, '.3f'):>9}"
             f"{num(t.spearman, '.3f'):>10}{t.ratio_runs:>9}{num(t.ratio_median, '.3f'):>9}{num(t.kept_80, '.3f'):>8}"
         )
     lines.append(

@@ -330,6 +330,8 @@ class BatchTicker:
         self._counts = ""
         self._stopped = threading.Event()
         self._thread: threading.Thread | None = None
+        # Held while a line is built and shown, so a tick cannot show counts older than show()'s.
+        self._lock = threading.Lock()
 
     def line(self) -> str:
         """The run counts, then each batch as ``<task>-<algo>-<controller>: update U/N``."""
@@ -341,21 +343,25 @@ class BatchTicker:
 
     def show(self, counts: str) -> None:
         """Records the run counts (from the store, on the caller's thread) and refreshes the bar."""
-        self._counts = counts
-        self._bar.set_postfix_str(self.line(), refresh=True)
+        with self._lock:
+            self._counts = counts
+            self._bar.set_postfix_str(self.line(), refresh=True)
 
     def start(self) -> None:
+        """Starts the thread that refreshes the bar every ``every_s`` seconds."""
         self._thread = threading.Thread(target=self._tick, name="study-progress", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
+        """Stops that thread, if it was started, and waits for it."""
         self._stopped.set()
         if self._thread is not None:
             self._thread.join()
 
     def _tick(self) -> None:
         while not self._stopped.wait(self._every_s):
-            self._bar.set_postfix_str(self.line(), refresh=True)
+            with self._lock:
+                self._bar.set_postfix_str(self.line(), refresh=True)
 
 
 def _batch_label(batch_key: str) -> str:
@@ -425,9 +431,11 @@ def study_status(study_dir: Path) -> StudyStatus:
 def batch_progress(study_dir: Path) -> list[BatchProgress]:
     """How far each batch with a checkpoint folder in the study is, by batch key."""
     folder = Path(study_dir) / CHECKPOINTS_DIR
-    if not folder.is_dir():
+    try:
+        batches = sorted(path for path in folder.iterdir() if path.is_dir())
+    except OSError:  # none yet, or removed by the driver as its last batch was committed
         return []
-    found = (read_progress(path) for path in sorted(folder.iterdir()) if path.is_dir())
+    found = (read_progress(path) for path in batches)
     return [progress for progress in found if progress is not None]
 
 

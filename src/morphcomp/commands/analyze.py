@@ -89,7 +89,14 @@ def run(args: argparse.Namespace) -> int:
         or args.confounded is not None
     ):
         from morphcomp.analysis_budget import run_cli
+        from morphcomp.errors import MorphcompError
 
+        if args.outcome != "fitness" or args.interaction:
+            raise MorphcompError(
+                "--outcome and --interaction shape the regression table only; the budget, noise-ceiling, "
+                "transfer, interaction-comparison and --confounded analyses use fitness and their own "
+                "models: drop one or the other"
+            )
         return run_cli(args)
     analysis = analyze(
         load_dataset(args.data), x2=args.x2, interaction=args.interaction, outcome=args.outcome
