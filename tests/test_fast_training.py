@@ -4,6 +4,7 @@ re-evaluation, the evaluation schedule of the SB3 path, the CLI and a fast study
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 from pathlib import Path
 
@@ -181,6 +182,13 @@ def test_a_fast_study_trains_batches_and_a_dead_batch_fails_each_of_its_runs(tmp
     # 8-wide runs (2 attempts) may start once more, as one batch, which takes one batch's time.
     status = study_status(tmp_path / "study")
     assert status.workers == 1 and status.eta_s == pytest.approx(status.mean_run_s)
+    assert status.batched and status.remaining_batches == 1
+    printed = morphcomp("study", "status", str(tmp_path / "study")).stdout
+    assert re.search(
+        r"^mean batch \d+m \d\ds \(its runs train together\); ETA \d+m \d\ds for the remaining 1 batch at 1 worker$",
+        printed,
+        re.MULTILINE,
+    ), printed
 
 
 def test_a_fast_spec_is_checked_against_what_the_fast_backend_can_do(tmp_path) -> None:

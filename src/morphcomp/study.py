@@ -388,6 +388,9 @@ class StudyStatus:
             backend (fast) a task and architecture, whose runs train together; None before the
             first done run.
         workers: the worker count the ETA assumes.
+        remaining_batches: batches still to train (running ones included).
+        batched: whether the backend trains a task × architecture's runs together, so that
+            ``mean_run_s`` is the wall time of a whole batch.
         failures: (run_key, attempts, error) of failed runs.
         batches: the progress of each batch with a checkpoint folder: one training, or one cut
             short that will resume from its last checkpoint.
@@ -398,6 +401,8 @@ class StudyStatus:
     mean_run_s: float | None
     eta_s: float | None
     workers: int
+    remaining_batches: int
+    batched: bool
     failures: list[tuple[str, int, str | None]]
     batches: list[BatchProgress] = field(default_factory=list)
 
@@ -424,7 +429,15 @@ def study_status(study_dir: Path) -> StudyStatus:
     )
     eta = None if mean is None else remaining * mean / workers
     return StudyStatus(
-        spec_json.get("name", "?"), counts, mean, eta, workers, failures, batch_progress(Path(study_dir))
+        name=spec_json.get("name", "?"),
+        counts=counts,
+        mean_run_s=mean,
+        eta_s=eta,
+        workers=workers,
+        remaining_batches=remaining,
+        batched=backend.batched,
+        failures=failures,
+        batches=batch_progress(Path(study_dir)),
     )
 
 

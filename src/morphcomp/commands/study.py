@@ -95,15 +95,22 @@ def status_command(args: argparse.Namespace) -> int:
     if status.mean_run_s is None:
         print("ETA: unknown until the first run is done")
     else:
+        unit, units = ("batch", "batches") if status.batched else ("run", "runs")
+        together = " (its runs train together)" if status.batched else ""
         print(
-            f"mean run {_duration(status.mean_run_s)}; ETA {_duration(status.eta_s or 0.0)} "
-            f"for the remaining runs at {status.workers} workers"
+            f"mean {unit} {_duration(status.mean_run_s)}{together}; ETA {_duration(status.eta_s or 0.0)} "
+            f"for the remaining {_count(status.remaining_batches, unit, units)} "
+            f"at {_count(status.workers, 'worker', 'workers')}"
         )
     for batch in status.batches:
         print(_batch_line(batch))
     for run_key, attempts, error in status.failures:
         print(f"failed  {run_key} (attempts {attempts}): {error}")
     return 0
+
+
+def _count(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"
 
 
 def _batch_line(batch: BatchProgress) -> str:
