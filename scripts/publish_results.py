@@ -424,7 +424,10 @@ def check(results_dir: Path) -> list[str]:
         prints now (or that is missing), and a last line if text outside those outputs differs too.
         Empty when the README reproduces. Figures go to a temporary folder, so nothing is changed.
     """
-    published = (results_dir / "README.md").read_text()
+    readme = results_dir / "README.md"
+    if not readme.exists():
+        raise SystemExit(f"{readme} does not exist: publish first (`publish_results.py publish`)")
+    published = readme.read_text()
     with tempfile.TemporaryDirectory() as scratch:
         fresh = readme_text(results_dir, scratch=Path(scratch))
     if fresh == published:
