@@ -700,7 +700,8 @@ def _load_curves(data: Path, curves_csv: Path | None) -> pd.DataFrame:
     if not Path(data).is_dir():
         raise MorphcompError(
             f"{data} is a dataset file, which holds no learning curves: give the study directory, or "
-            "--curves CURVES.csv (run_key, timestep, mean_return)"
+            "--curves CURVES.csv (run_key, timestep, mean_return; `morphcomp study export STUDY --out "
+            "DATA.csv --curves CURVES.csv` writes both)"
         )
     return study_store.load_eval_curves(Path(data))
 
