@@ -38,8 +38,11 @@ import pandas as pd
 REPO = Path(__file__).resolve().parent.parent
 STUDIES = ("reproduction", "reproduction-paper-preset", "reproduction-seeds", "control-sweep")
 """The specs in studies/ that make up the published results, in the order ``run`` runs them."""
-GIF_STUDIES = ("reproduction",)
-"""The studies whose reports keep their best robots' GIFs (the others' would only add megabytes)."""
+REPORT_STUDIES = ("reproduction", "control-sweep")
+"""The studies whose report (Markdown and PNG figures) is published: the issue's two studies. The
+other two are read through the README's analyses; their reports, like the reports' SVG copies and
+the GIFs (about 0.8 MB a task), would take results/ past its 5 MB (``morphcomp report`` on their
+study folders draws them)."""
 SIZE_LIMIT_BYTES = 5_000_000
 SEGMENTS = "segments.jsonl"
 PROVENANCE = "provenance.json"
@@ -126,9 +129,9 @@ def _study_clocks(study_dir: Path) -> dict[str, object]:
     }
 
 
-def publish_study(study_dir: Path, out: Path, *, gifs: bool) -> dict[str, object]:
-    """Exports one finished study into ``out`` (runs.csv, curves.csv, report/ with report.md and its
-    PNGs, and the best robots' GIFs if ``gifs``); returns its clocks (:func:`_study_clocks`)."""
+def publish_study(study_dir: Path, out: Path, *, report: bool) -> dict[str, object]:
+    """Exports one finished study into ``out``: runs.csv, curves.csv and, if ``report``, report/ with
+    report.md and its PNG figures (no GIF, no HTML, no SVG); returns its clocks (:func:`_study_clocks`)."""
     clocks = _study_clocks(study_dir)
     if set(clocks["runs"]) != {"done"}:  # type: ignore[arg-type]
         raise SystemExit(f"{study_dir}: not finished ({clocks['runs']}); run `run` again to finish it")
@@ -137,14 +140,16 @@ def publish_study(study_dir: Path, out: Path, *, gifs: bool) -> dict[str, object
         "study", "export", str(study_dir), "--out", str(out / "runs.csv"), "--curves", str(out / "curves.csv"),
         cwd=REPO,
     )  # fmt: skip
-    reported = _morphcomp(
-        "report", str(study_dir), "--out", str(out / "report"), *([] if gifs else ["--no-gif"]), cwd=REPO
-    )
-    for step in (exported, reported):
+    steps = [exported]
+    if report:
+        steps.append(_morphcomp("report", str(study_dir), "--out", str(out / "report"), "--no-gif", cwd=REPO))
+    for step in steps:
         if step.returncode != 0:
             raise SystemExit(f"{' '.join(map(str, step.args[2:]))} failed: {step.stderr.strip()}")
-    # The report's HTML embeds the same PNGs again; the Markdown and the PNGs are what is kept.
-    (out / "report" / "report.html").unlink(missing_ok=True)
+    if report:
+        # The HTML embeds the PNGs again, and report.md links the PNGs, not their SVG copies.
+        for copy in [out / "report" / "report.html", *(out / "report").rglob("*.svg")]:
+            copy.unlink(missing_ok=True)
     return clocks
 
 
@@ -161,7 +166,7 @@ def publish(studies_dir: Path, results_dir: Path) -> None:
     provenance: dict[str, object] = {"studies": {}, "published_on": _machine(), "commit": _commit()}
     for name in STUDIES:
         provenance["studies"][name] = publish_study(  # type: ignore[index]
-            studies_dir / name, results_dir / name, gifs=name in GIF_STUDIES
+            studies_dir / name, results_dir / name, report=name in REPORT_STUDIES
         )
     segments = studies_dir / SEGMENTS
     if segments.exists():
@@ -361,7 +366,9 @@ To reproduce, from the repository root after `make setup` (resumable: run it aga
 It runs `studies/reproduction.toml`, `studies/reproduction-paper-preset.toml`,
 `studies/reproduction-seeds.toml` and `studies/control-sweep.toml` (102,400 env steps per run, the
 paper's 1e6 being out of reach here; the arithmetic is in `studies/reproduction.toml`), and then
-publishes this folder. Each study's CSVs, report and figures are in its own folder:
+publishes this folder. Each study's CSVs are in its own folder, with the report (Markdown and PNG
+figures) of the reproduction and of the control sweep; `morphcomp report` on a study folder draws
+the others, and `morphcomp render` a run's GIF:
 """
 
 
@@ -387,7 +394,11 @@ def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
     (scratch or results_dir / "figures").mkdir(exist_ok=True)
     sections = [HEADER]
     sections.append(
-        "\n".join(f"- [{n}]({n}/report/report.md): `{n}/runs.csv`, `{n}/curves.csv`" for n in STUDIES)
+        "\n".join(
+            (f"- [{n}]({n}/report/report.md): " if n in REPORT_STUDIES else f"- {n}: ")
+            + f"`{n}/runs.csv`, `{n}/curves.csv`"
+            for n in STUDIES
+        )
     )
     for number, analysis in enumerate(analyses(results_dir.name), start=1):
         output = _figure_output(analysis.args, results_dir.parent, scratch)

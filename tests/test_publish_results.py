@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import shutil
 import sqlite3
 import sys
@@ -189,7 +190,7 @@ def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
     study = tmp_path / "study"
     ran = morphcomp("study", "run", str(tmp_path / "tiny.toml"), "--out", str(study), "--no-progress")
     assert ran.returncode == 0, ran.stderr
-    clocks = publish_results.publish_study(study, tmp_path / "out", gifs=False)
+    clocks = publish_results.publish_study(study, tmp_path / "out", report=True)
     with sqlite3.connect(study / "study.sqlite") as conn:
         walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM results")]
         outcome_walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM outcomes")]
@@ -204,7 +205,9 @@ def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
     assert len(pd.read_csv(tmp_path / "out" / "curves.csv")) == evals
     report = tmp_path / "out" / "report"
     assert (report / "report.md").exists() and not (report / "report.html").exists()
-    assert list(report.rglob("*.png")) and not list(report.rglob("*.gif"))
+    assert list(report.rglob("*.png")) and not list(report.rglob("*.gif")) and not list(report.rglob("*.svg"))
+    linked = re.findall(r"\]\(([^)]+\.png)\)", (report / "report.md").read_text())
+    assert linked and all((report / link).exists() for link in linked)
 
 
 @pytest.mark.skipif(not (ROOT / "results" / "README.md").exists(), reason="results/ is not published yet")
