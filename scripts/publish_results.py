@@ -33,8 +33,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import pandas as pd
-
 REPO = Path(__file__).resolve().parent.parent
 STUDIES = ("reproduction", "reproduction-paper-preset", "reproduction-seeds", "control-sweep")
 """The specs in studies/ that make up the published results, in the order ``run`` runs them."""
@@ -234,10 +232,22 @@ def analyses(results: str) -> list[Analysis]:
             "the highest R² any model of body and controller could reach, beside the paper model's R².",
         ),
         Analysis(
+            "Runs repeated in a batch of another size",
+            (f"{seeds}/runs.csv", "--paired", f"{repro}/runs.csv"),
+            "Seed 0 of the seeds study repeats 9 runs of the reproduction, trained in a batch of 27 "
+            "lanes instead of 81: `equal` counts those with the same fitness to the bit.",
+        ),
+        Analysis(
             "The paper's own preset",
             (f"{paper}/runs.csv",),
             "27 bodies × Walker-v0 at the same budget with preset `paper` (batch size 4, the paper's "
             "Table 1), to show what the preset changes.",
+        ),
+        Analysis(
+            "The paper's preset against `sane` on the same bodies",
+            (f"{paper}/runs.csv", "--paired", f"{repro}/runs.csv"),
+            "Each of the 27 bodies' Walker-v0 run with preset `paper` (here) against its run with "
+            "`sane` in the reproduction (there): same body, controller and seed.",
         ),
         Analysis(
             "Control complexity as its own variable",
@@ -273,48 +283,6 @@ def _run_analysis(args: tuple[str, ...], cwd: Path) -> str:
     if status != 0:
         raise SystemExit(f"morphcomp analyze {shlex.join(args)} failed: {errors.getvalue().strip()}")
     return printed.getvalue()
-
-
-def _preset_comparison(results_dir: Path) -> str:
-    """Walker-v0 fitness of the bodies trained with both presets, as a Markdown table."""
-    sane = pd.read_csv(results_dir / "reproduction" / "runs.csv")
-    paper = pd.read_csv(results_dir / "reproduction-paper-preset" / "runs.csv")
-    sane = sane[sane["task"] == "Walker-v0"]
-    both = paper.merge(sane, on=["body_key", "task", "controller", "seed"], suffixes=("_paper", "_sane"))
-    lines = ["| | preset `sane` | preset `paper` |", "|---|---:|---:|"]
-    for column, label in (("fitness", "fast-simulator fitness"), ("evogym_fitness", "EvoGym fitness")):
-        if f"{column}_paper" in both:
-            lines.append(
-                f"| mean {label} | {both[f'{column}_sane'].mean():.4f} | {both[f'{column}_paper'].mean():.4f} |"
-            )
-    sane_better = int((both["fitness_sane"] > both["fitness_paper"]).sum())
-    paper_better = int((both["fitness_sane"] < both["fitness_paper"]).sum())
-    ties = len(both) - sane_better - paper_better
-    lines.append(
-        f"| bodies where this preset is better (of {len(both)}; {ties} ties) | {sane_better} | {paper_better} |"
-    )
-    return (
-        "The same bodies and seed under both presets (Walker-v0; computed by "
-        "`scripts/publish_results.py` from the two CSVs):\n\n" + "\n".join(lines)
-    )
-
-
-def _repeated_runs(results_dir: Path) -> str:
-    """The seeds study's seed-0 runs against the same runs of the reproduction, trained in a batch of
-    another size: whether the batch's composition changes a run's fitness."""
-    main = pd.read_csv(results_dir / "reproduction" / "runs.csv")
-    seeds = pd.read_csv(results_dir / "reproduction-seeds" / "runs.csv")
-    keys = ["body_key", "task", "controller", "seed"]
-    both = seeds.merge(main, on=keys, suffixes=("_seeds", "_main"))
-    if both.empty:
-        return "No run of the seeds study repeats one of the reproduction."
-    difference = (both["fitness_seeds"] - both["fitness_main"]).abs()
-    return (
-        f"{len(both)} runs of the seeds study (seed 0) repeat runs of the reproduction, trained in a batch "
-        f"of {len(seeds)} lanes instead of {int((main['task'] == both['task'].iloc[0]).sum())}: "
-        f"{int((difference == 0).sum())} of them have the same fitness to the bit, and the largest "
-        f"difference is {difference.max():.3g} (computed by `scripts/publish_results.py`)."
-    )
 
 
 def _wall_times(results_dir: Path) -> str:
@@ -403,10 +371,6 @@ def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
     for number, analysis in enumerate(analyses(results_dir.name), start=1):
         output = _figure_output(analysis.args, results_dir.parent, scratch)
         sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
-        if analysis.title == "The paper's own preset":
-            sections.append(_preset_comparison(results_dir))
-        if analysis.title == "Seed noise and the noise ceiling":
-            sections.append(_repeated_runs(results_dir))
     sections += ["## Wall times and machines", _wall_times(results_dir)]
     return "\n\n".join(sections) + "\n"
 

@@ -22,6 +22,7 @@ from morphcomp.analysis_budget import (
     half_budget_conclusions,
     interaction_comparison,
     noise_ceiling,
+    paired_comparison,
     r2_confidence_interval,
     transfer_summary,
 )
@@ -393,6 +394,49 @@ def test_the_extra_analyses_refuse_outcome_and_interaction(tmp_path) -> None:
     _transfer_dataset().frame.to_csv(data, index=False)
     for flag in (("--outcome", "evogym_fitness"), ("--interaction",)):
         assert_one_line_error(morphcomp("analyze", str(data), "--transfer", *flag), "regression table only")
+
+
+def test_paired_comparison_by_hand(tmp_path) -> None:
+    here = _runs(n=5).assign(seed=0, fitness=[1.0, 2.0, 3.0, 4.0, 5.0])
+    # The other dataset holds runs 0-3 of the same bodies (run 4 is its own), another seed of body 0,
+    # and one run of another controller: only the four same configurations pair.
+    there = pd.concat(
+        [
+            here.iloc[:4].assign(fitness=[1.0, 1.5, 3.5, 3.0]),
+            here.iloc[:1].assign(seed=1, fitness=9.0),
+            here.iloc[:1].assign(controller="16x16", fitness=9.0),
+        ]
+    )
+    [(task, c)] = paired_comparison(
+        prepare_dataset(here, source="h"), prepare_dataset(there, source="t")
+    ).items()
+    assert task == "Walker-v0" and c.n == 4
+    # Differences 0, 0.5, -0.5, 1: mean 0.25, sample variance (0.0625 + 0.0625 + 0.5625 + 0.5625) / 3.
+    assert (c.mean, c.other_mean, c.difference) == pytest.approx((2.5, 2.25, 0.25), abs=1e-12)
+    half = 3.182446305284263 * math.sqrt(1.25 / 3 / 4)  # t(0.975, 3), from tables
+    assert (c.difference_ci_low, c.difference_ci_high) == pytest.approx((0.25 - half, 0.25 + half), abs=1e-9)
+    assert (c.better, c.worse, c.ties, c.largest_difference) == (2, 1, 1, 1.0)
+    here.to_csv(tmp_path / "h.csv", index=False)
+    there.to_csv(tmp_path / "t.csv", index=False)
+    row = next(
+        line
+        for line in morphcomp(
+            "analyze", str(tmp_path / "h.csv"), "--paired", str(tmp_path / "t.csv")
+        ).stdout.splitlines()
+        if line.startswith("Walker-v0")
+    )
+    assert row.split()[:5] == ["Walker-v0", "4", "2.5000", "2.2500", "0.2500"]
+    assert row.split()[-4:] == ["2", "1", "1", "1"]
+
+
+def test_paired_comparison_without_shared_runs_is_one_clear_error(tmp_path) -> None:
+    here = _runs(n=3).assign(seed=0, fitness=1.0)
+    there = here.assign(seed=1)
+    here.to_csv(tmp_path / "h.csv", index=False)
+    there.to_csv(tmp_path / "t.csv", index=False)
+    assert_one_line_error(
+        morphcomp("analyze", str(tmp_path / "h.csv"), "--paired", str(tmp_path / "t.csv")), "nothing to pair"
+    )
 
 
 # --- transfer -------------------------------------------------------------------------------------

@@ -78,9 +78,13 @@ def results(tmp_path_factory) -> Path:
 
 def test_every_table_is_the_commands_output(results: Path) -> None:
     blocks = publish_results.readme_blocks((results / "README.md").read_text())
-    assert [args[0] for args in (b[0] for b in blocks)] == [
+    assert [args for args, _ in blocks] == [
+        args for args in (a.args for a in publish_results.analyses("results"))
+    ]
+    assert [args[0] for args, _ in blocks] == [
         "results/reproduction/runs.csv", "results/reproduction/runs.csv", "results/reproduction/runs.csv",
         "results/reproduction/runs.csv", "results/reproduction/runs.csv",
+        "results/reproduction-seeds/runs.csv", "results/reproduction-paper-preset/runs.csv",
         "results/reproduction-paper-preset/runs.csv", "results/control-sweep/runs.csv",
         "results/control-sweep/runs.csv",
     ]  # fmt: skip
@@ -118,40 +122,6 @@ def test_check_names_prose_or_a_computed_table_edited_by_hand(results: Path, tmp
     assert publish_results.check(edited) == [
         "morphcomp analyze results/reproduction/runs.csv --outcome evogym_fitness"
     ]
-
-
-def test_the_preset_comparison_by_hand(results: Path) -> None:
-    sane = pd.read_csv(results / "reproduction" / "runs.csv")
-    paper = pd.read_csv(results / "reproduction-paper-preset" / "runs.csv")
-    both = paper.merge(sane[sane["task"] == "Walker-v0"], on="run_key", suffixes=("_paper", "_sane"))
-    assert len(both) == 27  # the first 27 bodies of the same archive, same task, controller and seed
-    text = (results / "README.md").read_text()
-    assert f"| mean fast-simulator fitness | {both['fitness_sane'].mean():.4f} | " in text
-    assert f"| {both['fitness_paper'].mean():.4f} |" in text
-    sane, paper = (
-        int(c.sum())
-        for c in (both["fitness_sane"] > both["fitness_paper"], both["fitness_sane"] < both["fitness_paper"])
-    )
-    assert (
-        f"| bodies where this preset is better (of 27; {27 - sane - paper} ties) | {sane} | {paper} |" in text
-    )
-
-
-def test_the_repeated_runs_line_by_hand(results: Path) -> None:
-    # The synthetic seeds study's seed-0 runs share body, task and controller with the reproduction's
-    # first 9 Walker-v0 runs; their fitness is drawn from a generator seeded alike, so the first run's
-    # is the same and the others' are not.
-    main = pd.read_csv(results / "reproduction" / "runs.csv")
-    seeds = pd.read_csv(results / "reproduction-seeds" / "runs.csv")
-    both = seeds.merge(main, on=["body_key", "task", "controller", "seed"], suffixes=("_s", "_m"))
-    difference = (both["fitness_s"] - both["fitness_m"]).abs()
-    assert int((difference == 0).sum()) == 1
-    expected = (
-        "9 runs of the seeds study (seed 0) repeat runs of the reproduction, trained in a batch of 27 "
-        f"lanes instead of 81: 1 of them have the same fitness to the bit, and the largest difference is "
-        f"{difference.max():.3g}"
-    )
-    assert expected in (results / "README.md").read_text()
 
 
 def test_the_wall_times_table(results: Path) -> None:

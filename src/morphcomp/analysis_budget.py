@@ -12,6 +12,8 @@ interaction model.
   controller could reach.
 - :func:`design_comparison` sets that design's β2 beside the β2 of a confounded design (the
   paper's, one controller size), with the difference and its normal-approximation p.
+- :func:`paired_comparison` pairs the runs two datasets share (same body, task, controller and
+  seed), e.g. one preset against another, or a run repeated in a batch of another size.
 - :func:`transfer_summary` sets, per task, the training backend's fitness beside the same best
   policies' fitness in real EvoGym (the ``[outcomes] transfer`` group): means, the paired
   difference with its CI, Pearson and Spearman correlations and the ratio kept.
@@ -598,6 +600,73 @@ def design_comparison(
 
 
 # --------------------------------------------------------------------------------------------------
+# Paired comparison: the same runs (body, task, controller, seed) in two datasets
+
+PAIR_KEYS = ("body_key", "task", "controller", "seed")
+"""What makes a run of one dataset the same configuration as a run of another."""
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """One task's fitness of the runs two datasets share (:data:`PAIR_KEYS`), e.g. two presets.
+
+    Attributes:
+        task: the task.
+        n: shared runs.
+        mean, other_mean: mean fitness over them, here and in the other dataset.
+        difference: mean of ``fitness − other fitness``.
+        difference_ci_low, difference_ci_high: its 95 % paired-t interval (NaN with fewer than 2).
+        better, worse, ties: runs where this dataset's fitness is higher, lower, equal.
+        largest_difference: the largest ``|fitness − other fitness|`` (0: every pair identical).
+    """
+
+    task: str
+    n: int
+    mean: float
+    other_mean: float
+    difference: float
+    difference_ci_low: float
+    difference_ci_high: float
+    better: int
+    worse: int
+    ties: int
+    largest_difference: float
+
+
+def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedComparison]:
+    """Per task, the fitness of the runs both datasets hold, paired run by run.
+
+    Raises:
+        MorphcompError: a dataset lacks a column of :data:`PAIR_KEYS`, or no run is in both.
+    """
+    from scipy import stats
+
+    for d in (dataset, other):
+        if missing := [c for c in PAIR_KEYS if c not in d.frame]:
+            raise MorphcompError(f"{d.source}: no {', '.join(missing)} column, so its runs cannot be paired")
+    both = dataset.frame.merge(other.frame, on=list(PAIR_KEYS), suffixes=("", "_other"))
+    if both.empty:
+        raise MorphcompError(
+            f"no run of {dataset.source} is in {other.source} (same {', '.join(PAIR_KEYS)}): nothing to pair"
+        )
+    out = {}
+    for task, rows in both.groupby("task", sort=False):
+        here, there = rows["fitness"].to_numpy(float), rows["fitness_other"].to_numpy(float)
+        difference, n = here - there, len(rows)
+        ci = (math.nan, math.nan)
+        if n >= 2:
+            half = stats.t.ppf(0.975, n - 1) * difference.std(ddof=1) / math.sqrt(n)
+            ci = (float(difference.mean() - half), float(difference.mean() + half))
+        out[str(task)] = PairedComparison(
+            task=str(task), n=n, mean=float(here.mean()), other_mean=float(there.mean()),
+            difference=float(difference.mean()), difference_ci_low=ci[0], difference_ci_high=ci[1],
+            better=int((difference > 0).sum()), worse=int((difference < 0).sum()),
+            ties=int((difference == 0).sum()), largest_difference=float(np.abs(difference).max()),
+        )  # fmt: skip
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
 # Transfer: the training backend's fitness against the same policies' fitness in real EvoGym
 
 TRANSFER_COLUMNS = ("fitness", "evogym_fitness")
@@ -804,6 +873,22 @@ def format_designs(comparisons: dict[str, DesignComparison], confounded_source: 
     return lines
 
 
+def format_paired(comparisons: dict[str, PairedComparison], other_source: str) -> list[str]:
+    """The paired table: the shared runs' fitness here and in the other dataset, per task."""
+    lines = [
+        f"Paired with {other_source}: the runs both hold (same {', '.join(PAIR_KEYS)}), fitness here − there",
+        f"{'task':<24}{'N':>5}{'here':>10}{'there':>10}{'difference':>12}{'95% CI':>22}"
+        f"{'higher':>8}{'lower':>7}{'equal':>7}{'max |diff|':>12}",
+    ]
+    for task, c in comparisons.items():
+        lines.append(
+            f"{task:<24}{c.n:>5}{c.mean:>10.4f}{c.other_mean:>10.4f}{c.difference:>12.4f}"
+            f"{_interval(c.difference_ci_low, c.difference_ci_high):>22}{c.better:>8}{c.worse:>7}{c.ties:>7}"
+            f"{c.largest_difference:>12.4g}"
+        )
+    return lines
+
+
 def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
     """The transfer table: training-backend fitness against EvoGym fitness, per task."""
 
@@ -879,6 +964,14 @@ def run_cli(args: argparse.Namespace) -> int:
         frame = interaction_comparison(dataset, x2=args.x2)
         text += ["", *format_interaction(frame)]
         document["interaction_comparison"] = _records(frame)
+    if args.paired is not None:
+        other = load_dataset(args.paired)
+        pairs = paired_comparison(dataset, other)
+        text += ["", *format_paired(pairs, other.source)]
+        document["paired"] = {
+            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(c).items()}
+            for task, c in pairs.items()
+        }
     if args.confounded is not None:
         confounded = load_dataset(args.confounded)
         comparisons = design_comparison(dataset, confounded, x2=args.x2)

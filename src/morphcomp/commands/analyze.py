@@ -71,6 +71,12 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
         help="fit the paper's model and the composite·x2 interaction model side by side",
     )
     extra.add_argument(
+        "--paired",
+        type=Path,
+        metavar="DATA",
+        help="pair this dataset's runs with the same runs (body, task, controller, seed) of another",
+    )
+    extra.add_argument(
         "--confounded",
         type=Path,
         metavar="DATA",
@@ -87,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         or args.transfer
         or args.interaction_comparison
         or args.confounded is not None
+        or args.paired is not None
     ):
         from morphcomp.analysis_budget import run_cli
         from morphcomp.errors import MorphcompError
@@ -94,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         if args.outcome != "fitness" or args.interaction:
             raise MorphcompError(
                 "--outcome and --interaction shape the regression table only; the budget, noise-ceiling, "
-                "transfer, interaction-comparison and --confounded analyses use fitness and their own "
+                "transfer, interaction-comparison, --confounded and --paired analyses use fitness and their own "
                 "models: drop one or the other"
             )
         return run_cli(args)
