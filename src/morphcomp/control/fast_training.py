@@ -153,17 +153,23 @@ class _Evaluator:
         state, obs = self._reset(key[None], self._params[lane])
         actions = np.zeros((1, self._sim.padding.actuators))
         total, length, unstable = 0.0, 0, False
+        obs = np.asarray(obs)
         while True:
-            action, _ = policy.predict(np.asarray(obs)[0, : policy.obs_dim], deterministic=True)
+            action, _ = policy.predict(obs[0, : policy.obs_dim], deterministic=True)
             actions[0, : policy.act_dim] = action if to_env is None else to_env(action)
             state, obs, reward, _, info = self._step(state, jnp.asarray(actions))
-            reward = float(np.asarray(reward)[0])
-            if not (np.all(np.isfinite(np.asarray(obs)[0, : policy.obs_dim])) and math.isfinite(reward)):
+            # One transfer to NumPy per step: indexing the JAX arrays would dispatch an op for each
+            # value read (a fifth of an episode's time).
+            obs, reward, flags = jax.device_get(
+                (obs, reward, (info["unstable"], info["terminated"], info["truncated"]))
+            )
+            reward = float(reward[0])
+            if not (np.all(np.isfinite(obs[0, : policy.obs_dim])) and math.isfinite(reward)):
                 return None
             total += reward
             length += 1
-            unstable = unstable or bool(info["unstable"][0])
-            if bool(info["terminated"][0]) or bool(info["truncated"][0]):
+            unstable = unstable or bool(flags[0][0])
+            if bool(flags[1][0]) or bool(flags[2][0]):
                 return Episode(total_return=total, length=length, unstable=unstable)
 
 
