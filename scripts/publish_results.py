@@ -127,9 +127,12 @@ def _study_clocks(study_dir: Path) -> dict[str, object]:
     }
 
 
-def publish_study(study_dir: Path, out: Path, *, report: bool) -> dict[str, object]:
+def publish_study(
+    study_dir: Path, out: Path, *, report: bool, replicates: Path | None = None
+) -> dict[str, object]:
     """Exports one finished study into ``out``: runs.csv, curves.csv and, if ``report``, report/ with
-    report.md and its PNG figures (no GIF, no HTML, no SVG); returns its clocks (:func:`_study_clocks`)."""
+    report.md and its PNG figures (no GIF, no HTML, no SVG), its seed-noise ceiling from
+    ``replicates`` where given; returns its clocks (:func:`_study_clocks`)."""
     clocks = _study_clocks(study_dir)
     if set(clocks["runs"]) != {"done"}:  # type: ignore[arg-type]
         raise SystemExit(f"{study_dir}: not finished ({clocks['runs']}); run `run` again to finish it")
@@ -140,7 +143,10 @@ def publish_study(study_dir: Path, out: Path, *, report: bool) -> dict[str, obje
     )  # fmt: skip
     steps = [exported]
     if report:
-        steps.append(_morphcomp("report", str(study_dir), "--out", str(out / "report"), "--no-gif", cwd=REPO))
+        noise = [] if replicates is None else ["--replicates", str(replicates)]
+        steps.append(
+            _morphcomp("report", str(study_dir), "--out", str(out / "report"), "--no-gif", *noise, cwd=REPO)
+        )
     for step in steps:
         if step.returncode != 0:
             raise SystemExit(f"{' '.join(map(str, step.args[2:]))} failed: {step.stderr.strip()}")
@@ -164,7 +170,10 @@ def publish(studies_dir: Path, results_dir: Path) -> None:
     provenance: dict[str, object] = {"studies": {}, "published_on": _machine(), "commit": _commit()}
     for name in STUDIES:
         provenance["studies"][name] = publish_study(  # type: ignore[index]
-            studies_dir / name, results_dir / name, report=name in REPORT_STUDIES
+            studies_dir / name,
+            results_dir / name,
+            report=name in REPORT_STUDIES,
+            replicates=studies_dir / "reproduction-seeds" if name == "reproduction" else None,
         )
     segments = studies_dir / SEGMENTS
     if segments.exists():

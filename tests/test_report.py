@@ -146,7 +146,7 @@ def test_report_command_says_what_it_wrote(csv_report) -> None:
     folder, result = csv_report
     lines = result.stdout.splitlines()
     assert lines[0] == f"wrote {folder / 'out' / 'report.html'}"
-    assert lines[1].startswith(f"wrote {folder / 'out' / 'report.md'} (17 figure files")
+    assert lines[1].startswith(f"wrote {folder / 'out' / 'report.md'} (19 figure files")
     assert lines[2:] == [
         f"note: {task}: no GIF: the report was made from a CSV dataset, without the study's runs"
         for task in PAPER_COEFFICIENTS
@@ -158,8 +158,8 @@ def test_html_is_self_contained_and_every_image_decodes(csv_report) -> None:
     parser = _Images()
     parser.feed((folder / "out" / "report.html").read_text())
     assert parser.external == []
-    # 3 trade-off scatters, 3 sensitivity figures, the learning curves, 3 best bodies.
-    assert len(parser.sources) == 10
+    # 3 trade-off scatters, 3 sensitivity figures, the learning curves, budget sensitivity, 3 best bodies.
+    assert len(parser.sources) == 11
     for src in parser.sources:
         header, data = src.split(",", 1)
         assert header == "data:image/png;base64"
@@ -189,7 +189,7 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
     out = folder / "out"
     markdown = (out / "report.md").read_text()
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
-    assert len(links) == 10 and all((out / link).is_file() for link in links)
+    assert len(links) == 11 and all((out / link).is_file() for link in links)
     assert all((out / link).with_suffix(".svg").is_file() for link in links if link.startswith("figures/"))
     for heading in (
         "## Study spec",
@@ -198,6 +198,7 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
         "## Sensitivity to each morphology metric",
         "## Outcomes beyond fitness: cost and robustness",
         "## Learning curves",
+        "## Beyond the paper: training budget, seed noise, transfer",
         "## MAP-Elites archive",
         "## Best robot per task",
         "## Caveats",
@@ -217,12 +218,49 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
     assert (out / MARKER).is_file()
 
 
+def test_the_verdicts_budget_noise_ceiling_and_transfer_are_the_analyses_own(tmp_path) -> None:
+    from morphcomp.analysis import paper_verdicts
+    from morphcomp.analysis_budget import (
+        budget_sensitivity,
+        half_budget_conclusions,
+        noise_ceiling,
+        transfer_summary,
+    )
+
+    runs, curves = synthetic_study(n_bodies=27, tasks=("Walker-v0",), eval_every=250_000)
+    runs = runs.assign(evogym_fitness=runs["fitness"] * 0.9)
+    seeds, _ = synthetic_study(n_bodies=9, tasks=("Walker-v0",), seeds=(0, 1, 2), rng_seed=5)
+    dataset, replicates = prepare_dataset(runs, source="runs"), prepare_dataset(seeds, source="seeds")
+    inputs = ReportInputs(dataset=dataset, title="t", curves=curves, replicates=replicates)
+    files = write_report(inputs, tmp_path / "report", render_gifs=False)
+    markdown = files.markdown.read_text()
+    for v in paper_verdicts(analyze(dataset))["Walker-v0"]:
+        assert f"| {v.term} | {v.estimate:.6f} |" in markdown and f"| {v.words()} |" in markdown
+    for check in half_budget_conclusions(budget_sensitivity(curves, dataset)):
+        assert f"- {check.sentence()}" in markdown
+    assert (tmp_path / "report" / "figures" / "budget-sensitivity.png").is_file()
+    c = noise_ceiling(replicates, reference=dataset)["Walker-v0"]
+    r2 = analyze(dataset).regression["Walker-v0"].r2
+    assert (
+        f"| Walker-v0 | {c.groups} | {c.runs} | {c.between_seed_sd:.4g} | {c.ceiling:.4f} | {r2:.4f} |"
+        in markdown
+    )
+    t = transfer_summary(dataset)["Walker-v0"]
+    assert f"| Walker-v0 | {t.n} | {t.fitness_mean:.4f} | {t.evogym_mean:.4f} |" in markdown
+    # Without replicates or an EvoGym column, each part says why it is absent.
+    bare = write_report(ReportInputs(dataset=prepare_dataset(runs.drop(columns="evogym_fitness"), source="r"), title="b"),
+                        tmp_path / "bare", render_gifs=False).markdown.read_text()  # fmt: skip
+    assert "Not available: it needs learning curves" in bare
+    assert "Not computed: give runs repeated over seeds" in bare
+    assert "Not available: the runs were not re-evaluated in EvoGym" in bare
+
+
 def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) -> None:
     folder, _ = csv_report
     page = folder / "out" / "report.html"
-    assert image_counts(page, tmp_path) == (10, 0)
+    assert image_counts(page, tmp_path) == (11, 0)
     # The probe does catch a broken image.
-    assert image_counts(page, tmp_path, '<img alt="bad" src="data:image/png;base64,AAAA">') == (11, 1)
+    assert image_counts(page, tmp_path, '<img alt="bad" src="data:image/png;base64,AAAA">') == (12, 1)
     shot = tmp_path / "report.png"
     result = chromium(f"--screenshot={shot}", "--window-size=1280,2400", page.as_uri())
     assert shot.is_file(), result.stderr[-2000:]

@@ -875,44 +875,93 @@ def format_table(analysis: Analysis) -> list[str]:
     return lines
 
 
-def paper_agreement(analysis: Analysis) -> list[str]:
-    """Each task's β0–β2 against the paper's: whether the paper's value lies in our 95 % CI, whether
-    the signs agree, and whether ours is significant (differs from zero at p < 0.05); then R² beside
-    the paper's.
+@dataclass(frozen=True)
+class PaperVerdict:
+    """One coefficient of ours against the paper's Table 2.
 
-    Empty unless the model is the paper's (fitness ~ composite + log2_flops, no interaction).
+    Attributes:
+        term: ``β0 const``, ``β1 composite`` or ``β2 log2_flops``.
+        estimate: ours.
+        ci95: our 95 % interval (``None`` ends where it was not estimated).
+        paper: the paper's value.
+        inside: whether the paper's value lies in our interval (None: no interval).
+        same_sign: whether ours has the paper's sign.
+        significant: whether ours differs from zero at p < 0.05 (None: no p-value).
     """
+
+    term: str
+    estimate: float
+    ci95: tuple[float | None, float | None]
+    paper: float
+    inside: bool | None
+    same_sign: bool
+    significant: bool | None
+
+    def words(self) -> str:
+        """``inside our CI; same sign; ours significant``, or "not estimated" where a value is missing."""
+        return "; ".join(
+            [
+                "CI not estimated"
+                if self.inside is None
+                else "inside our CI"
+                if self.inside
+                else "outside our CI",
+                "same sign" if self.same_sign else "opposite sign",
+                "p not estimated"
+                if self.significant is None
+                else "ours significant"
+                if self.significant
+                else "ours not significant",
+            ]
+        )
+
+
+def paper_verdicts(analysis: Analysis) -> dict[str, list[PaperVerdict]]:
+    """Each task's β0–β2 against the paper's: is the paper's value inside our 95 % CI, do the signs
+    agree, is ours significant (p < 0.05). Only for the paper's model (fitness ~ composite +
+    log2_flops, no interaction) and tasks of the paper whose fit was estimated."""
     if analysis.outcome != "fitness" or paper_comparability(analysis.x2, analysis.interaction) is not None:
-        return []
-    lines = []
+        return {}
+    verdicts = {}
     for task, fit in analysis.regression.items():
         row = paper_row(task)
         if row is None or not fit.ok:
             continue
         assert fit.params is not None and fit.ci95 is not None and fit.p is not None
-        lines.append(f"  {task}:")
+        verdicts[task] = []
         for i, (term, paper) in enumerate(zip(fit.terms, (row.beta0, row.beta1, row.beta2), strict=True)):
             lo, hi = fit.ci95[i]
             estimate, p = fit.params[i], fit.p[i]
-            verdict = [
-                "CI not estimated"
-                if lo is None or hi is None
-                else "inside our CI"
-                if lo <= paper <= hi
-                else "outside our CI",
-                "same sign" if math.copysign(1, estimate) == math.copysign(1, paper) else "opposite sign",
-                "p not estimated"
-                if p is None
-                else "ours significant"
-                if p < 0.05
-                else "ours not significant",
-            ]
-            ci = f"[{format_number(lo, '.4g')}, {format_number(hi, '.4g')}]"
-            lines.append(
-                f"    {f'β{i} {term}':<16}{format_coefficient(estimate):>12} {ci:<22} paper "
-                f"{format_coefficient(paper):>10}: {'; '.join(verdict)}"
+            verdicts[task].append(
+                PaperVerdict(
+                    term=f"β{i} {term}",
+                    estimate=estimate,
+                    ci95=(lo, hi),
+                    paper=paper,
+                    inside=None if lo is None or hi is None else lo <= paper <= hi,
+                    same_sign=math.copysign(1, estimate) == math.copysign(1, paper),
+                    significant=None if p is None else p < 0.05,
+                )
             )
-        lines.append(f"    {'R²':<16}{format_number(fit.r2):>12} {'':<22} paper {row.r2:>10.6f}")
+    return verdicts
+
+
+def paper_agreement(analysis: Analysis) -> list[str]:
+    """The lines of :func:`paper_verdicts`, each task's R² beside the paper's after its βs."""
+    lines = []
+    for task, verdicts in paper_verdicts(analysis).items():
+        lines.append(f"  {task}:")
+        for v in verdicts:
+            ci = f"[{format_number(v.ci95[0], '.4g')}, {format_number(v.ci95[1], '.4g')}]"
+            lines.append(
+                f"    {v.term:<16}{format_coefficient(v.estimate):>12} {ci:<22} paper "
+                f"{format_coefficient(v.paper):>10}: {v.words()}"
+            )
+        row = paper_row(task)
+        assert row is not None
+        lines.append(
+            f"    {'R²':<16}{format_number(analysis.regression[task].r2):>12} {'':<22} paper {row.r2:>10.6f}"
+        )
     header = "Against the paper's Table 2 (ours, our 95% CI, the paper's value: is it inside our CI)"
     return ["", header, *lines] if lines else []
 

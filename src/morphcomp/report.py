@@ -3,7 +3,8 @@
 The report holds the study spec, the software versions, the regression table beside the paper's
 with the full statistics, the trade-off and sensitivity figures, learning curves, the MAP-Elites
 archive figures, the fitness-cost Pareto fronts and robustness against complexity (where the study
-computed outcomes), the best robot of each task (with a GIF where the controller renderer works), and
+computed outcomes), budget sensitivity, the seed-noise ceiling and transfer to EvoGym (where their
+inputs exist), the best robot of each task (with a GIF where the controller renderer works), and
 the caveats a reader needs to weigh the numbers: N, R², seeds, confounding.
 
 The report folder is built in a temporary folder beside its destination and exchanged with it in one
@@ -50,6 +51,7 @@ from morphcomp.analysis import (
     model_formula,
     paper_comparability,
     paper_row,
+    paper_verdicts,
     pareto_front,
     robustness_ratio_columns,
 )
@@ -99,6 +101,8 @@ class ReportInputs:
         curves: learning curves (``run_key``, ``task``, ``controller``, ``timestep``,
             ``mean_return``), if known.
         study_dir: the study directory, for its ``bodies/`` figures and ``runs/`` (GIFs).
+        replicates: runs repeated over seeds (another study's, such as
+            ``studies/reproduction-seeds.toml``), for the seed-noise ceiling, if given.
     """
 
     dataset: Dataset
@@ -106,6 +110,7 @@ class ReportInputs:
     spec_text: str | None = None
     curves: pd.DataFrame | None = None
     study_dir: Path | None = None
+    replicates: Dataset | None = None
 
     @classmethod
     def from_study(cls, study_dir: Path) -> ReportInputs:
@@ -324,6 +329,21 @@ def _regression_section(page: _Page, analysis: Analysis) -> None:
             rows.append([task, "paper", *paper, *["-"] * (len(betas) - 3), f"{row.r2:.6f}", "-", "-"])
             classes.append("paper")
     page.table(header, rows, classes)
+    if verdicts := paper_verdicts(analysis):
+        page.paragraph(
+            "Against the paper, coefficient by coefficient: is the paper's value inside our 95% "
+            "confidence interval, does ours have its sign, and is ours significant (p < 0.05)?"
+        )
+        page.table(
+            ["Task", "term", "ours", "our 95% CI", "paper", "verdict"],
+            [
+                [task, v.term, format_coefficient(v.estimate),
+                 f"[{format_number(v.ci95[0], '.4g')}, {format_number(v.ci95[1], '.4g')}]",
+                 format_coefficient(v.paper), v.words()]
+                for task, task_verdicts in verdicts.items()
+                for v in task_verdicts
+            ],
+        )  # fmt: skip
     for task, fit in analysis.regression.items():
         page.heading(3, f"{task}: coefficients")
         _fit_table(page, fit)
@@ -509,6 +529,88 @@ def _learning_curves_section(page: _Page, inputs: ReportInputs, out: _Outputs) -
     page.image(
         paths[0], "Evaluation return during training, every run (thin) and per-controller median (bold)"
     )
+
+
+def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: _Outputs) -> None:
+    """Budget sensitivity, the seed-noise ceiling beside R², and transfer to EvoGym
+    (:mod:`morphcomp.analysis_budget`), each where its inputs exist, else why not."""
+    from morphcomp import analysis_budget as extra
+    from morphcomp.plots import save_figure
+    from morphcomp.plots.budget import budget_sensitivity_figure
+
+    dataset = analysis.dataset
+    page.heading(2, "Beyond the paper: training budget, seed noise, transfer", "beyond")
+    page.heading(3, "Budget sensitivity")
+    checkpoints = 0 if inputs.curves is None else inputs.curves["timestep"].nunique()
+    if checkpoints < 2:
+        page.paragraph("Not available: it needs learning curves with at least two evaluation checkpoints.")
+    else:
+        try:
+            frame = extra.budget_sensitivity(inputs.curves, dataset, x2=analysis.x2)
+        except MorphcompError as err:
+            page.paragraph(f"Not available: {err}.")
+        else:
+            paths = save_figure(
+                budget_sensitivity_figure(frame),
+                page.figures / "budget-sensitivity.png",
+                formats=("png", "svg"),
+            )
+            out.files += paths
+            page.paragraph(
+                "The paper's regression refitted at every evaluation checkpoint, on the best fitness each "
+                "run had reached by then: β1, β2 and R² against training steps, with 95% intervals."
+            )
+            page.image(paths[0], "β1, β2 and R² against training steps")
+            page.bullets([check.sentence() for check in extra.half_budget_conclusions(frame)])
+    page.heading(3, "Seed noise and the noise ceiling")
+    if inputs.replicates is None:
+        page.paragraph(
+            "Not computed: give runs repeated over seeds (morphcomp report ... --replicates STUDY_DIR|DATA.csv)."
+        )
+    else:
+        try:
+            ceilings = extra.noise_ceiling(inputs.replicates, reference=dataset)
+        except MorphcompError as err:
+            page.paragraph(f"Not available: {err}.")
+        else:
+            page.paragraph(
+                f"From {inputs.replicates.source}: the pooled between-seed variance of fitness s_w², and the "
+                "highest R² any model of body and controller could reach on this study, 1 − s_w² / s_T², "
+                "beside the paper's model's R²."
+            )
+            page.table(
+                ["Task", "replicate groups", "runs", "between-seed sd", "noise ceiling", "R² (paper's model)"],
+                [
+                    [task, str(c.groups), str(c.runs), f"{c.between_seed_sd:.4g}", f"{c.ceiling:.4f}",
+                     format_number(analysis.regression[task].r2 if task in analysis.regression else None, ".4f")]
+                    for task, c in ceilings.items()
+                ],
+            )  # fmt: skip
+    page.heading(3, "Transfer to EvoGym")
+    if "evogym_fitness" not in dataset.frame:
+        page.paragraph(
+            "Not available: the runs were not re-evaluated in EvoGym ([outcomes] transfer = true in the spec)."
+        )
+        return
+    page.paragraph(
+        "Each run's best policy played again in real EvoGym (evogym_fitness) against the fitness the "
+        "training backend measured: the regression above uses the latter."
+    )
+    page.table(
+        ["Task", "N", "fitness", "EvoGym", "difference [95% CI]", "Spearman", "median ratio", "≥ 80% kept"],
+        [
+            [task, str(t.n), format_number(_finite(t.fitness_mean), ".4f"), format_number(_finite(t.evogym_mean), ".4f"),
+             f"{format_number(_finite(t.difference), '.4f')} [{format_number(_finite(t.difference_ci_low), '.4g')}, "
+             f"{format_number(_finite(t.difference_ci_high), '.4g')}]",
+             format_number(_finite(t.spearman), ".3f"), format_number(_finite(t.ratio_median), ".3f"),
+             format_number(_finite(t.kept_80), ".3f")]
+            for task, t in extra.transfer_summary(dataset).items()
+        ],
+    )  # fmt: skip
+
+
+def _finite(value: float) -> float | None:
+    return None if np.isnan(value) else value
 
 
 def _archive_section(page: _Page, study_dir: Path | None, out: _Outputs) -> None:
@@ -791,6 +893,7 @@ def write_report(
         _sensitivity_section(page, analysis, out)
         _outcomes_section(page, analysis, out)
         _learning_curves_section(page, inputs, out)
+        _beyond_section(page, inputs, analysis, out)
         _archive_section(page, inputs.study_dir, out)
         _best_section(page, inputs, render_gifs, out)
         _caveats_section(page, analysis)

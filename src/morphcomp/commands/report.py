@@ -22,6 +22,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="CURVES.csv",
         help="learning curves for a CSV dataset (a study has its own)",
     )
+    parser.add_argument(
+        "--replicates",
+        type=Path,
+        metavar="STUDY_DIR|DATA.csv",
+        help="runs repeated over seeds, for the seed-noise ceiling beside R² (e.g. a reproduction-seeds study)",
+    )
     parser.add_argument("--x2", choices=X2_CHOICES, default="log2_flops", help="control-complexity regressor")
     parser.add_argument("--interaction", action="store_true", help="add the composite·x2 interaction term")
     parser.add_argument("--no-gif", action="store_true", help="do not render the best robots' GIFs")
@@ -40,6 +46,12 @@ def run(args: argparse.Namespace) -> int:
         inputs = ReportInputs.from_study(args.data)
     else:
         inputs = ReportInputs.from_csv(args.data, curves_csv=args.curves)
+    if args.replicates is not None:
+        from dataclasses import replace
+
+        from morphcomp.analysis import load_dataset
+
+        inputs = replace(inputs, replicates=load_dataset(args.replicates))
     files = write_report(
         inputs,
         args.out or default_out_dir(args.data),
