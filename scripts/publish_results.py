@@ -8,8 +8,8 @@
 its batches from their last checkpoint). Each start and stop of a study is appended to
 ``DIR/segments.jsonl`` with the machine it ran on, which ``publish`` copies into ``results/``.
 
-``publish`` exports each study's runs and learning curves as CSV, writes its report (Markdown and
-PNG figures) and then ``results/README.md``. Every table in the README is the printed output of the
+``publish`` exports each study's runs and learning curves as CSV, writes the reports (Markdown and
+PNG figures) of the reproduction and the control sweep, and then ``results/README.md``. Every table in the README is the printed output of the
 ``morphcomp analyze`` command shown above it, run on the published CSVs, so anyone can reproduce it;
 ``check`` re-runs those commands and fails if any output differs.
 """
@@ -183,7 +183,7 @@ def publish(studies_dir: Path, results_dir: Path) -> None:
     size = sum(p.stat().st_size for p in results_dir.rglob("*") if p.is_file())
     print(f"published {results_dir}: {size / 1e6:.2f} MB")
     if size > SIZE_LIMIT_BYTES:
-        print(f"warning: {results_dir} is over {SIZE_LIMIT_BYTES / 1e6:.0f} MB; drop the GIFs or figures")
+        print(f"warning: {results_dir} is over {SIZE_LIMIT_BYTES / 1e6:.0f} MB; publish fewer reports")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -425,8 +425,25 @@ def test_paired_comparison_by_hand(tmp_path) -> None:
         ).stdout.splitlines()
         if line.startswith("Walker-v0")
     )
-    assert row.split()[:5] == ["Walker-v0", "4", "2.5000", "2.2500", "0.2500"]
+    assert row.split()[:7] == ["Walker-v0", "4", "5", "6", "2.5000", "2.2500", "0.2500"]
     assert row.split()[-4:] == ["2", "1", "1", "1"]
+    assert (c.runs, c.other_runs) == (5, 6)
+
+
+def test_paired_comparison_names_what_it_cannot_pair(tmp_path) -> None:
+    here = pd.concat([_runs(n=3), _runs(n=2, task="ObstacleTraverser-v1")]).assign(seed=0, fitness=1.0)
+    there = here[here["task"] == "Walker-v0"].assign(seed="0", fitness=2.0)  # the seed read as text
+    here.to_csv(tmp_path / "h.csv", index=False)
+    there.to_csv(tmp_path / "t.csv", index=False)
+    result = morphcomp("analyze", str(tmp_path / "h.csv"), "--paired", str(tmp_path / "t.csv"))
+    assert result.returncode == 0, result.stderr
+    assert f"  no run paired in ObstacleTraverser-v1 of {tmp_path / 'h.csv'}" in result.stdout.splitlines()
+    # Two presets' runs of the same configurations in one file cannot be paired one to one.
+    pd.concat([there, there.assign(preset="paper")]).to_csv(tmp_path / "both.csv", index=False)
+    assert_one_line_error(
+        morphcomp("analyze", str(tmp_path / "h.csv"), "--paired", str(tmp_path / "both.csv")),
+        "several runs of one body, task, controller and seed",
+    )
 
 
 def test_paired_comparison_without_shared_runs_is_one_clear_error(tmp_path) -> None:

@@ -160,7 +160,8 @@ def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
     study = tmp_path / "study"
     ran = morphcomp("study", "run", str(tmp_path / "tiny.toml"), "--out", str(study), "--no-progress")
     assert ran.returncode == 0, ran.stderr
-    clocks = publish_results.publish_study(study, tmp_path / "out", report=True)
+    # The study's two seeds of one body are replicates of each other: the report gets its noise ceiling.
+    clocks = publish_results.publish_study(study, tmp_path / "out", report=True, replicates=study)
     with sqlite3.connect(study / "study.sqlite") as conn:
         walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM results")]
         outcome_walls = [w for (w,) in conn.execute("SELECT wall_time_s FROM outcomes")]
@@ -176,6 +177,7 @@ def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
     report = tmp_path / "out" / "report"
     assert (report / "report.md").exists() and not (report / "report.html").exists()
     assert list(report.rglob("*.png")) and not list(report.rglob("*.gif")) and not list(report.rglob("*.svg"))
+    assert "| Walker-v0 | 1 | 2 |" in (report / "report.md").read_text()  # 1 replicate group of 2 runs
     linked = re.findall(r"\]\(([^)]+\.png)\)", (report / "report.md").read_text())
     assert linked and all((report / link).exists() for link in linked)
 

@@ -22,7 +22,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from PIL import Image
 
-from morphcomp.analysis import PAPER_REGRESSION, analyze, load_csv_dataset, prepare_dataset
+from morphcomp.analysis import (
+    PAPER_REGRESSION,
+    analyze,
+    format_coefficient,
+    load_csv_dataset,
+    prepare_dataset,
+)
 from morphcomp.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.metrics import METRIC_NAMES
@@ -235,7 +241,9 @@ def test_the_verdicts_budget_noise_ceiling_and_transfer_are_the_analyses_own(tmp
     files = write_report(inputs, tmp_path / "report", render_gifs=False)
     markdown = files.markdown.read_text()
     for v in paper_verdicts(analyze(dataset))["Walker-v0"]:
-        assert f"| {v.term} | {v.estimate:.6f} |" in markdown and f"| {v.words()} |" in markdown
+        assert (
+            f"| {v.term} | {format_coefficient(v.estimate)} |" in markdown and f"| {v.words()} |" in markdown
+        )
     for check in half_budget_conclusions(budget_sensitivity(curves, dataset)):
         assert f"- {check.sentence()}" in markdown
     assert (tmp_path / "report" / "figures" / "budget-sensitivity.png").is_file()
@@ -253,6 +261,10 @@ def test_the_verdicts_budget_noise_ceiling_and_transfer_are_the_analyses_own(tmp
     assert "Not available: it needs learning curves" in bare
     assert "Not computed: give runs repeated over seeds" in bare
     assert "Not available: the runs were not re-evaluated in EvoGym" in bare
+    # An EvoGym column that is all NaN (every re-evaluation failed) is said, not tabled.
+    failed = write_report(ReportInputs(dataset=prepare_dataset(runs.assign(evogym_fitness=np.nan), source="f"),
+                                       title="f"), tmp_path / "failed", render_gifs=False).markdown.read_text()  # fmt: skip
+    assert "Not available: no run has a finite evogym_fitness" in failed
 
 
 def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) -> None:

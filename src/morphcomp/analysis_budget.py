@@ -613,7 +613,8 @@ class PairedComparison:
     Attributes:
         task: the task.
         n: shared runs.
-        mean, other_mean: mean fitness over them, here and in the other dataset.
+        runs, other_runs: the task's runs in each dataset (the shared ones and the others).
+        mean, other_mean: mean fitness over the shared runs, here and in the other dataset.
         difference: mean of ``fitness − other fitness``.
         difference_ci_low, difference_ci_high: its 95 % paired-t interval (NaN with fewer than 2).
         better, worse, ties: runs where this dataset's fitness is higher, lower, equal.
@@ -622,6 +623,8 @@ class PairedComparison:
 
     task: str
     n: int
+    runs: int
+    other_runs: int
     mean: float
     other_mean: float
     difference: float
@@ -641,10 +644,19 @@ def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedCompa
     """
     from scipy import stats
 
+    keys = list(PAIR_KEYS)
+    frames = []
     for d in (dataset, other):
         if missing := [c for c in PAIR_KEYS if c not in d.frame]:
             raise MorphcompError(f"{d.source}: no {', '.join(missing)} column, so its runs cannot be paired")
-    both = dataset.frame.merge(other.frame, on=list(PAIR_KEYS), suffixes=("", "_other"))
+        frame = d.frame.astype({key: str for key in keys})  # a seed read as text in one file still pairs
+        if frame.duplicated(keys).any():
+            raise MorphcompError(
+                f"{d.source} holds several runs of one body, task, controller and seed (of several presets "
+                "or algorithms?), so a run cannot be paired with one other: give one preset and algorithm"
+            )
+        frames.append(frame)
+    both = frames[0].merge(frames[1], on=keys, suffixes=("", "_other"))
     if both.empty:
         raise MorphcompError(
             f"no run of {dataset.source} is in {other.source} (same {', '.join(PAIR_KEYS)}): nothing to pair"
@@ -658,7 +670,8 @@ def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedCompa
             half = stats.t.ppf(0.975, n - 1) * difference.std(ddof=1) / math.sqrt(n)
             ci = (float(difference.mean() - half), float(difference.mean() + half))
         out[str(task)] = PairedComparison(
-            task=str(task), n=n, mean=float(here.mean()), other_mean=float(there.mean()),
+            task=str(task), n=n, runs=int((frames[0]["task"] == task).sum()),
+            other_runs=int((frames[1]["task"] == task).sum()), mean=float(here.mean()), other_mean=float(there.mean()),
             difference=float(difference.mean()), difference_ci_low=ci[0], difference_ci_high=ci[1],
             better=int((difference > 0).sum()), worse=int((difference < 0).sum()),
             ties=int((difference == 0).sum()), largest_difference=float(np.abs(difference).max()),
@@ -873,19 +886,24 @@ def format_designs(comparisons: dict[str, DesignComparison], confounded_source: 
     return lines
 
 
-def format_paired(comparisons: dict[str, PairedComparison], other_source: str) -> list[str]:
-    """The paired table: the shared runs' fitness here and in the other dataset, per task."""
+def format_paired(comparisons: dict[str, PairedComparison], dataset: Dataset, other: Dataset) -> list[str]:
+    """The paired table: the shared runs' fitness here and in the other dataset, per task, then the
+    tasks only one of them has."""
     lines = [
-        f"Paired with {other_source}: the runs both hold (same {', '.join(PAIR_KEYS)}), fitness here − there",
-        f"{'task':<24}{'N':>5}{'here':>10}{'there':>10}{'difference':>12}{'95% CI':>22}"
-        f"{'higher':>8}{'lower':>7}{'equal':>7}{'max |diff|':>12}",
+        f"Paired with {other.source}: the runs both hold (same {', '.join(PAIR_KEYS)}), fitness here − there",
+        f"{'task':<24}{'N':>5}{'of here':>8}{'of there':>9}{'here':>10}{'there':>10}{'difference':>12}"
+        f"{'95% CI':>22}{'higher':>8}{'lower':>7}{'equal':>7}{'max |diff|':>12}",
     ]
     for task, c in comparisons.items():
         lines.append(
-            f"{task:<24}{c.n:>5}{c.mean:>10.4f}{c.other_mean:>10.4f}{c.difference:>12.4f}"
-            f"{_interval(c.difference_ci_low, c.difference_ci_high):>22}{c.better:>8}{c.worse:>7}{c.ties:>7}"
-            f"{c.largest_difference:>12.4g}"
+            f"{task:<24}{c.n:>5}{c.runs:>8}{c.other_runs:>9}{c.mean:>10.4f}{c.other_mean:>10.4f}"
+            f"{c.difference:>12.4f}{_interval(c.difference_ci_low, c.difference_ci_high):>22}{c.better:>8}"
+            f"{c.worse:>7}{c.ties:>7}{c.largest_difference:>12.4g}"
         )
+    for source, d in ((dataset.source, dataset), (other.source, other)):
+        if unpaired := [t for t in d.tasks if t not in comparisons]:
+            lines.append(f"  no run paired in {', '.join(unpaired)} of {source}")
+    lines += [f"  note ({other.source}): {note}" for note in other.notes]
     return lines
 
 
@@ -930,7 +948,10 @@ def run_cli(args: argparse.Namespace) -> int:
     from morphcomp.analysis import regress
 
     dataset = load_dataset(args.data)
-    text: list[str] = [f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)"]
+    text: list[str] = [
+        f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)",
+        *(f"note: {note}" for note in dataset.notes),
+    ]
     document: dict[str, object] = {"dataset": {"source": dataset.source, "n": len(dataset.frame)}}
     if args.budget_sensitivity:
         frame = budget_sensitivity(_load_curves(args.data, args.curves), dataset, x2=args.x2)
@@ -967,7 +988,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.paired is not None:
         other = load_dataset(args.paired)
         pairs = paired_comparison(dataset, other)
-        text += ["", *format_paired(pairs, other.source)]
+        text += ["", *format_paired(pairs, dataset, other)]
         document["paired"] = {
             task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(c).items()}
             for task, c in pairs.items()

@@ -557,8 +557,8 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
             )
             out.files += paths
             page.paragraph(
-                "The paper's regression refitted at every evaluation checkpoint, on the best fitness each "
-                "run had reached by then: β1, β2 and R² against training steps, with 95% intervals."
+                f"{model_formula(analysis.x2, False)} refitted at every evaluation checkpoint, on the best "
+                "fitness each run had reached by then: β1, β2 and R² against training steps, with 95% intervals."
             )
             page.image(paths[0], "β1, β2 and R² against training steps")
             page.bullets([check.sentence() for check in extra.half_budget_conclusions(frame)])
@@ -576,10 +576,10 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
             page.paragraph(
                 f"From {inputs.replicates.source}: the pooled between-seed variance of fitness s_w², and the "
                 "highest R² any model of body and controller could reach on this study, 1 − s_w² / s_T², "
-                "beside the paper's model's R²."
+                f"beside the R² of {model_formula(analysis.x2, analysis.interaction)} above."
             )
             page.table(
-                ["Task", "replicate groups", "runs", "between-seed sd", "noise ceiling", "R² (paper's model)"],
+                ["Task", "replicate groups", "runs", "between-seed sd", "noise ceiling", "R² (the model above)"],
                 [
                     [task, str(c.groups), str(c.runs), f"{c.between_seed_sd:.4g}", f"{c.ceiling:.4f}",
                      format_number(analysis.regression[task].r2 if task in analysis.regression else None, ".4f")]
@@ -591,6 +591,10 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
         page.paragraph(
             "Not available: the runs were not re-evaluated in EvoGym ([outcomes] transfer = true in the spec)."
         )
+        return
+    summaries = extra.transfer_summary(dataset)
+    if all(t.n == 0 for t in summaries.values()):
+        page.paragraph("Not available: no run has a finite evogym_fitness (see the transfer_error column).")
         return
     page.paragraph(
         "Each run's best policy played again in real EvoGym (evogym_fitness) against the fitness the "
@@ -604,7 +608,7 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
              f"{format_number(_finite(t.difference_ci_high), '.4g')}]",
              format_number(_finite(t.spearman), ".3f"), format_number(_finite(t.ratio_median), ".3f"),
              format_number(_finite(t.kept_80), ".3f")]
-            for task, t in extra.transfer_summary(dataset).items()
+            for task, t in summaries.items()
         ],
     )  # fmt: skip
 

@@ -388,7 +388,8 @@ class StudyStatus:
             backend (fast) a task and architecture, whose runs train together; None before the
             first done run.
         workers: the worker count the ETA assumes.
-        remaining_batches: batches still to train (running ones included).
+        remaining_batches: batches still to train, running ones included (for a backend that does not
+            batch, each run is its own batch, so this counts runs).
         batched: whether the backend trains a task × architecture's runs together, so that
             ``mean_run_s`` is the wall time of a whole batch.
         failures: (run_key, attempts, error) of failed runs.
