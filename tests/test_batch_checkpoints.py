@@ -159,7 +159,7 @@ def test_the_study_bar_shows_each_training_batchs_update(tmp_path) -> None:
     folder.mkdir(parents=True)
     write_progress(folder, update=3, updates=10, lanes=4, steps_per_update=128, checkpoint_update=None)
     bar = tqdm(total=4, file=io.StringIO())
-    ticker = BatchTicker(bar, tmp_path / CHECKPOINTS_DIR, every_s=0.01)
+    ticker = BatchTicker(bar, tmp_path, every_s=0.01)
     ticker.show("running=4 failed=0 pending=0")
     assert bar.postfix == "running=4 failed=0 pending=0 | Walker-v0-ppo-8-4runs: update 3/10"
     ticker.start()  # the thread rereads the progress file while the batch trains

@@ -319,7 +319,8 @@ def load_dataset(path: Path) -> Dataset:
 # Regression
 
 
-def _none_if_nan(value: float) -> float | None:
+def none_if_nan(value: float) -> float | None:
+    """``value`` as a float, or None where it is NaN or infinite (printed as "-", stored as null)."""
     value = float(value)
     return None if math.isnan(value) or math.isinf(value) else value
 
@@ -475,7 +476,7 @@ def fit_ols(
     standardized = (
         None,
         *(
-            None if y_constant else _none_if_nan(beta * np.std(values, ddof=1) / sd_y)
+            None if y_constant else none_if_nan(beta * np.std(values, ddof=1) / sd_y)
             for beta, values in zip(params[1:], columns.values(), strict=True)
         ),
     )
@@ -485,9 +486,9 @@ def fit_ols(
         terms=terms,
         n=n,
         params=tuple(float(v) for v in params),
-        se=tuple(_none_if_nan(v) for v in se),
-        ci95=tuple((_none_if_nan(b - h), _none_if_nan(b + h)) for b, h in zip(params, half, strict=True)),
-        p=tuple(_none_if_nan(v) for v in p),
+        se=tuple(none_if_nan(v) for v in se),
+        ci95=tuple((none_if_nan(b - h), none_if_nan(b + h)) for b, h in zip(params, half, strict=True)),
+        p=tuple(none_if_nan(v) for v in p),
         standardized=standardized,
         r2=r2,
         r2_adj=None if r2 is None else 1.0 - (1.0 - r2) * (n - 1) / dof,
@@ -613,7 +614,7 @@ def _kruskal_p(groups: list[np.ndarray]) -> float | None:
     groups = [g for g in groups if len(g)]
     if len(groups) < 2 or _is_constant(np.concatenate(groups)):
         return None
-    return _none_if_nan(stats.kruskal(*groups).pvalue)
+    return none_if_nan(stats.kruskal(*groups).pvalue)
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,7 @@ from morphcomp.analysis import (
     format_p,
     load_dataset,
     model_formula,
+    none_if_nan,
 )
 from morphcomp.errors import MorphcompError
 
@@ -599,6 +600,23 @@ def design_comparison(
     return out
 
 
+def _paired_t_interval(differences: np.ndarray) -> tuple[float, float]:
+    """The 95 % t interval of the mean of paired differences, ``mean ± t(0.975, n−1)·sd/√n``; NaN
+    with fewer than 2."""
+    from scipy import stats
+
+    n = len(differences)
+    if n < 2:
+        return (math.nan, math.nan)
+    half = stats.t.ppf(0.975, n - 1) * differences.std(ddof=1) / math.sqrt(n)
+    return (float(differences.mean() - half), float(differences.mean() + half))
+
+
+def _json_object(summary: object) -> dict[str, object]:
+    """A summary dataclass as a JSON object, NaN as null (strict JSON)."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(summary).items()}
+
+
 # --------------------------------------------------------------------------------------------------
 # Paired comparison: the same runs (body, task, controller, seed) in two datasets
 
@@ -642,7 +660,6 @@ def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedCompa
     Raises:
         MorphcompError: a dataset lacks a column of :data:`PAIR_KEYS`, or no run is in both.
     """
-    from scipy import stats
 
     keys = list(PAIR_KEYS)
     frames = []
@@ -665,10 +682,7 @@ def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedCompa
     for task, rows in both.groupby("task", sort=False):
         here, there = rows["fitness"].to_numpy(float), rows["fitness_other"].to_numpy(float)
         difference, n = here - there, len(rows)
-        ci = (math.nan, math.nan)
-        if n >= 2:
-            half = stats.t.ppf(0.975, n - 1) * difference.std(ddof=1) / math.sqrt(n)
-            ci = (float(difference.mean() - half), float(difference.mean() + half))
+        ci = _paired_t_interval(difference)
         out[str(task)] = PairedComparison(
             task=str(task), n=n, runs=int((frames[0]["task"] == task).sum()),
             other_runs=int((frames[1]["task"] == task).sum()), mean=float(here.mean()), other_mean=float(there.mean()),
@@ -743,10 +757,7 @@ def transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
         fast, evogym = both["fitness"].to_numpy(float), both["evogym_fitness"].to_numpy(float)
         n = len(both)
         difference = evogym - fast
-        ci = (math.nan, math.nan)
-        if n >= 2:
-            half = stats.t.ppf(0.975, n - 1) * difference.std(ddof=1) / math.sqrt(n)
-            ci = (float(difference.mean() - half), float(difference.mean() + half))
+        ci = _paired_t_interval(difference)
         varied = n >= 3 and np.ptp(fast) > 0 and np.ptp(evogym) > 0
         positive = fast > 0
         ratio = evogym[positive] / fast[positive]
@@ -845,7 +856,7 @@ def format_interaction(frame: pd.DataFrame) -> list[str]:
     for row in frame.itertuples():
 
         def num(value: float, spec: str) -> str:
-            return format_number(None if math.isnan(value) else value, spec)
+            return format_number(none_if_nan(value), spec)
 
         lines.append(
             f"{row.task:<24}{row.model:<13}{row.n:>5}{num(row.r2, '.4f'):>8}{num(row.beta2, '.5g'):>11}"
@@ -911,7 +922,7 @@ def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
     """The transfer table: training-backend fitness against EvoGym fitness, per task."""
 
     def num(value: float, spec: str) -> str:
-        return format_number(None if math.isnan(value) else value, spec)
+        return format_number(none_if_nan(value), spec)
 
     lines = [
         "Transfer: the training backend's fitness against the same best policies re-evaluated in real EvoGym",
@@ -977,10 +988,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.transfer:
         summaries = transfer_summary(dataset)
         text += ["", *format_transfer(summaries)]
-        document["transfer"] = {
-            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(t).items()}
-            for task, t in summaries.items()
-        }
+        document["transfer"] = {task: _json_object(t) for task, t in summaries.items()}
     if args.interaction_comparison:
         frame = interaction_comparison(dataset, x2=args.x2)
         text += ["", *format_interaction(frame)]
@@ -989,17 +997,11 @@ def run_cli(args: argparse.Namespace) -> int:
         other = load_dataset(args.paired)
         pairs = paired_comparison(dataset, other)
         text += ["", *format_paired(pairs, dataset, other)]
-        document["paired"] = {
-            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(c).items()}
-            for task, c in pairs.items()
-        }
+        document["paired"] = {task: _json_object(c) for task, c in pairs.items()}
     if args.confounded is not None:
         confounded = load_dataset(args.confounded)
         comparisons = design_comparison(dataset, confounded, x2=args.x2)
         text += ["", *format_designs(comparisons, confounded.source)]
-        document["design_comparison"] = {
-            task: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in asdict(c).items()}
-            for task, c in comparisons.items()
-        }
+        document["design_comparison"] = {task: _json_object(c) for task, c in comparisons.items()}
     print(json.dumps(document, indent=2, allow_nan=False) if args.json else "\n".join(text))
     return 0

@@ -49,6 +49,7 @@ from morphcomp.analysis import (
     load_dataset,
     load_study_dataset,
     model_formula,
+    none_if_nan,
     paper_comparability,
     paper_row,
     paper_verdicts,
@@ -603,18 +604,14 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
     page.table(
         ["Task", "N", "fitness", "EvoGym", "difference [95% CI]", "Spearman", "median ratio", "≥ 80% kept"],
         [
-            [task, str(t.n), format_number(_finite(t.fitness_mean), ".4f"), format_number(_finite(t.evogym_mean), ".4f"),
-             f"{format_number(_finite(t.difference), '.4f')} [{format_number(_finite(t.difference_ci_low), '.4g')}, "
-             f"{format_number(_finite(t.difference_ci_high), '.4g')}]",
-             format_number(_finite(t.spearman), ".3f"), format_number(_finite(t.ratio_median), ".3f"),
-             format_number(_finite(t.kept_80), ".3f")]
+            [task, str(t.n), format_number(none_if_nan(t.fitness_mean), ".4f"), format_number(none_if_nan(t.evogym_mean), ".4f"),
+             f"{format_number(none_if_nan(t.difference), '.4f')} [{format_number(none_if_nan(t.difference_ci_low), '.4g')}, "
+             f"{format_number(none_if_nan(t.difference_ci_high), '.4g')}]",
+             format_number(none_if_nan(t.spearman), ".3f"), format_number(none_if_nan(t.ratio_median), ".3f"),
+             format_number(none_if_nan(t.kept_80), ".3f")]
             for task, t in summaries.items()
         ],
     )  # fmt: skip
-
-
-def _finite(value: float) -> float | None:
-    return None if np.isnan(value) else value
 
 
 def _archive_section(page: _Page, study_dir: Path | None, out: _Outputs) -> None:

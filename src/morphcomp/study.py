@@ -253,7 +253,7 @@ def run_study(
         )
 
         checkpoints_dir = study_dir / CHECKPOINTS_DIR
-        ticker = BatchTicker(bar, checkpoints_dir)
+        ticker = BatchTicker(bar, study_dir)
 
         def on_start(batch: BatchTask) -> None:
             for task in batch.runs:
@@ -321,12 +321,12 @@ class BatchTicker:
 
     Args:
         bar: the study's tqdm bar.
-        checkpoints_dir: the study's checkpoint folder, one subfolder per batch.
+        study_dir: the study folder, whose checkpoint folder holds one subfolder per batch.
         every_s: seconds between two refreshes.
     """
 
-    def __init__(self, bar: tqdm, checkpoints_dir: Path, *, every_s: float = 5.0) -> None:
-        self._bar, self._checkpoints_dir, self._every_s = bar, Path(checkpoints_dir), every_s
+    def __init__(self, bar: tqdm, study_dir: Path, *, every_s: float = 5.0) -> None:
+        self._bar, self._study_dir, self._every_s = bar, Path(study_dir), every_s
         self._counts = ""
         self._stopped = threading.Event()
         self._thread: threading.Thread | None = None
@@ -336,8 +336,7 @@ class BatchTicker:
     def line(self) -> str:
         """The run counts, then each batch as ``<task>-<algo>-<controller>: update U/N``."""
         batches = [
-            f"{_batch_label(p.batch)}: update {p.update}/{p.updates}"
-            for p in batch_progress(self._checkpoints_dir.parent)
+            f"{_batch_label(p.batch)}: update {p.update}/{p.updates}" for p in batch_progress(self._study_dir)
         ]
         return " | ".join([self._counts, *batches]) if self._counts else " | ".join(batches)
 
@@ -345,7 +344,7 @@ class BatchTicker:
         """Records the run counts (from the store, on the caller's thread) and refreshes the bar."""
         with self._lock:
             self._counts = counts
-            self._bar.set_postfix_str(self.line(), refresh=True)
+            self._refresh()
 
     def start(self) -> None:
         """Starts the thread that refreshes the bar every ``every_s`` seconds."""
@@ -361,7 +360,10 @@ class BatchTicker:
     def _tick(self) -> None:
         while not self._stopped.wait(self._every_s):
             with self._lock:
-                self._bar.set_postfix_str(self.line(), refresh=True)
+                self._refresh()
+
+    def _refresh(self) -> None:
+        self._bar.set_postfix_str(self.line(), refresh=True)
 
 
 def _batch_label(batch_key: str) -> str:

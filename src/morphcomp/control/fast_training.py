@@ -158,8 +158,8 @@ class _Evaluator:
             action, _ = policy.predict(obs[0, : policy.obs_dim], deterministic=True)
             actions[0, : policy.act_dim] = action if to_env is None else to_env(action)
             state, obs, reward, _, info = self._step(state, jnp.asarray(actions))
-            # One transfer to NumPy per step: indexing the JAX arrays would dispatch an op for each
-            # value read (a fifth of an episode's time).
+            # One transfer to NumPy per step rather than indexing the JAX arrays, which dispatches an op
+            # for each value read (measured: 1.01-1.06x on a whole episode; the step itself dominates).
             obs, reward, flags = jax.device_get(
                 (obs, reward, (info["unstable"], info["terminated"], info["truncated"]))
             )
