@@ -48,3 +48,19 @@ def study_run_dying_after_the_first_outcome(argv: list[str]) -> None:
 
     store.StudyStore.record_outcome = record_then_die
     main(["study", "run", *argv])
+
+
+def study_run_dying_after_the_first_done_run(argv: list[str]) -> None:
+    """``morphcomp study run ARGV`` whose driver SIGKILLs itself right after the store commits its
+    first done run: a study stopped part-way through training, before its outcome stage."""
+    from morphcomp import store
+    from morphcomp.cli import main
+
+    complete_run = store.StudyStore.complete_run
+
+    def complete_then_die(self: store.StudyStore, *args: object, **kwargs: object) -> None:
+        complete_run(self, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    store.StudyStore.complete_run = complete_then_die
+    main(["study", "run", *argv])

@@ -244,6 +244,40 @@ def test_a_study_killed_in_its_outcome_stage_resumes_with_nothing_recomputed_or_
     assert "Regression per task (OLS): effort ~ composite + log2_flops" in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_outcomes_only_computes_the_done_runs_outcomes_and_trains_nothing(tmp_path) -> None:
+    # Two bodies, two runs: the driver dies once the first is done, before the outcome stage.
+    (tmp_path / "bodies").mkdir()
+    for name, text in (("a", "34"), ("b", "333/303")):
+        Body.from_text(text).save(tmp_path / "bodies" / f"{name}.json")
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC.split("[outcomes]")[0] + "[outcomes]\ntransfer = true\n")
+    study = tmp_path / "study"
+    killed = subprocess.run(
+        [sys.executable, "-c", "import sys; from tests.study_workers import study_run_dying_after_the_first_done_run as "
+         "run; run(sys.argv[1:])", str(spec), "--out", str(study), "--no-progress"],
+        cwd=ROOT, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    (first,) = trained = _done_runs(study)
+    folders = study_fingerprints(study)
+    assert _outcome_rows(study) == {}
+
+    only = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress", "--outcomes-only")
+    assert only.returncode == 0, only.stderr
+    assert "1 done, 0 failed, 1 not run" in only.stdout
+    assert _done_runs(study) == trained and study_fingerprints(study) == folders  # nothing trained
+    outcomes = _outcome_rows(study)
+    assert list(outcomes) == [(first, "transfer")] and outcomes[first, "transfer"][:2] == ("done", 1)
+
+    # The study then trains the other run, and computes only that run's outcome.
+    rest = morphcomp("study", "run", str(spec), "--out", str(study), "--no-progress")
+    assert rest.returncode == 0, rest.stderr
+    after = _outcome_rows(study)
+    assert len(_done_runs(study)) == 2 and len(after) == 2
+    assert after[first, "transfer"] == outcomes[first, "transfer"]  # not computed again
+
+
 # --- analysis and report of outcome columns ----------------------------------------------------
 
 

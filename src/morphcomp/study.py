@@ -220,8 +220,11 @@ def run_study(
     executor: ExecutorSpec | None = None,
     progress: bool = True,
     worker: Worker = execute,
+    train: bool = True,
 ) -> dict[str, int]:
     """Runs (or resumes) a study until every run is done or out of attempts; returns status counts.
+
+    The outcome stage follows the training, for every done run whose outcomes are not yet computed.
 
     Args:
         spec: the validated spec.
@@ -230,6 +233,8 @@ def run_study(
         executor: how to run; default the spec's own executor section.
         progress: show a progress bar of runs.
         worker: the function each worker runs on a batch (tests substitute one that crashes).
+        train: False to start no run and only compute the outcomes of the runs done so far (a
+            study stopped part-way then has them, and its run folders' policies have served).
     """
     from tqdm import tqdm
 
@@ -284,7 +289,7 @@ def run_study(
         try:
             if progress:
                 ticker.start()
-            while True:
+            while train:
                 todo = [by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts)]
                 if not todo:
                     break

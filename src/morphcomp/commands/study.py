@@ -22,6 +22,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--ray-address", help="connect to this Ray cluster (default: start a local one)")
     run.add_argument("--max-attempts", type=int, help="starts allowed per run before it stays failed")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--outcomes-only",
+        action="store_true",
+        help="train nothing: compute the spec's [outcomes] of the runs done so far, then stop",
+    )
     run.set_defaults(run=run_study_command)
 
     status = actions.add_parser("status", help="print counts, ETA and failures of a study")
@@ -68,7 +73,9 @@ def run_study_command(args: argparse.Namespace) -> int:
     if executor.ray_address and executor.kind != "ray":
         executor = replace(executor, kind="ray")
     spec_text = args.spec.read_text()
-    counts = run_study(spec, spec_text, args.out, executor=executor, progress=not args.no_progress)
+    counts = run_study(
+        spec, spec_text, args.out, executor=executor, progress=not args.no_progress, train=not args.outcomes_only
+    )
     print(
         f"study {spec.name}: {counts['done']} done, {counts['failed']} failed, "
         f"{counts['pending'] + counts['running']} not run, in {args.out}"
