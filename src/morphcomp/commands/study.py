@@ -74,7 +74,12 @@ def run_study_command(args: argparse.Namespace) -> int:
         executor = replace(executor, kind="ray")
     spec_text = args.spec.read_text()
     counts = run_study(
-        spec, spec_text, args.out, executor=executor, progress=not args.no_progress, train=not args.outcomes_only
+        spec,
+        spec_text,
+        args.out,
+        executor=executor,
+        progress=not args.no_progress,
+        train=not args.outcomes_only,
     )
     print(
         f"study {spec.name}: {counts['done']} done, {counts['failed']} failed, "
