@@ -141,6 +141,42 @@ def study_fingerprints(study_dir: Path) -> dict[str, dict[str, Any]]:
 
 
 GOLDEN_DIR = Path(__file__).parent / "data"
+GOLDEN_MACHINES: tuple[tuple[str, dict[str, str]], ...] = (
+    # Recorded on 2026-12-16 on the 2-core Intel Xeon (AVX-512); its BLAS kernel was not noted.
+    ("", {"vendor": "GenuineIntel"}),
+    # Recorded on 2026-12-21 on the 2-core AMD EPYC, by the same commit's code (276cd17): the
+    # current code gave these same bits there, so the refactor's contract holds on both machines.
+    (".amd-haswell", {"vendor": "AuthenticAMD", "blas": "Haswell", "torch": "AVX512"}),
+)
+"""The machines the golden run folders were recorded on: a file's suffix, and what the machine must
+match. Training's last bits depend on the machine (SB3's weights on torch's CPU kernels, an
+evaluation's return on OpenBLAS's, which ``OPENBLAS_CORETYPE`` picks), so each has its own."""
+
+
+def machine_class() -> dict[str, str]:
+    """The CPU vendor, the OpenBLAS kernel numpy runs and torch's CPU capability."""
+    import re
+
+    import threadpoolctl
+
+    vendor = re.search(r"^vendor_id\s*:\s*(\S+)", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+    blas = [
+        info.get("architecture", "") for info in threadpoolctl.threadpool_info() if info["user_api"] == "blas"
+    ]
+    return {
+        "vendor": vendor.group(1) if vendor else "unknown",
+        "blas": blas[0] if blas else "unknown",
+        "torch": torch.backends.cpu.get_cpu_capability(),
+    }
+
+
+def golden_path(name: str) -> Path | None:
+    """``tests/data/<name><suffix>.json`` for this machine, or None where none was recorded on one like it."""
+    machine = machine_class()
+    for suffix, recorded_on in GOLDEN_MACHINES:
+        if recorded_on.items() <= machine.items():
+            return GOLDEN_DIR / f"{name}{suffix}.json"
+    return None
 
 
 def golden_fingerprint(run_dir: Path) -> dict[str, Any]:
@@ -159,8 +195,15 @@ def golden_fingerprint(run_dir: Path) -> dict[str, Any]:
 
 def assert_matches_golden(run_dir: Path, name: str, *, new_files: tuple[str, ...] = ()) -> None:
     """The run folder equals the one recorded in ``tests/data/<name>.json`` before the training
-    code's refactor (clocks and package versions aside); ``new_files`` may have appeared since."""
-    expected = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+    code's refactor (clocks and package versions aside); ``new_files`` may have appeared since. On
+    a machine unlike every one in :data:`GOLDEN_MACHINES` the test skips, saying how to record one."""
+    import pytest
+
+    path = golden_path(name)
+    if path is None:
+        pytest.skip(f"no golden run folder recorded on a machine like this one ({machine_class()}): "
+                    "see tests/test_run_folder_contract.py")  # fmt: skip
+    expected = json.loads(path.read_text())
     actual = golden_fingerprint(run_dir)
     actual["files"] = [f for f in actual["files"] if f not in new_files]
     assert actual == expected

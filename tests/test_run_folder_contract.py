@@ -5,6 +5,11 @@ training-contract refactor (commit 36f2e8a), with ``python -m tests.test_run_fol
 Each holds a run folder's run.json (less clocks and package versions), the SHA-256 of every
 policy weight, its evaluation and episode tables and its file names. A change that moves any of
 them, by a bit, fails here; re-record only for a change meant to alter what training computes.
+
+The bits also depend on the machine, so there is one set per kind of machine
+(``tests.run_folders.GOLDEN_MACHINES``). For a new kind, record its set with the code of commit
+276cd17 (a ``git worktree`` of it, run with ``PYTHONPATH=<worktree>/src:<worktree>``, writes
+``<worktree>/tests/data``), check that the current code matches it, and add it with its machine.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from morphcomp.body import Body
 from morphcomp.control import train
 from morphcomp.control.fast_training import train_fast
 from morphcomp.control.run_folder import BatchRun
-from tests.run_folders import GOLDEN_DIR, assert_matches_golden, golden_fingerprint
+from tests.run_folders import assert_matches_golden, golden_fingerprint, golden_path, machine_class
 
 pytestmark = pytest.mark.slow
 
@@ -57,9 +62,16 @@ def test_a_fast_run_folder_is_what_it_was_and_gains_a_training_log(tmp_path) -> 
 
 
 def _record(root: Path) -> None:
+    """Re-records this machine's set, for a change meant to alter what training computes."""
     for name, make in (("golden_evogym_run", _train_evogym), ("golden_fast_run", _train_fast)):
+        path = golden_path(name)
+        if path is None:
+            sys.exit(
+                f"this machine ({machine_class()}) is not in tests.run_folders.GOLDEN_MACHINES: add it first"
+            )
         fingerprint = golden_fingerprint(make(root / name))
-        (GOLDEN_DIR / f"{name}.json").write_text(json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
+        path.write_text(json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
+        print(f"recorded {path}", file=sys.stderr)
 
 
 if __name__ == "__main__":
@@ -67,4 +79,3 @@ if __name__ == "__main__":
 
     with tempfile.TemporaryDirectory() as scratch:
         _record(Path(scratch))
-    print(f"recorded {GOLDEN_DIR}/golden_*.json", file=sys.stderr)
