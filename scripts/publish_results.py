@@ -1,6 +1,7 @@
 """Runs issue 15's four studies and publishes their results in ``results/``.
 
     python scripts/publish_results.py run      [--studies DIR]   # run or resume every study, then publish
+    python scripts/publish_results.py run      --study NAME      # run or resume that one only (repeatable)
     python scripts/publish_results.py publish  [--studies DIR]   # export, report and write README.md
     python scripts/publish_results.py check                      # README.md against fresh analyses
 
@@ -76,10 +77,11 @@ def _log_segment(studies_dir: Path, record: dict[str, object]) -> None:
         os.fsync(log.fileno())
 
 
-def run_studies(studies_dir: Path) -> int:
-    """Runs or resumes every study in :data:`STUDIES`; returns the first non-zero exit status."""
+def run_studies(studies_dir: Path, names: tuple[str, ...] = STUDIES) -> int:
+    """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`), in the order of
+    :data:`STUDIES`; returns the first non-zero exit status."""
     studies_dir.mkdir(parents=True, exist_ok=True)
-    for name in STUDIES:
+    for name in (n for n in STUDIES if n in names):
         spec = REPO / "studies" / f"{name}.toml"
         start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
         _log_segment(studies_dir, {**start, "event": "start"})
@@ -432,10 +434,16 @@ def main() -> int:
         "--studies", type=Path, default=REPO / "out" / "results-studies", help="study folders"
     )
     parser.add_argument("--results", type=Path, default=REPO / "results", help="the published folder")
+    parser.add_argument(
+        "--study",
+        action="append",
+        choices=STUDIES,
+        help="run only this study (repeatable), and publish nothing; default: all four, then publish",
+    )
     args = parser.parse_args()
     if args.action == "run":
-        status = run_studies(args.studies)
-        if status != 0:
+        status = run_studies(args.studies, tuple(args.study or STUDIES))
+        if status != 0 or args.study:
             return status
     if args.action in ("run", "publish"):
         publish(args.studies, args.results)
