@@ -26,6 +26,7 @@ import platform
 import re
 import shlex
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -81,6 +82,9 @@ def run_studies(studies_dir: Path, names: tuple[str, ...] = STUDIES) -> int:
     """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`), in the order of
     :data:`STUDIES`; returns the first non-zero exit status."""
     studies_dir.mkdir(parents=True, exist_ok=True)
+    # A shell that starts a command in the background without job control makes it ignore SIGINT,
+    # and its children with it; SIGINT is how this driver and its studies stop cleanly.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     for name in (n for n in STUDIES if n in names):
         spec = REPO / "studies" / f"{name}.toml"
         start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
