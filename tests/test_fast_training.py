@@ -24,6 +24,7 @@ from morphcomp.sim.env import BatchedTask
 from morphcomp.study import run_study, study_status
 from morphcomp.study_spec import SpecError, StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.run_folders import run_folder_fingerprint
 from tests.study_workers import crash_for_width_8
 
 BODIES = ("333/343", "34", "40404/43434")
@@ -91,6 +92,19 @@ def test_a_fast_run_reevaluates_to_its_fitness_exactly_and_transfers_to_evogym(b
     # two simulators agree to ~1e-13 m (see tests/test_evaluation.py for the tolerance's reasoning).
     transferred = evaluate_run(Path(batch[0].run_dir), simulator="evogym")[0]
     assert abs(transferred - batch[0].fitness) <= 1e-9
+
+
+def test_lanes_evaluated_side_by_side_give_the_bits_of_lanes_evaluated_one_by_one(batch, tmp_path) -> None:
+    # The fixture evaluates its lanes in a thread per core (eval_workers=None); here one thread.
+    runs = [
+        BatchRun(body=Body.from_text(r.body_text), seed=r.seed, out_dir=tmp_path / str(i))
+        for i, r in enumerate(batch)
+    ]
+    one_by_one = train_fast(
+        runs=runs, task="Walker-v0", preset="sane", hidden=(8, 8), progress=False, eval_workers=1, **BUDGET
+    )
+    for threaded, serial in zip(batch, one_by_one, strict=True):
+        assert run_folder_fingerprint(Path(threaded.run_dir)) == run_folder_fingerprint(Path(serial.run_dir))
 
 
 def test_the_evaluation_schedule_is_the_sb3_paths(batch, tmp_path) -> None:

@@ -30,8 +30,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -186,6 +188,7 @@ def train_fast(
     padding: dict[str, int] | None = None,
     progress: bool = True,
     checkpoints: CheckpointSchedule | None = None,
+    eval_workers: int | None = None,
 ) -> list[RunResult]:
     """Trains every run of ``runs`` at once on the batched simulator; writes each run's folder.
 
@@ -205,6 +208,9 @@ def train_fast(
         checkpoints: save the batch's state on this schedule, and resume from the checkpoint in
             its folder if it holds this batch's (one that does not is reported on stderr and
             training starts afresh). None: no checkpoints.
+        eval_workers: lanes evaluated side by side, each in a thread of its own (None: one per
+            core the process may use). Each lane is still a batch of one, so the returns are the
+            same bits whatever the number.
 
     Returns:
         One :class:`RunResult` per run, in order; each is also its folder's run.json.
@@ -265,6 +271,7 @@ def train_fast(
         task=task,
         checkpoints=checkpoints,
         identity=_batch_identity(task=task, config=config, ppo=ppo, runs=runs, sim=sim),
+        eval_workers=len(os.sched_getaffinity(0)) if eval_workers is None else eval_workers,
     )
 
 
@@ -315,6 +322,7 @@ def _train_lanes(
     task: str,
     checkpoints: CheckpointSchedule | None,
     identity: dict[str, Any],
+    eval_workers: int,
 ) -> list[RunResult]:
     import jax
     from tqdm import tqdm
@@ -359,16 +367,23 @@ def _train_lanes(
             start_update=first_update,
         )
 
+    # An evaluation steps one lane at a time and so uses one core; XLA's step and NumPy's forward
+    # pass release the GIL, so lanes in threads of their own fill the others.
+    eval_pool = ThreadPoolExecutor(max_workers=eval_workers, thread_name_prefix="morphcomp-eval")
+
     def evaluate(timestep: int) -> None:
         nonlocal eval_time
         start = time.perf_counter()
         policies = _policies(states, lanes, rescale)
-        for i, lane in enumerate(lanes):
-            if lane.error:
-                continue
-            episodes = [
-                evaluator.run(i, policies[i], lane.eval_seed + k) for k in range(settings.eval_episodes)
+        live = [i for i, lane in enumerate(lanes) if not lane.error]
+
+        def episodes_of(i: int) -> list[Episode | None]:
+            return [
+                evaluator.run(i, policies[i], lanes[i].eval_seed + k) for k in range(settings.eval_episodes)
             ]
+
+        for i, episodes in zip(live, eval_pool.map(episodes_of, live), strict=True):
+            lane = lanes[i]
             if any(episode is None for episode in episodes):
                 lane.error = f"{_DIVERGED} (evaluation at timestep {timestep})"
                 continue
@@ -428,6 +443,7 @@ def _train_lanes(
         evaluate(n_updates * rollout)
     finally:
         bar.close()
+        eval_pool.shutdown()
     train_time = max(time.perf_counter() - learn_start - eval_time, 1e-9)
     final = _policies(states, lanes, rescale)
     results = []
