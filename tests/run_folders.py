@@ -234,3 +234,37 @@ def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Pa
         policy = PortablePolicy.from_sb3(load_policy(sb3, run, which), rescale_actions=True)
         policy.save(fast / PORTABLE_POLICY_FILES[which])
     return result, sb3, fast
+
+
+def episode_by_hand(
+    policy: Any, seed: int, simulator: str, *, task: str, body: str
+) -> tuple[float, list[Any]]:
+    """One episode of ``policy`` (a PortablePolicy) by hand, apart from morphcomp's evaluation code:
+    the simulator's own env, RescaleAction, the actor's mean clipped to [-1, 1], every reward summed.
+    Returns the return and the observations."""
+    import gymnasium as gym
+    import numpy as np
+
+    from morphcomp.body import Body
+    from morphcomp.tasks import make_env
+
+    grid = Body.from_text(body)
+    if simulator == "evogym":
+        inner = make_env(task, grid, seed=seed)
+    else:
+        import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
+
+        inner = gym.make(f"morphcomp/{task}", body=grid.grid)
+    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
+    try:
+        obs, _ = env.reset(seed=seed)
+        total, observations = 0.0, [obs]
+        while True:
+            action = np.clip(policy.mean_action(obs), -1.0, 1.0)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            observations.append(obs)
+            if terminated or truncated:
+                return total, observations
+    finally:
+        env.close()

@@ -13,7 +13,6 @@ import json
 import shutil
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -23,9 +22,8 @@ from morphcomp.control.evaluation import build_env, load_policy
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
 from morphcomp.errors import MorphcompError
-from morphcomp.tasks import make_env
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.run_folders import sb3_run_with_fast_copy
+from tests.run_folders import episode_by_hand, sb3_run_with_fast_copy
 
 TASK = "Walker-v0"
 BODY = "33333/30303/30303"
@@ -40,31 +38,6 @@ class Runs:
     fast_obs: list[np.ndarray]  # the fast simulator's first 100 observations under it, episode 0
     evogym_return: float  # its return in real EvoGym, episode 0, computed by hand
     evogym_obs: list[np.ndarray]  # EvoGym's observations, the same episode
-
-
-def _episode_by_hand(policy: PortablePolicy, seed: int, simulator: str) -> tuple[float, list[np.ndarray]]:
-    """One episode by hand, apart from morphcomp's evaluation code: the simulator's own env,
-    RescaleAction, the actor's mean clipped to [-1, 1], every reward summed."""
-    body = Body.from_text(BODY)
-    if simulator == "evogym":
-        inner = make_env(TASK, body, seed=seed)
-    else:
-        import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
-
-        inner = gym.make(f"morphcomp/{TASK}", body=body.grid)
-    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
-    try:
-        obs, _ = env.reset(seed=seed)
-        total, observations = 0.0, [obs]
-        while True:
-            action = np.clip(policy.mean_action(obs), -1.0, 1.0)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            observations.append(obs)
-            if terminated or truncated:
-                return total, observations
-    finally:
-        env.close()
 
 
 @pytest.fixture(scope="module")
@@ -82,13 +55,13 @@ def runs(tmp_path_factory) -> Runs:
     # The fast backend's fitness, computed apart from evaluate_policy: the re-evaluation test then
     # compares two independent paths through the fast simulator.
     assert run["settings"]["eval_episodes"] == 1
-    fitness, fast_obs = _episode_by_hand(best, seed, "fast")
+    fitness, fast_obs = episode_by_hand(best, seed, "fast", task=TASK, body=BODY)
     fast_obs = fast_obs[:100]
     fast_result = dataclasses.replace(
         result, backend="fast", run_dir=str(fast), fitness=fitness, final_return=fitness
     )
     (fast / "run.json").write_text(json.dumps(fast_result.to_json(), indent=2))
-    evogym_return, evogym_obs = _episode_by_hand(best, seed, "evogym")
+    evogym_return, evogym_obs = episode_by_hand(best, seed, "evogym", task=TASK, body=BODY)
     return Runs(
         sb3=sb3,
         fast=fast,

@@ -37,11 +37,12 @@ from morphcomp.control.outcomes import (
     robustness_ratio,
     transfer_outcomes,
 )
-from morphcomp.control.run_folder import load_run
+from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
 from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
 from morphcomp.tasks import make_env
-from tests.run_folders import sb3_run_with_fast_copy
+from tests.run_folders import episode_by_hand, sb3_run_with_fast_copy
 
 TASK = "Walker-v0"
 BODY = "33/34"  # 9 points, 4 actuators: short episodes
@@ -365,10 +366,14 @@ def test_transfer_outcomes_replay_the_fitness_episode_in_evogym(runs) -> None:
     # An EvoGym-trained run's re-evaluation is its fitness episode again, bit for bit.
     own = transfer_outcomes(runs.sb3)
     assert own.evogym_fitness == runs.fitness and own.fitness == runs.fitness and own.episodes == 1
-    # The fast copy holds the same policy: in EvoGym it scores what the SB3 run scored there, and its
-    # ratio is that over its fast-simulator fitness (NaN unless that is positive).
+    # The fast copy holds the same policy, played by its NumPy forward pass: in EvoGym it scores what
+    # a hand-written episode of it scores, bit for bit (not quite what SB3's torch forward pass
+    # scored: their last bits differ, and a chaotic gait can amplify them, by 3.6e-3 on the AMD
+    # EPYC), and its ratio is that over its fast-simulator fitness (NaN unless that is positive).
     moved = transfer_outcomes(runs.fast).to_dict()
-    assert moved["evogym_fitness"] == pytest.approx(runs.fitness, abs=1e-9)
+    best = PortablePolicy.load(runs.fast / PORTABLE_POLICY_FILES["best"])
+    by_hand, _ = episode_by_hand(best, load_run(runs.fast)["eval_seed"], "evogym", task=TASK, body=BODY)
+    assert moved["evogym_fitness"] == by_hand
     expected = moved["evogym_fitness"] / runs.fast_fitness if runs.fast_fitness > 0 else math.nan
     assert moved["transfer_ratio"] == pytest.approx(expected, nan_ok=True)
     assert moved["transfer_episodes"] == 1
