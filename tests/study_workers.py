@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import time
+from pathlib import Path
 
 from morphcomp.workers import BatchOutcome, BatchTask, execute
 
@@ -14,6 +16,16 @@ def crash_for_width_8(batch: BatchTask) -> BatchOutcome:
     if batch.runs[0].hidden == (8,):
         os.kill(os.getpid(), signal.SIGKILL)
     return execute(batch)
+
+
+def record_pids_then_sleep(batch: BatchTask) -> BatchOutcome:
+    """Writes "PID PARENT_PID" to $MORPHCOMP_TEST_PID_FILE, then sleeps: a batch still training
+    when its driver is killed."""
+    path = Path(os.environ["MORPHCOMP_TEST_PID_FILE"])
+    path.with_suffix(".tmp").write_text(f"{os.getpid()} {os.getppid()}")
+    path.with_suffix(".tmp").replace(path)
+    time.sleep(600)
+    return batch.failed("slept through the test")
 
 
 def _study_run_dying_after(method: str, argv: list[str]) -> None:

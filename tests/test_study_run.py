@@ -254,3 +254,48 @@ def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_pa
     with sqlite3.connect(tmp_path / "ray-crash" / "study.sqlite") as conn:
         errors = [e for (e,) in conn.execute("SELECT error FROM runs WHERE status = 'failed'")]
     assert all(e.startswith(("WorkerCrashedError", "ActorDiedError", "RayTaskError")) for e in errors), errors
+
+
+LOCAL_DRIVER = """
+from morphcomp.executors import LocalExecutor
+from morphcomp.workers import BatchTask
+from tests.study_workers import record_pids_then_sleep
+
+LocalExecutor(workers=1, worker=record_pids_then_sleep).run(
+    [BatchTask(run_key="batch", backend="fast", runs=())], on_start=print, on_outcome=print
+)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie, dead but not yet reaped, is not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_driver_leaves_no_batch_worker_behind(tmp_path) -> None:
+    # A worker's parent is the forkserver, not the driver. An orphaned batch would go on writing the
+    # checkpoint folder that the restarted study's retry of it resumes from.
+    pids = tmp_path / "worker.pids"
+    driver = subprocess.Popen([sys.executable, "-c", LOCAL_DRIVER], cwd=ROOT, stdout=subprocess.DEVNULL,
+                              env={**os.environ, "MORPHCOMP_TEST_PID_FILE": str(pids)})  # fmt: skip
+    deadline = time.monotonic() + 120
+    try:
+        while not pids.exists():
+            assert driver.poll() is None, "the driver ended before its worker started"
+            assert time.monotonic() < deadline, "the worker never started"
+            time.sleep(0.1)
+        worker, forkserver = map(int, pids.read_text().split())
+        assert forkserver != driver.pid and _running(worker) and _running(forkserver)
+    finally:
+        driver.kill()
+        driver.wait()
+    deadline = time.monotonic() + 30
+    while (_running(worker) or _running(forkserver)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _running(worker), "the batch worker outlived its killed driver"
+    assert not _running(forkserver), "the forkserver outlived its killed driver"

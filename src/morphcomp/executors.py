@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
@@ -29,21 +30,30 @@ from morphcomp.errors import MorphcompError
 from morphcomp.workers import PRELOAD_MODULES, BatchOutcome, BatchTask, Worker, execute
 
 
-def _die_with_parent() -> None:
-    """Asks Linux to SIGKILL this process when its parent dies, so that a killed driver leaves no
-    orphaned runs burning the cores its restart needs."""
-    try:
-        import ctypes
+def _exit_with_driver(lifeline: multiprocessing.connection.Connection) -> None:
+    """SIGKILLs this process as soon as the driver's end of ``lifeline`` closes, which the kernel
+    does when the driver dies, however it dies, so that a killed driver leaves no orphaned batch
+    burning the cores its restart needs or writing the checkpoint folder its retry resumes from.
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
-    except (OSError, AttributeError):  # not Linux: orphans finish their run and exit
-        pass
+    The parent-death signal cannot do this: a worker's parent is the forkserver, and the forkserver
+    lives as long as any worker does, since each holds the write end of the forkserver's own
+    lifeline."""
+
+    def watch() -> None:
+        with suppress(EOFError, OSError):
+            lifeline.recv_bytes()  # the driver never writes: this returns only by raising
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="morphcomp-lifeline", daemon=True).start()
 
 
-def _local_child(worker: Worker, task: BatchTask, conn: multiprocessing.connection.Connection) -> None:
-    _die_with_parent()
+def _local_child(
+    worker: Worker,
+    task: BatchTask,
+    conn: multiprocessing.connection.Connection,
+    lifeline: multiprocessing.connection.Connection,
+) -> None:
+    _exit_with_driver(lifeline)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     conn.send(worker(task))
     conn.close()
@@ -88,35 +98,40 @@ class LocalExecutor:
         """Runs every task; calls ``on_start`` before and ``on_outcome`` after each, in the driver."""
         queue = list(tasks)
         queue.reverse()
-        active: dict[Any, tuple[BatchTask, Any, multiprocessing.connection.Connection]] = {}
+        # Per process: the task, the process, its result pipe and the driver's end of its lifeline.
+        active: dict[Any, tuple[BatchTask, Any, multiprocessing.connection.Connection, Any]] = {}
         try:
             while queue or active:
                 while queue and len(active) < self.workers:
                     task = queue.pop()
                     on_start(task)
                     receiver, sender = self._context.Pipe(duplex=False)
+                    lifeline, held = self._context.Pipe(duplex=False)
                     process = self._context.Process(
-                        target=_local_child, args=(self.worker, task, sender), daemon=True
+                        target=_local_child, args=(self.worker, task, sender, lifeline), daemon=True
                     )
                     process.start()
                     sender.close()
-                    active[process.sentinel] = (task, process, receiver)
+                    lifeline.close()
+                    active[process.sentinel] = (task, process, receiver, held)
                 ready = multiprocessing.connection.wait(
-                    [r for _, _, r in active.values()] + list(active.keys())
+                    [r for _, _, r, _ in active.values()] + list(active.keys())
                 )
                 for sentinel in list(active):
-                    task, process, receiver = active[sentinel]
+                    task, process, receiver, held = active[sentinel]
                     if receiver not in ready and sentinel not in ready:
                         continue
                     outcome = self._collect(task, process, receiver)
                     if outcome is None:
                         continue
                     del active[sentinel]
+                    held.close()  # the process has exited: its lifeline has served
                     on_outcome(outcome)
         finally:
-            for _, process, _ in active.values():
+            for _, process, _, held in active.values():
                 process.kill()
                 process.join()
+                held.close()
 
     @staticmethod
     def _collect(
