@@ -124,6 +124,8 @@ def test_bad_batches_are_refused_before_training(tmp_path) -> None:
         train_fast(runs=one, task="Climber-v0", hidden=(8,), progress=False)
     with pytest.raises(MorphcompError, match="same folder"):
         train_fast(runs=one * 2, task="Walker-v0", hidden=(8,), progress=False)
+    with pytest.raises(MorphcompError, match="eval_workers must be a positive integer"):
+        train_fast(runs=one, task="Walker-v0", hidden=(8,), progress=False, eval_workers=0)
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "f").write_text("x")
     with pytest.raises(MorphcompError, match="not empty"):

@@ -237,6 +237,12 @@ def train_fast(
         raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
     ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
     _check_runs(runs)
+    if eval_workers is not None and (
+        isinstance(eval_workers, bool) or not isinstance(eval_workers, int) or eval_workers < 1
+    ):
+        raise MorphcompError(
+            f"eval_workers must be a positive integer, or None for one per core, got {eval_workers!r}"
+        )
 
     bodies = {run.body.key: run.body for run in runs}  # each body once, in order of first use
     slot = {key: i for i, key in enumerate(bodies)}
