@@ -1,0 +1,112 @@
+"""BidirectionalWalker-v0's transfer to EvoGym, with EvoGym's goals and with the fast simulator's.
+
+A run's deterministic evaluation episode is reset with its ``eval_seed``, and that seed draws the
+task's goal sequence: from Python's ``random`` in EvoGym, from a JAX key in :mod:`morphcomp.sim`, so
+the two simulators play the same seed with different goals (docs/fast_training.md). The
+``[outcomes] transfer`` group re-evaluates a fast run's best policy in EvoGym with EvoGym's goals:
+another goal sequence as well as another simulator. This separates the two: for every fast-trained
+BidirectionalWalker-v0 run of a study whose policies are still on disk, it plays the best policy's
+evaluation episode in EvoGym twice, with EvoGym's goals for the seed and with the goals the fast
+simulator drew for it, and writes one row per run (fast-sim fitness, both EvoGym returns, the
+stored transfer outcome) to ``--out``, then prints the means and the rank correlations.
+
+    .venv/bin/python benchmarks/goal_transfer.py STUDY_DIR [--out goal_transfer.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sqlite3
+from pathlib import Path
+
+import gymnasium as gym
+import jax
+import numpy as np
+import pandas as pd
+from evogym.envs.multi_goal import WalkToX
+
+from morphcomp.body import Body
+from morphcomp.control.portable import PortablePolicy
+from morphcomp.control.run_folder import load_run
+from morphcomp.sim.env import draw_goals
+from morphcomp.sim.gym import next_reset_key
+from morphcomp.tasks import make_env
+
+TASK = "BidirectionalWalker-v0"
+
+
+def fast_goals(seed: int) -> list[int]:
+    """The goal sequence (voxel columns) the fast simulator's evaluation draws for reset ``seed``."""
+    goals, count = draw_goals(next_reset_key(jax.random.key(seed))[1])
+    return [int(g) for g in np.asarray(goals)[: int(count)]]
+
+
+def evogym_return(policy: PortablePolicy, body: Body, seed: int, goals: list[int] | None) -> float:
+    """The deterministic episode's return in EvoGym reset with ``seed``; ``goals`` replaces the
+    sequence EvoGym draws at reset (None keeps EvoGym's)."""
+    inner = make_env(TASK, body, seed=seed)
+    base = inner.unwrapped
+    if goals is not None:
+        base.set_random_goals = lambda *_: base.init_reward_goals([WalkToX(g) for g in goals])
+    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
+    try:
+        obs, _ = env.reset(seed=seed)
+        if goals is not None:
+            assert [g.x_goal for g in base.goals] == goals
+        total = 0.0
+        while True:
+            obs, reward, terminated, truncated, _ = env.step(np.clip(policy.mean_action(obs), -1.0, 1.0))
+            total += float(reward)
+            if terminated or truncated:
+                return total
+    finally:
+        env.close()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", type=Path)
+    parser.add_argument("--out", type=Path, default=Path("goal_transfer.csv"))
+    args = parser.parse_args()
+    with sqlite3.connect(f"file:{args.study / 'study.sqlite'}?mode=ro", uri=True) as conn:
+        stored = dict(
+            conn.execute(
+                "SELECT run_key, json_extract(values_json, '$.evogym_fitness') FROM outcomes "
+                "WHERE outcome_group = 'transfer' AND status = 'done'"
+            ).fetchall()
+        )
+    rows = []
+    for run_dir in sorted((args.study / "runs").glob(f"*-{TASK}-*")):
+        run = load_run(run_dir)
+        if run.get("backend") != "fast":
+            continue
+        policy = PortablePolicy.load(run_dir / "policy_best.npz")
+        body, seed = Body.from_text(run["body_text"]), int(run["eval_seed"])
+        rows.append(
+            {
+                "run_key": run_dir.name,
+                "fitness": run["fitness"],
+                "evogym_own_goals": evogym_return(policy, body, seed, None),
+                "evogym_fast_goals": evogym_return(policy, body, seed, fast_goals(seed)),
+                "stored_transfer": stored.get(run_dir.name, float("nan")),
+            }
+        )
+        print(
+            ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else str(v) for k, v in rows[-1].items()),
+            flush=True,
+        )
+    frame = pd.DataFrame(rows)
+    frame.to_csv(args.out, index=False)
+    values = frame.drop(columns="run_key")
+    print(f"{len(frame)} runs; means:", ", ".join(f"{k} {v:.4f}" for k, v in values.mean().items()))
+    print("Spearman with the fast-sim fitness:", ", ".join(
+        f"{k} {frame['fitness'].corr(frame[k], method='spearman'):.3f}" for k in ("evogym_own_goals", "evogym_fast_goals")
+    ))  # fmt: skip
+    print(
+        f"max |stored transfer - EvoGym's own goals|: {(frame['stored_transfer'] - frame['evogym_own_goals']).abs().max():.3g}"
+    )
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
