@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from morphcomp.commands.demo import DEMO_SPECS, best_run_lines, evogym_fitness
+from morphcomp.commands.demo import DEMO_SPECS, add_evogym_fitness, best_run_lines
 from morphcomp.study_spec import StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
@@ -21,6 +21,8 @@ def test_each_bundled_demo_trains_walker_on_its_backend_with_two_controller_size
     assert "Walker-v0" in spec.tasks
     assert len(spec.controllers) == 2
     assert spec.bodies.max_bodies is not None and spec.bodies.max_bodies >= 3
+    # A fast run's fitness is the fast simulator's: the demo reports its EvoGym re-evaluation too.
+    assert spec.outcomes.transfer == (backend == "fast")
 
 
 @pytest.mark.parametrize(
@@ -60,10 +62,29 @@ def test_a_task_without_evogym_fitness_says_so() -> None:
     assert best_run_lines(frame, fast=True) == ["Walker-v0: no run has an EvoGym fitness"]
 
 
-def test_a_run_folder_that_cannot_be_evaluated_gets_nan_and_a_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    (tmp_path / "runs" / "gone").mkdir(parents=True)
-    (value,) = evogym_fitness(tmp_path, ["gone"])
-    assert math.isnan(value)
-    assert "demo: gone: no EvoGym fitness (" in capsys.readouterr().out
+def test_each_run_without_an_evogym_fitness_gets_a_line_with_its_reason() -> None:
+    frame = pd.DataFrame(
+        {
+            "run_key": ["a", "b", "c"],
+            "fitness": [1.0, 2.0, 3.0],
+            "evogym_fitness": [0.9, math.nan, math.nan],
+            "transfer_error": ["", "EvoGym diverged at step 12", math.nan],
+        }
+    )
+    lines = add_evogym_fitness(frame, fast=True)
+    assert lines == [
+        "b: no EvoGym fitness (EvoGym diverged at step 12)",
+        "c: no EvoGym fitness (its transfer outcome is not computed)",
+    ]
+    assert frame["evogym_fitness"].tolist()[0] == 0.9
+
+
+def test_evogym_runs_keep_their_fitness_and_a_fast_spec_without_transfer_says_so() -> None:
+    evogym = pd.DataFrame({"run_key": ["a"], "fitness": [1.5]})
+    assert add_evogym_fitness(evogym, fast=False) == []
+    assert evogym["evogym_fitness"].tolist() == [1.5]
+    fast = pd.DataFrame({"run_key": ["a"], "fitness": [1.5]})
+    assert add_evogym_fitness(fast, fast=True) == [
+        "no run was re-evaluated in EvoGym: the spec has no [outcomes] transfer = true"
+    ]
+    assert math.isnan(fast["evogym_fitness"].iloc[0])

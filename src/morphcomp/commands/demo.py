@@ -1,10 +1,11 @@
 """``morphcomp demo``: the README's main job, a small study end to end, then its report.
 
 By default the study is ``studies/demo.toml``, trained on the fast backend (batched JAX PPO on
-:mod:`morphcomp.sim`). A fast run's fitness is measured in the fast simulator, so afterwards every
-done run's best policy is re-evaluated in real EvoGym, with the run's own evaluation protocol; the
-demo prints both fitnesses, the best run's in EvoGym, and writes them to
-``STUDY_DIR/evogym_fitness.csv``. The report's GIFs are drawn by EvoGym's renderer.
+:mod:`morphcomp.sim`). A fast run's fitness is measured in the fast simulator, so the spec's outcome
+stage also re-evaluates every done run's best policy in real EvoGym, with the run's own evaluation
+protocol (``[outcomes] transfer = true``, docs/outcomes.md); the demo prints both fitnesses, the
+best run's in EvoGym, and writes them to ``STUDY_DIR/evogym_fitness.csv``. The report's GIFs are
+drawn by EvoGym's renderer.
 
 ``--backend evogym`` runs the old demo, ``studies/demo-evogym.toml``: Stable-Baselines3 on real
 EvoGym (so its fitness is already EvoGym's) with a budget that checks that path but is too small to
@@ -84,10 +85,9 @@ def run(args: argparse.Namespace) -> int:
     if frame.empty:
         print("demo: no run finished; see `morphcomp study status` for the reasons")
         return 1
-    # Where the runs were trained in another simulator, their fitness in real EvoGym is measured here.
     reevaluate = spec.backend != EVOGYM
-    keys = frame["run_key"].tolist()
-    frame["evogym_fitness"] = evogym_fitness(out, keys) if reevaluate else frame["fitness"]
+    for line in add_evogym_fitness(frame, fast=reevaluate):
+        print(f"demo: {line}")
     columns = {"runs": ("fitness", "size"), "fitness": ("fitness", "mean")}
     if reevaluate:
         columns["evogym_fitness"] = ("evogym_fitness", "mean")
@@ -106,34 +106,33 @@ def run(args: argparse.Namespace) -> int:
     return 0 if not counts["failed"] else 1
 
 
-def evogym_fitness(study_dir: Path, run_keys: list[str]) -> list[float]:
-    """Each run's best policy re-evaluated in real EvoGym: the mean return over the run's own number
-    of evaluation episodes, reset with its own seeds (NaN, with a line, where EvoGym diverges).
+def add_evogym_fitness(frame: pd.DataFrame, *, fast: bool) -> list[str]:
+    """Gives ``frame`` (a study's dataset) its ``evogym_fitness`` column; returns what to report.
+
+    A run trained on EvoGym has its fitness there already. A fast run's is the outcome stage's
+    ``transfer`` group (NaN where that failed, with its reason, or where the spec has no
+    ``[outcomes] transfer = true``).
 
     Args:
-        study_dir: the study folder; run ``k``'s folder is ``study_dir/runs/k``.
-        run_keys: the runs, in the order of the returned values.
+        frame: the dataset, changed in place.
+        fast: the runs were trained in the fast simulator.
+
+    Returns:
+        One line per run without an EvoGym fitness, or one line for a spec without the group.
     """
-    from tqdm import tqdm
+    import math
 
-    from morphcomp.control.backends import EVOGYM
-    from morphcomp.control.evaluation import evaluate_run
-    from morphcomp.control.run_folder import load_run
-    from morphcomp.errors import MorphcompError
-
-    values = []
-    bar = tqdm(run_keys, desc="re-evaluating in EvoGym", unit="run", dynamic_ncols=True)
-    for key in bar:
-        run_dir = Path(study_dir) / "runs" / key
-        try:
-            episodes = load_run(run_dir)["settings"]["eval_episodes"]
-            returns = evaluate_run(run_dir, episodes=episodes, simulator=EVOGYM)
-        except MorphcompError as err:
-            bar.write(f"demo: {key}: no EvoGym fitness ({err})")
-            values.append(float("nan"))
-        else:
-            values.append(sum(returns) / len(returns))
-    return values
+    if not fast:
+        frame["evogym_fitness"] = frame["fitness"]
+        return []
+    if "evogym_fitness" not in frame:
+        frame["evogym_fitness"] = math.nan
+        return ["no run was re-evaluated in EvoGym: the spec has no [outcomes] transfer = true"]
+    missing = frame[frame["evogym_fitness"].isna()]
+    return [
+        f"{key}: no EvoGym fitness ({error or 'its transfer outcome is not computed'})"
+        for key, error in zip(missing["run_key"], missing["transfer_error"].fillna(""), strict=True)
+    ]
 
 
 def best_run_lines(frame: pd.DataFrame, *, fast: bool) -> list[str]:
