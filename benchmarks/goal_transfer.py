@@ -3,8 +3,9 @@
 A run's deterministic evaluation episode is reset with its ``eval_seed``, and that seed draws the
 task's goal sequence: from Python's ``random`` in EvoGym, from a JAX key in :mod:`morphcomp.sim`, so
 the two simulators play the same seed with different goals (docs/fast_training.md). The
-``[outcomes] transfer`` group re-evaluates a fast run's best policy in EvoGym with EvoGym's goals:
-another goal sequence as well as another simulator. This separates the two: for every fast-trained
+``[outcomes] transfer`` group re-evaluates a fast run's best policy in EvoGym with the fast
+simulator's goals (before 2026-12-21, with EvoGym's: another goal sequence as well as another
+simulator). This measures what each choice gives: for every fast-trained
 BidirectionalWalker-v0 run of a study whose policies are still on disk, it plays the best policy's
 evaluation episode in EvoGym twice, with EvoGym's goals for the seed and with the goals the fast
 simulator drew for it, and writes one row per run (fast-sim fitness, both EvoGym returns, the
@@ -102,9 +103,9 @@ def main() -> None:
     print("Spearman with the fast-sim fitness:", ", ".join(
         f"{k} {frame['fitness'].corr(frame[k], method='spearman'):.3f}" for k in ("evogym_own_goals", "evogym_fast_goals")
     ))  # fmt: skip
-    print(
-        f"max |stored transfer - EvoGym's own goals|: {(frame['stored_transfer'] - frame['evogym_own_goals']).abs().max():.3g}"
-    )
+    for column in ("evogym_own_goals", "evogym_fast_goals"):
+        gap = (frame["stored_transfer"] - frame[column]).abs().max()
+        print(f"max |stored transfer - {column}|: {gap:.3g}")
     print(f"wrote {args.out}")
 
 

@@ -56,15 +56,20 @@ class Runs:
     fast_fitness: float  # the fast copy's, in the fast simulator
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Runs:
-    result, sb3, fast = sb3_run_with_fast_copy(tmp_path_factory.mktemp("outcomes"), body=BODY, task=TASK)
+def _runs(root: Path, *, body: str, task: str) -> Runs:
+    """An SB3 run and its fast copy, whose run.json records the fitness the fast simulator gives it."""
+    result, sb3, fast = sb3_run_with_fast_copy(root, body=body, task=task)
     copy = dataclasses.replace(result, backend="fast", run_dir=str(fast))
     (fast / "run.json").write_text(json.dumps(copy.to_json()))
     [fast_fitness] = evaluate_run(fast)
     copy = dataclasses.replace(copy, fitness=fast_fitness, final_return=fast_fitness)
     (fast / "run.json").write_text(json.dumps(copy.to_json()))
     return Runs(sb3=sb3, fast=fast, fitness=result.fitness, fast_fitness=fast_fitness)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Runs:
+    return _runs(tmp_path_factory.mktemp("outcomes"), body=BODY, task=TASK)
 
 
 # --- by hand ---------------------------------------------------------------------------------
@@ -377,3 +382,63 @@ def test_transfer_outcomes_replay_the_fitness_episode_in_evogym(runs) -> None:
     expected = moved["evogym_fitness"] / runs.fast_fitness if runs.fast_fitness > 0 else math.nan
     assert moved["transfer_ratio"] == pytest.approx(expected, nan_ok=True)
     assert moved["transfer_episodes"] == 1
+
+
+def _evogym_return_with_goals(policy: PortablePolicy, seed: int, goals: list[int], *, body: str) -> float:
+    """BidirectionalWalker-v0's episode by hand in EvoGym's own env (not morphcomp's wrapper), with
+    its goal draw replaced by ``goals``."""
+    import evogym.envs  # noqa: F401  (registers the ids)
+    from evogym.envs.multi_goal import WalkToX
+
+    inner = gym.make("BidirectionalWalker-v0", body=Body.from_text(body).grid.astype(np.float64))
+    base = inner.unwrapped
+    base.set_random_goals = lambda *_: base.init_reward_goals([WalkToX(g) for g in goals])
+    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
+    obs, _ = env.reset(seed=seed)
+    assert [goal.x_goal for goal in base.goals] == goals
+    total = 0.0
+    while True:
+        obs, reward, terminated, truncated, _ = env.step(np.clip(policy.mean_action(obs), -1.0, 1.0))
+        total += float(reward)
+        if terminated or truncated:
+            env.close()
+            return total
+
+
+def test_a_fast_runs_transfer_replays_the_fast_simulators_goals_in_evogym(tmp_path) -> None:
+    # The same seed draws other goals in EvoGym (Python's random) than in the fast simulator (a JAX
+    # key): the transfer check must play the goals the run's fitness was measured on.
+    from morphcomp.control.backends import BACKENDS
+    from morphcomp.sim.gym import FastEnv
+
+    body = "33333/30303"
+    runs = _runs(tmp_path, body=body, task="BidirectionalWalker-v0")
+    seed = load_run(runs.fast)["eval_seed"]
+    goals = BACKENDS["fast"].goal_sequence("BidirectionalWalker-v0", seed)
+    fast = FastEnv("BidirectionalWalker-v0", Body.from_text(body))
+    fast.reset(seed=seed)
+    assert goals == [int(g) for g in fast._state.goals[: int(fast._state.n_goals)]]
+    evogym_goals = make_env("BidirectionalWalker-v0", Body.from_text(body), seed=seed)
+    evogym_goals.reset(seed=seed)
+    assert [g.x_goal for g in evogym_goals.unwrapped.goals] != goals
+    evogym_goals.close()
+
+    best = PortablePolicy.load(runs.fast / PORTABLE_POLICY_FILES["best"])
+    moved = transfer_outcomes(runs.fast)
+    assert moved.evogym_fitness == _evogym_return_with_goals(best, seed, goals, body=body)
+    assert evaluate_run(runs.fast, simulator="evogym") == [moved.evogym_fitness]
+    # An EvoGym run plays EvoGym's own goals, as it was trained and evaluated.
+    assert transfer_outcomes(runs.sb3).evogym_fitness == runs.fitness
+
+
+def test_evogym_replays_given_goals_and_refuses_a_later_reset_without_a_seed() -> None:
+    body = Body.from_text("33333/30303")
+    env = make_env("BidirectionalWalker-v0", body, seed=7, goals_for_seed=lambda s: [20 + s, 45, 21, 49])
+    obs, _ = env.reset()  # the first reset may omit its seed: the constructor's
+    assert [g.x_goal for g in env.unwrapped.goals] == [27, 45, 21, 49]
+    assert obs[-2] == pytest.approx(2.7)  # the observed goal x, in metres
+    env.reset(seed=3)
+    assert [g.x_goal for g in env.unwrapped.goals] == [23, 45, 21, 49]
+    with pytest.raises(MorphcompError, match=r"needs reset\(seed=\.\.\.\) for every episode"):
+        env.reset()
+    env.close()

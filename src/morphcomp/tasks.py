@@ -8,7 +8,8 @@
   :class:`~morphcomp.errors.MorphcompError`;
 - makes BidirectionalWalker-v0's goal sequence reproducible: EvoGym draws it from Python's global
   ``random`` in every ``reset()``; here it comes from a private generator seeded by ``seed`` and by
-  ``reset(seed=...)``;
+  ``reset(seed=...)``, or, with ``goals_for_seed``, is the one another simulator draws for that
+  seed (so that a transfer check replays the episodes a run was evaluated on);
 - marks the step on which EvoGym's simulator reports an unstable state with ``info["unstable"]``
   (EvoGym's own -3 reward and termination stand);
 - sends EvoGym's console output (its start-up banner, "SIMULATION UNSTABLE") to stderr, so that
@@ -22,7 +23,7 @@ import ctypes
 import os
 import random
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -118,17 +119,25 @@ def native_stdout_to_stderr() -> Iterator[None]:
         os.close(saved)
 
 
+GoalsForSeed = Callable[[int], Sequence[int]]
+"""A simulator's goal sequence (voxel columns, in order) for a reset with a seed."""
+
+
 class EvoGymTaskWrapper(gym.Wrapper):
     """Seeds goal sequences, flags simulator instability and keeps EvoGym's prints off stdout.
 
     Args:
         env: an EvoGym environment as ``gym.make`` returns it.
         seed: seeds the private generator of goal sequences (used by tasks with random goals).
+        goals_for_seed: where given, a task with random goals plays ``goals_for_seed(s)`` after
+            ``reset(seed=s)`` (the first reset may omit the seed: it is ``seed``), instead of
+            EvoGym's draw.
     """
 
-    def __init__(self, env: gym.Env, *, seed: int) -> None:
+    def __init__(self, env: gym.Env, *, seed: int, goals_for_seed: GoalsForSeed | None = None) -> None:
         super().__init__(env)
         self._goal_rng = random.Random(seed)
+        self._replay_seed: int | None = seed
         self._unstable = False
         base = env.unwrapped
         sim_step = base.sim.step
@@ -142,7 +151,25 @@ class EvoGymTaskWrapper(gym.Wrapper):
         # The simulator is shared by reference, so the env's own step() calls this instead.
         base.sim.step = step_and_record
         if env.spec is not None and env.spec.id in _GOAL_TASKS:
-            base.set_random_goals = self._with_private_random(base.set_random_goals)
+            if goals_for_seed is None:
+                base.set_random_goals = self._with_private_random(base.set_random_goals)
+            else:
+                base.set_random_goals = self._replaying(base, goals_for_seed)
+
+    def _replaying(self, base: Any, goals_for_seed: GoalsForSeed) -> Callable[..., None]:
+        """Replaces EvoGym's draw: the goals of the seed of this reset, from ``goals_for_seed``."""
+        from evogym.envs.multi_goal import WalkToX
+
+        def replay(*_draw_bounds: Any) -> None:
+            if self._replay_seed is None:
+                raise MorphcompError(
+                    "an environment that replays another simulator's goals needs reset(seed=...) "
+                    "for every episode after the first"
+                )
+            base.init_reward_goals([WalkToX(int(goal)) for goal in goals_for_seed(self._replay_seed)])
+            self._replay_seed = None
+
+        return replay
 
     def _with_private_random(self, draw: Callable[..., Any]) -> Callable[..., Any]:
         """Runs EvoGym's own ``draw`` with the global ``random`` swapped for the private generator."""
@@ -161,6 +188,7 @@ class EvoGymTaskWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         if seed is not None:
             self._goal_rng.seed(seed)
+            self._replay_seed = seed
         with contextlib.redirect_stdout(sys.stderr):
             return self.env.reset(seed=seed, options=options)
 
@@ -173,7 +201,14 @@ class EvoGymTaskWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_env(task_id: str, body: Body, *, seed: int, render_mode: str | None = None) -> gym.Env:
+def make_env(
+    task_id: str,
+    body: Body,
+    *,
+    seed: int,
+    render_mode: str | None = None,
+    goals_for_seed: GoalsForSeed | None = None,
+) -> gym.Env:
     """Builds the EvoGym environment of ``task_id`` for ``body``.
 
     The body is checked before anything is built; EvoGym's placement errors (the robot overlapping
@@ -185,6 +220,8 @@ def make_env(task_id: str, body: Body, *, seed: int, render_mode: str | None = N
         seed: seeds the environment's own randomness (BidirectionalWalker's goal sequence) and its
             action space; ``reset(seed=...)`` reseeds it.
         render_mode: EvoGym's render mode (``"rgb_array"`` for images), or None.
+        goals_for_seed: BidirectionalWalker's goals for each reset seed, where they must be
+            another simulator's (see :class:`EvoGymTaskWrapper`); None draws EvoGym's own.
 
     Returns:
         The environment, wrapped in :class:`EvoGymTaskWrapper`.
@@ -205,6 +242,6 @@ def make_env(task_id: str, body: Body, *, seed: int, render_mode: str | None = N
         raise MorphcompError(f"body {body.text} cannot be placed in {task.task_id}: {err}") from None
     finally:
         random.setstate(outer)
-    wrapped = EvoGymTaskWrapper(env, seed=seed)
+    wrapped = EvoGymTaskWrapper(env, seed=seed, goals_for_seed=goals_for_seed)
     wrapped.action_space.seed(seed)
     return wrapped

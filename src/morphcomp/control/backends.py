@@ -106,7 +106,11 @@ class TrainingBackend:
         padding: the simulator's array sizes for a batch of one task's bodies (grids), so that a
             batch retrained after an interruption computes the same; None where not needed.
         make_env: the environment a policy acts in (``task, body, seed, render_mode,
-            sim_padding``), for evaluations in this backend's simulator.
+            sim_padding, goals_for_seed``), for evaluations in this backend's simulator;
+            ``goals_for_seed`` (None: the simulator's own) replays another simulator's goals.
+        goal_sequence: ``goal_sequence(task, seed)``, the goals this simulator plays after a reset
+            with ``seed`` of a task with random goals, so that an evaluation in another simulator
+            can replay the episodes a run was evaluated on; None where they cannot be replayed.
         load_policy: reads a run folder's ``best`` or ``final`` policy (``run_dir, run, which``),
             in the backend's policy format.
     """
@@ -120,6 +124,7 @@ class TrainingBackend:
     padding: Callable[[str, list[np.ndarray]], dict[str, int] | None]
     make_env: Callable[..., gym.Env]
     load_policy: Callable[[Path, dict[str, Any], str], Any]
+    goal_sequence: Callable[[str, int], list[int]] | None
 
     def batch_key(self, *, run_key: str, task: str, controller: str) -> tuple[str, ...]:
         """Which batch a run belongs to: runs with the same key train together."""
@@ -138,10 +143,12 @@ def _train_evogym(request: BatchRequest) -> list[RunResult]:
     ]
 
 
-def _evogym_env(task: str, body: Body, *, seed: int, render_mode: str | None, sim_padding: Any) -> gym.Env:
+def _evogym_env(
+    task: str, body: Body, *, seed: int, render_mode: str | None, sim_padding: Any, goals_for_seed: Any
+) -> gym.Env:
     from morphcomp.tasks import make_env
 
-    return make_env(task, body, seed=seed, render_mode=render_mode)
+    return make_env(task, body, seed=seed, render_mode=render_mode, goals_for_seed=goals_for_seed)
 
 
 def _load_sb3_run_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
@@ -204,7 +211,21 @@ def _fast_padding(task: str, grids: list[np.ndarray]) -> dict[str, int]:
     return {name: int(size) for name, size in grids_padding(task, grids)._asdict().items()}
 
 
-def _fast_env(task: str, body: Body, *, seed: int, render_mode: str | None, sim_padding: Any) -> gym.Env:
+def _fast_goal_sequence(task: str, seed: int) -> list[int]:
+    """The goals a fast evaluation episode reset with ``seed`` plays (``FastEnv.reset(seed=seed)``'s)."""
+    import jax
+    import numpy as np
+
+    from morphcomp.sim.env import draw_goals
+    from morphcomp.sim.gym import next_reset_key
+
+    goals, count = draw_goals(next_reset_key(jax.random.key(seed))[1])
+    return [int(goal) for goal in np.asarray(goals)[: int(count)]]
+
+
+def _fast_env(
+    task: str, body: Body, *, seed: int, render_mode: str | None, sim_padding: Any, goals_for_seed: Any
+) -> gym.Env:
     import gymnasium as gym
 
     import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
@@ -213,6 +234,10 @@ def _fast_env(task: str, body: Body, *, seed: int, render_mode: str | None, sim_
 
     if render_mode is not None:
         raise MorphcompError("the fast simulator cannot render: render in EvoGym (simulator evogym)")
+    if goals_for_seed is not None:
+        raise MorphcompError(
+            "the fast simulator cannot replay another simulator's goals: it plays its own for each seed"
+        )
     if task not in FAST_TASKS:
         raise MorphcompError(
             f"the fast simulator has no task {task!r} (it has {', '.join(FAST_TASKS)}): use simulator evogym"
@@ -260,6 +285,7 @@ BACKENDS: dict[str, TrainingBackend] = {
             padding=_no_padding,
             make_env=_evogym_env,
             load_policy=_load_sb3_run_policy,
+            goal_sequence=None,  # EvoGym draws them inside the env, from Python's random
         ),
         TrainingBackend(
             name=fast_training.BACKEND,
@@ -271,6 +297,7 @@ BACKENDS: dict[str, TrainingBackend] = {
             padding=_fast_padding,
             make_env=_fast_env,
             load_policy=_load_portable_run_policy,
+            goal_sequence=_fast_goal_sequence,
         ),
     )
 }

@@ -16,16 +16,20 @@ backend's simulator; in another than its own it is a transfer check.
 
 On BidirectionalWalker-v0 the two simulators draw the goal sequence from different generators
 (Python's ``random`` in EvoGym, a JAX key in :mod:`morphcomp.sim`), so the same reset seed gives
-different goals there.
+different goals there. A fast run evaluated in EvoGym therefore replays the fast simulator's goals
+for each seed (the backend's ``goal_sequence``): the transfer check plays the episodes the run's
+fitness was measured on, in the other simulator. The fast simulator cannot replay EvoGym's goals
+yet, so an EvoGym run evaluated there plays the fast simulator's own.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
@@ -34,6 +38,9 @@ from morphcomp.control.backends import BACKENDS, TrainingBackend, get_backend
 from morphcomp.control.episodes import NonFiniteObservation, evaluate_policy, wrap_env
 from morphcomp.control.run_folder import RUN_JSON, load_run, run_backend
 from morphcomp.errors import MorphcompError
+
+if TYPE_CHECKING:
+    from morphcomp.tasks import GoalsForSeed
 
 POLICY_KINDS = ("best", "final")
 """A run's saved policies: at its best evaluation, and at the end of training."""
@@ -49,6 +56,7 @@ def build_env(
     simulator: str = "evogym",
     sim_padding: dict[str, int] | None = None,
     around_simulator: Callable[[gym.Env], gym.Env] | None = None,
+    goals_for_seed: GoalsForSeed | None = None,
 ) -> gym.Env:
     """The environment a policy of this run acts in: the task, optionally with actions in [-1, 1].
 
@@ -65,9 +73,11 @@ def build_env(
         around_simulator: wraps the simulator's own environment before :func:`wrap_env` does, so
             that it sees actions in the simulator's box and observations as the simulator makes
             them (:mod:`morphcomp.control.outcomes` records and perturbs episodes there).
+        goals_for_seed: another simulator's goals for each reset seed, to replay (EvoGym only);
+            None plays the simulator's own.
     """
     inner = get_backend(simulator, what="simulator").make_env(
-        task, body, seed=seed, render_mode=render_mode, sim_padding=sim_padding
+        task, body, seed=seed, render_mode=render_mode, sim_padding=sim_padding, goals_for_seed=goals_for_seed
     )
     if around_simulator is not None:
         inner = around_simulator(inner)
@@ -89,6 +99,10 @@ def run_env(
         simulator: ``evogym`` or ``fast``, whichever backend the run was trained on.
         around_simulator: see :func:`build_env`.
     """
+    own = simulator == run_backend(run)
+    # In another simulator, the goals the run was evaluated on where its own simulator can say them.
+    trained = BACKENDS.get(run_backend(run))
+    replay = None if own or trained is None else trained.goal_sequence
     env = build_env(
         run["task"],
         Body.from_json(run["body"]),
@@ -97,8 +111,9 @@ def run_env(
         render_mode=render_mode,
         simulator=simulator,
         # The padding the run was evaluated with in training, where it trained; else the body's own.
-        sim_padding=run.get("sim_padding") if simulator == run_backend(run) else None,
+        sim_padding=run.get("sim_padding") if own else None,
         around_simulator=around_simulator,
+        goals_for_seed=None if replay is None else functools.partial(replay, run["task"]),
     )
     obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
     if obs_shape != (run["obs_dim"],) or act_shape != (run["act_dim"],):
