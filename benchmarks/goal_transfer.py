@@ -20,46 +20,25 @@ import argparse
 import sqlite3
 from pathlib import Path
 
-import gymnasium as gym
-import jax
-import numpy as np
 import pandas as pd
-from evogym.envs.multi_goal import WalkToX
 
 from morphcomp.body import Body
+from morphcomp.control.backends import BACKENDS
+from morphcomp.control.episodes import run_episode, wrap_env
 from morphcomp.control.portable import PortablePolicy
 from morphcomp.control.run_folder import load_run
-from morphcomp.sim.env import draw_goals
-from morphcomp.sim.gym import next_reset_key
 from morphcomp.tasks import make_env
 
 TASK = "BidirectionalWalker-v0"
 
 
-def fast_goals(seed: int) -> list[int]:
-    """The goal sequence (voxel columns) the fast simulator's evaluation draws for reset ``seed``."""
-    goals, count = draw_goals(next_reset_key(jax.random.key(seed))[1])
-    return [int(g) for g in np.asarray(goals)[: int(count)]]
-
-
 def evogym_return(policy: PortablePolicy, body: Body, seed: int, goals: list[int] | None) -> float:
-    """The deterministic episode's return in EvoGym reset with ``seed``; ``goals`` replaces the
-    sequence EvoGym draws at reset (None keeps EvoGym's)."""
-    inner = make_env(TASK, body, seed=seed)
-    base = inner.unwrapped
-    if goals is not None:
-        base.set_random_goals = lambda *_: base.init_reward_goals([WalkToX(g) for g in goals])
-    env = gym.wrappers.RescaleAction(inner, -1.0, 1.0)
+    """The deterministic episode's return in EvoGym reset with ``seed``, playing ``goals`` (None:
+    EvoGym's own draw for the seed)."""
+    replay = None if goals is None else lambda _seed: goals
+    env = wrap_env(make_env(TASK, body, seed=seed, goals_for_seed=replay), rescale_actions=True)
     try:
-        obs, _ = env.reset(seed=seed)
-        if goals is not None:
-            assert [g.x_goal for g in base.goals] == goals
-        total = 0.0
-        while True:
-            obs, reward, terminated, truncated, _ = env.step(np.clip(policy.mean_action(obs), -1.0, 1.0))
-            total += float(reward)
-            if terminated or truncated:
-                return total
+        return run_episode(policy, env, seed=seed).total_return
     finally:
         env.close()
 
@@ -76,6 +55,7 @@ def main() -> None:
                 "WHERE outcome_group = 'transfer' AND status = 'done'"
             ).fetchall()
         )
+    fast_goal_sequence = BACKENDS["fast"].goal_sequence
     rows = []
     for run_dir in sorted((args.study / "runs").glob(f"*-{TASK}-*")):
         run = load_run(run_dir)
@@ -88,7 +68,7 @@ def main() -> None:
                 "run_key": run_dir.name,
                 "fitness": run["fitness"],
                 "evogym_own_goals": evogym_return(policy, body, seed, None),
-                "evogym_fast_goals": evogym_return(policy, body, seed, fast_goals(seed)),
+                "evogym_fast_goals": evogym_return(policy, body, seed, fast_goal_sequence(TASK, seed)),
                 "stored_transfer": stored.get(run_dir.name, float("nan")),
             }
         )
