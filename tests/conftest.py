@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 
@@ -41,3 +43,46 @@ def valid_grids(draw: st.DrawFn, max_side: int = 6, shape: tuple[int, int] | Non
     r, c = cells[rng.integers(len(cells))]
     grid[r, c] = draw(st.sampled_from([3, 4]))
     return grid
+
+
+TINY_STUDY_SPEC = """
+name = "tiny"
+tasks = ["Walker-v0"]
+controllers = [[8]]
+preset = "sane"
+timesteps = 256
+seeds = [0]
+
+[bodies]
+source = "folder"
+path = "bodies"
+
+[overrides]
+eval_interval = 256
+
+[executor]
+workers = 1
+"""
+
+
+@pytest.fixture(scope="session")
+def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A one-run study on real EvoGym (Walker-v0, 8 hidden units, 256 steps), made by the CLI; copy
+    it before changing it."""
+    from morphcomp.body import Body
+    from tests.cli_helpers import morphcomp
+
+    root = tmp_path_factory.mktemp("tiny-study")
+    (root / "bodies").mkdir()
+    Body.from_text("333/303").save(root / "bodies" / "a.json")
+    (root / "spec.toml").write_text(TINY_STUDY_SPEC)
+    result = morphcomp("study", "run", str(root / "spec.toml"), "--out", str(root / "study"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    return root / "study"
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_study: Path) -> Path:
+    """The one run folder of :func:`tiny_study`."""
+    (run,) = (tiny_study / "runs").iterdir()
+    return run

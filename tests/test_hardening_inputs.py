@@ -72,14 +72,15 @@ def test_row_7_8_18_validate_reads_long_text_and_refuses_bad_files_one_line_each
     (tmp_path / "empty.npz").write_bytes(b"")
     (tmp_path / "huge.json").write_text(json.dumps([[3, 3e300]]))
     bad = {
-        "5" * 5000: "invalid material codes [5]",  # a long text, not a file name (ENAMETOOLONG)
+        "5" * 60: "invalid material codes [5]",
+        "3" * 5000: "over the limit of 64 voxels",  # a long text, not a file name (ENAMETOOLONG)
         "x" * 5000: "cannot open body file (File name too long)",
         str(tmp_path / "deep.json"): "nested too deeply",
         str(tmp_path / "empty.npz"): "not a readable .npz file",
         "": "body is empty",
         str(tmp_path / "huge.json"): "invalid material codes [3e+300]",
     }
-    result = morphcomp("validate", "3" * 5000, *bad)
+    result = morphcomp("validate", "3" * 64, *bad)
     assert result.returncode == 2
     assert result.stdout.startswith("ok  333") and len(result.stdout.splitlines()) == 1
     assert "Traceback" not in result.stderr
@@ -91,10 +92,9 @@ def test_row_7_8_18_validate_reads_long_text_and_refuses_bad_files_one_line_each
 
 
 def test_row_7_metrics_of_a_long_body_text_is_one_line() -> None:
-    assert_one_line_error(
-        morphcomp("metrics", "3" * 2500 + "0" + "3" * 2500), "body is disconnected: 2 components"
-    )
-    assert Body.parse("3" * 5000).shape == (1, 5000)
+    assert_one_line_error(morphcomp("metrics", "3" * 30 + "0" + "3" * 30), "body is disconnected: 2 components")
+    assert_one_line_error(morphcomp("metrics", "3" * 2500 + "0" + "3" * 2500), "a 1x5001 body's longest side")
+    assert Body.parse("3" * 64).shape == (1, 64)
     with pytest.raises(MorphcompError, match="File name too long"):
         Body.parse("33/" * 2000 + ".json")
 
@@ -107,10 +107,10 @@ def test_row_8_npz_files_that_are_no_archives_are_one_line(tmp_path) -> None:
     np.savez(tmp_path / "objects.npz", structure=np.array([[3, None]], dtype=object))
     np.savez(tmp_path / "dates.npz", structure=np.array([[1, 2]], dtype="m8[s]"))
     for name, needle in {
-        "empty.npz": "No data left in file",
+        "empty.npz": "File is not a zip file",
         "notzip.npz": "File is not a zip file",
         "single.npz": "not an .npz archive",
-        "objects.npz": "Object arrays cannot be loaded",
+        "objects.npz": "an object array, which could run code when read; it is not loaded",
         "dates.npz": "codes must be numbers",
     }.items():
         with pytest.raises(MorphcompError) as err:

@@ -12,8 +12,6 @@ import hashlib
 import json
 import os
 import reprlib
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,8 +19,9 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from morphcomp import limits
 from morphcomp.errors import MorphcompError, first_line
-from morphcomp.fileio import atomic_write_text
+from morphcomp.fileio import UnreadableArchive, atomic_write_text, read_plain_npz
 
 EMPTY, RIGID, SOFT, H_ACT, V_ACT = 0, 1, 2, 3, 4
 MATERIALS = (RIGID, SOFT, H_ACT, V_ACT)
@@ -38,19 +37,8 @@ _SHOWN_CHARS = 60
 _SHOWN_PATH_CHARS = 240
 _REPR = reprlib.Repr()
 _REPR.maxstring = _REPR.maxother = _SHOWN_CHARS
-# What reading a corrupt or hostile .npz can raise: numpy's header parser (ValueError, EOFError),
-# zipfile (BadZipFile; NotImplementedError for an unknown compression method; RuntimeError for an
-# encrypted member), zlib, and a header that claims an array too large to allocate.
-_NPZ_ERRORS = (
-    OSError,
-    ValueError,
-    EOFError,
-    zipfile.BadZipFile,
-    zlib.error,
-    NotImplementedError,
-    RuntimeError,
-    MemoryError,
-)
+# The arrays of an .npz body file that hold its grid: EvoGym saves "structure", np.savez "arr_0".
+_NPZ_KEYS = ("structure", "arr_0")
 
 
 class InvalidBodyError(MorphcompError, ValueError):
@@ -124,6 +112,9 @@ def _as_grid(data: Any) -> np.ndarray:
         raise InvalidBodyError(f"body must be a 2-D grid, got an array of shape {array.shape}")
     if array.size == 0:
         raise InvalidBodyError(f"body is empty: grid of shape {array.shape}")
+    limits.BODY_SIDE.check(
+        max(array.shape), f"a {array.shape[0]}x{array.shape[1]} body's longest side", error=InvalidBodyError
+    )
     # Integers and reals only: not complex, and not timedelta64, which numpy counts as an integer.
     if array.dtype.kind not in "iuf":
         raise InvalidBodyError(f"body codes must be numbers, got dtype {array.dtype}")
@@ -162,23 +153,20 @@ def _read_json(path: Path) -> Any:
 
 
 def _read_npz(path: Path) -> np.ndarray:
-    """The structure array of an ``.npz`` body file (key ``structure`` or ``arr_0``), or InvalidBodyError."""
+    """The structure array of an ``.npz`` body file (key ``structure`` or ``arr_0``), or InvalidBodyError.
+
+    Only that array is read, and only if its header declares at most a body's largest size, so a
+    small file that claims a huge array is refused before anything is allocated.
+    """
+    side = limits.BODY_SIDE.value
     try:
-        loaded = np.load(path)  # allow_pickle stays False: a body file must not run code
-    except _NPZ_ERRORS as err:
-        raise InvalidBodyError(f"not a readable .npz file ({first_line(err)})") from None
-    if not isinstance(loaded, np.lib.npyio.NpzFile):
-        raise InvalidBodyError("holds one .npy array, not an .npz archive: save the body with np.savez")
-    with loaded as archive:
-        key = next((key for key in ("structure", "arr_0") if key in archive.files), None)
-        if key is None:
-            raise InvalidBodyError(
-                f".npz has no 'structure' or 'arr_0' array (found {_shown(sorted(archive.files))})"
-            )
-        try:
-            return archive[key]
-        except _NPZ_ERRORS as err:
-            raise InvalidBodyError(f"not a readable .npz file ({first_line(err)})") from None
+        arrays = read_plain_npz(path, keys=_NPZ_KEYS, max_elements=side * side)
+    except UnreadableArchive as err:
+        raise InvalidBodyError(f"not a readable .npz file ({err})") from None
+    key = next((key for key in _NPZ_KEYS if key in arrays), None)
+    if key is None:
+        raise InvalidBodyError(".npz has no 'structure' or 'arr_0' array: save the body with np.savez")
+    return arrays[key]
 
 
 @dataclass(frozen=True, eq=False)

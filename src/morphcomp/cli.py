@@ -13,12 +13,23 @@ import importlib
 import os
 import pkgutil
 import sys
+from typing import NoReturn
 
 import morphcomp.commands
 from morphcomp import __version__
+from morphcomp.children import protect_command_process
 from morphcomp.errors import MorphcompError
 
 _OUT_OF_SPACE = (errno.ENOSPC, errno.EDQUOT)
+_UNWRITABLE = (
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.ENOTDIR,
+    errno.EISDIR,
+    errno.ENOENT,
+    errno.ENAMETOOLONG,
+)
 
 
 def command_modules() -> list[str]:
@@ -30,8 +41,17 @@ def command_modules() -> list[str]:
     )
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """Reports a bad argument in one line, as every other error is, pointing at ``--help``
+    instead of printing the usage first."""
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(message.split())
+        self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="morphcomp",
         description="Morphological vs. control complexity of EvoGym soft robots.",
     )
@@ -43,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    protect_command_process()
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args) or 0)
@@ -52,14 +73,23 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         # A full disk or quota is the user's to fix, not a bug: every writer rolls back what it had
         # half-written (temporary files and folders), so running the command again resumes.
-        if err.errno not in _OUT_OF_SPACE:
-            raise
-        where = f" writing {err.filename}" if err.filename else ""
-        print(
-            f"morphcomp {args.command}: error: {err.strerror}{where}: free space and run the command again",
-            file=sys.stderr,
-        )
-        return 2
+        if err.errno in _OUT_OF_SPACE:
+            where = f" writing {err.filename}" if err.filename else ""
+            print(
+                f"morphcomp {args.command}: error: {err.strerror}{where}: free space and run the command again",
+                file=sys.stderr,
+            )
+            return 2
+        # So is a path that cannot be written: a read-only or virtual file system, a folder under a
+        # file, no permission.
+        if err.errno in _UNWRITABLE and err.filename:
+            print(
+                f"morphcomp {args.command}: error: {err.filename}: {err.strerror}: check the path "
+                "(an --out must be somewhere you can write)",
+                file=sys.stderr,
+            )
+            return 2
+        raise
     except KeyboardInterrupt:
         print(f"morphcomp {args.command}: interrupted", file=sys.stderr)
         return 130

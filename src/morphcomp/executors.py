@@ -15,8 +15,11 @@ from __future__ import annotations
 
 import multiprocessing
 import multiprocessing.connection
+import multiprocessing.forkserver
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -26,7 +29,9 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from typing import Any
 
-from morphcomp.errors import MorphcompError
+from morphcomp.children import python_command, safe_path_environment, working_folder
+from morphcomp.errors import MorphcompError, first_line
+from morphcomp.fileio import process_alive
 from morphcomp.workers import PRELOAD_MODULES, BatchOutcome, BatchTask, Worker, execute
 
 
@@ -98,6 +103,10 @@ class LocalExecutor:
         """Runs every task; calls ``on_start`` before and ``on_outcome`` after each, in the driver."""
         queue = list(tasks)
         queue.reverse()
+        if queue:
+            # The forkserver is a `python -c` child, and every batch's process is forked from it.
+            with safe_path_environment():
+                multiprocessing.forkserver.ensure_running()
         # Per process: the task, the process, its result pipe and the driver's end of its lifeline.
         active: dict[Any, tuple[BatchTask, Any, multiprocessing.connection.Connection, Any]] = {}
         try:
@@ -190,11 +199,13 @@ class RayExecutor:
         if ray.is_initialized():
             yield ray
         elif self.address:
+            check_ray_address(self.address)
             try:
-                ray.init(address=self.address, **_RAY_INIT)
-            except ConnectionError as err:
+                with _neutral_start(), safe_path_environment():
+                    ray.init(address=self.address, **_RAY_INIT)
+            except (ConnectionError, RuntimeError, ValueError) as err:
                 raise MorphcompError(
-                    f"cannot connect to the Ray cluster at {self.address!r}: {err}"
+                    f"cannot connect to the Ray cluster at {self.address!r}: {first_line(err)}"
                 ) from None
             try:
                 yield ray
@@ -246,6 +257,31 @@ class RayExecutor:
                     ray.cancel(ref, force=True)
 
 
+# How long a cluster's address may take to accept a connection before it is called unreachable.
+_CONNECT_TIMEOUT_S = 10.0
+
+
+def check_ray_address(address: str) -> None:
+    """Raises MorphcompError, within :data:`_CONNECT_TIMEOUT_S`, unless ``address`` is ``auto`` or a
+    ``[ray://]host:port`` that accepts a TCP connection: given an unreachable one, ``ray.init``
+    waits minutes, and given a malformed one it raises deep inside Ray."""
+    if address == "auto":
+        return
+    where = address.removeprefix("ray://")
+    host, _, port_text = where.rpartition(":")
+    host = host.strip("[]")
+    fix = "give host:port (e.g. 127.0.0.1:6379), ray://host:10001 or auto"
+    if not host or not port_text.isdigit() or not 0 < int(port_text) < 65536 or "://" in where:
+        raise MorphcompError(f"the Ray address {address[:80]!r} is not host:port: {fix}")
+    try:
+        with socket.create_connection((host, int(port_text)), timeout=_CONNECT_TIMEOUT_S):
+            pass
+    except (OSError, UnicodeError) as err:
+        raise MorphcompError(
+            f"cannot reach the Ray cluster at {address[:80]!r} ({first_line(err)}): start it, or {fix}"
+        ) from None
+
+
 _RAY_INIT = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
 # The watchdog process's program; its arguments are the instance's temp dir and the driver's PID.
 _WATCHDOG = (
@@ -282,7 +318,7 @@ def _local_ray(ray: Any, *, num_cpus: int) -> Iterator[None]:
     # there too), with a short name: Ray's Unix socket paths inside must stay under 108 bytes.
     temp_dir = tempfile.mkdtemp(prefix="morphcomp-ray-", dir=os.environ.get("RAY_TMPDIR"))
     watchdog = subprocess.Popen(
-        [sys.executable, "-c", _WATCHDOG, temp_dir, str(os.getpid())],
+        python_command("-c", _WATCHDOG, temp_dir, str(os.getpid())),
         stdin=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
         start_new_session=True,  # a Ctrl-C or hang-up of the driver's terminal must not stop it first
@@ -291,7 +327,10 @@ def _local_ray(ray: Any, *, num_cpus: int) -> Iterator[None]:
         cluster_default = ray_constants.ENABLE_RAY_CLUSTER
         ray_constants.ENABLE_RAY_CLUSTER = False
         try:
-            ray.init(num_cpus=num_cpus, _node_ip_address="127.0.0.1", _temp_dir=temp_dir, **_RAY_INIT)
+            # Ray adds the driver's working folder to its workers' import path; here it is the
+            # instance's own temp dir, which holds no code.
+            with working_folder(temp_dir), safe_path_environment():
+                ray.init(num_cpus=num_cpus, _node_ip_address="127.0.0.1", _temp_dir=temp_dir, **_RAY_INIT)
         finally:
             ray_constants.ENABLE_RAY_CLUSTER = cluster_default
         try:
@@ -300,6 +339,15 @@ def _local_ray(ray: Any, *, num_cpus: int) -> Iterator[None]:
             ray.shutdown()
     finally:
         watchdog.communicate()  # closes its stdin, which it waits for; it ends any straggler and exits
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+@contextmanager
+def _neutral_start() -> Iterator[None]:
+    """Runs the block in an empty temporary folder, removed after it: Ray adds the driver's working
+    folder to its workers' import path."""
+    with tempfile.TemporaryDirectory(prefix="morphcomp-ray-start-") as folder, working_folder(folder):
+        yield
 
 
 def _watch_ray_instance(temp_dir: str, driver: int) -> None:
@@ -322,6 +370,9 @@ def _watch_ray_instance(temp_dir: str, driver: int) -> None:
         signalled |= pids
         time.sleep(0.1)
     _signal(_ray_instance_processes(temp_dir, spare), signal.SIGKILL)
+    # A killed driver cannot remove its instance's temp dir (logs, sockets, spilled objects).
+    if not process_alive(driver):
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 def _ray_instance_processes(temp_dir: str, spare: set[int]) -> set[int]:

@@ -5,42 +5,156 @@ from __future__ import annotations
 import ctypes
 import errno
 import glob
+import math
 import os
 import shutil
 import sys
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
+
+from morphcomp import limits
+from morphcomp.errors import MorphcompError, first_line
 
 # Read once: os.umask can only be read by setting it, which is not safe while threads write files.
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
 
+class LinkRefused(MorphcompError):
+    """A symbolic link where morphcomp reads or writes a study's or a run's file: a study folder
+    someone sent could otherwise make a report embed, or a command overwrite, any file of yours."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(
+            f"{path} is a symbolic link; morphcomp follows no link inside a study or run folder: "
+            "replace it with the file or folder itself"
+        )
+
+
+def refuse_links(folder: Path) -> None:
+    """Raises :class:`LinkRefused` naming the first symbolic link under ``folder``, or ``folder`` itself."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        raise LinkRefused(folder)
+    for parent, folders, files in os.walk(folder):
+        for name in sorted(folders + files):
+            if os.path.islink(os.path.join(parent, name)):
+                raise LinkRefused(Path(parent) / name)
+
+
+def read_inside(root: Path, relative: str) -> bytes:
+    """The bytes of the file ``root/relative``, opened without following a link in ``relative``.
+
+    Each folder of ``relative`` and the file are opened with ``O_NOFOLLOW`` relative to the one
+    before, so no link, however placed or however swapped in meanwhile, leads the read outside
+    ``root``.
+
+    Raises:
+        LinkRefused: a part of ``relative`` is a symbolic link.
+        FileNotFoundError: there is no such file.
+    """
+    parts = Path(relative).parts
+    if not parts or Path(relative).is_absolute() or ".." in parts:
+        raise MorphcompError(f"{relative!r} is not a path inside {root}")
+    opened = [os.open(root, os.O_RDONLY | os.O_DIRECTORY)]
+    try:
+        for depth, part in enumerate(parts):
+            last = depth == len(parts) - 1
+            flags = os.O_RDONLY | os.O_NOFOLLOW | (0 if last else os.O_DIRECTORY)
+            try:
+                opened.append(os.open(part, flags, dir_fd=opened[-1]))
+            except OSError as err:
+                if err.errno in (errno.ELOOP, errno.ENOTDIR) and os.path.islink(
+                    Path(root, *parts[: depth + 1])
+                ):
+                    raise LinkRefused(Path(root, *parts[: depth + 1])) from None
+                raise
+        with os.fdopen(os.dup(opened[-1]), "rb") as handle:
+            return handle.read()
+    finally:
+        for fd in opened:
+            os.close(fd)
+
+
 class UnreadableArchive(ValueError):
     """A file that is not a readable ``.npz`` archive of plain arrays."""
 
 
-def read_plain_npz(path: Path) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` file, read without unpickling anything (``allow_pickle=False``).
+def read_plain_npz(
+    path: Path, *, keys: Sequence[str] | None = None, max_elements: int | None = None
+) -> dict[str, np.ndarray]:
+    """Arrays of an ``.npz`` file, read without unpickling anything and with every size bounded.
+
+    Each array's header is read before its data: an object array is refused unread, and so is one
+    with more elements than :data:`morphcomp.limits.ARRAY_ELEMENTS` (or ``max_elements``) or more
+    data than its zip entry can hold; the entries' uncompressed sizes together must stay within
+    :data:`morphcomp.limits.FILE_BYTES`. So a small hostile file cannot make this allocate much.
+
+    Args:
+        path: the file.
+        keys: the arrays to read (those of them present); default all.
+        max_elements: a tighter bound on each array's elements.
 
     Raises:
         UnreadableArchive: the file cannot be read, is not an ``.npz`` archive (a bare ``.npy``, a
-            truncated or garbage zip), or holds an object array; the message says which.
+            truncated or garbage zip), holds an object array, or an array or the whole is over its
+            limit; the message, one line, says which.
     """
+    element_bound = min(limits.ARRAY_ELEMENTS.value, max_elements or limits.ARRAY_ELEMENTS.value)
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError("a single array, not an .npz archive")
-        with data:
-            return {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
-        raise UnreadableArchive(str(err)) from None
+        with open(path, "rb") as handle:
+            if handle.read(len(np.lib.format.MAGIC_PREFIX)) == np.lib.format.MAGIC_PREFIX:
+                raise ValueError("a single array, not an .npz archive")
+        with zipfile.ZipFile(path) as archive:
+            entries = archive.infolist()
+            total = sum(entry.file_size for entry in entries)
+            if total > limits.FILE_BYTES.value:
+                raise ValueError(
+                    f"{total:,} bytes uncompressed, over the limit of {limits.FILE_BYTES.value:,} "
+                    f"(raise it with {limits.FILE_BYTES.variable}=N)"
+                )
+            arrays = {}
+            for entry in entries:
+                name = entry.filename.removesuffix(".npy")
+                if keys is not None and name not in keys:
+                    continue
+                with archive.open(entry) as member:
+                    _check_npy_header(member, entry.file_size, element_bound)
+                with archive.open(entry) as member:
+                    arrays[name] = np.lib.format.read_array(member, allow_pickle=False)
+            return arrays
+    except (OSError, ValueError, EOFError, KeyError, NotImplementedError, RuntimeError, MemoryError,
+            OverflowError, zipfile.BadZipFile, zlib.error) as err:  # fmt: skip
+        raise UnreadableArchive(first_line(err)) from None
+
+
+def _check_npy_header(member: BinaryIO, entry_bytes: int, element_bound: int) -> None:
+    """Raises ValueError if the ``.npy`` member's header declares an object array, more than
+    ``element_bound`` elements, or more data than the entry's ``entry_bytes``."""
+    version = np.lib.format.read_magic(member)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+    elif version == (2, 0):
+        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+    else:
+        raise ValueError(f"an .npy entry of format version {version}, which morphcomp does not read")
+    if dtype.hasobject:
+        raise ValueError("an object array, which could run code when read; it is not loaded")
+    elements = math.prod(shape)
+    if elements > element_bound:
+        raise ValueError(
+            f"an array of {elements:.3g} elements, over the limit of {element_bound:,} "
+            "(raise it with MORPHCOMP_LIMIT_ARRAY_ELEMENTS=N)"
+        )
+    if elements * dtype.itemsize > entry_bytes:
+        raise ValueError(f"an array header declaring {elements:.3g} elements, more than its entry holds")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -156,7 +270,7 @@ def make_staging_dir(target: Path, tag: str) -> Path:
     prefix = f".{target.name}.{tag}-"
     for stale in target.parent.glob(glob.escape(prefix) + "*"):
         pid_text = stale.name[len(prefix) :].split("-", 1)[0]
-        if pid_text.isdigit() and not _process_alive(int(pid_text)) and stale.is_dir():
+        if pid_text.isdigit() and not process_alive(int(pid_text)) and stale.is_dir():
             shutil.rmtree(stale, ignore_errors=True)
     staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{prefix}{os.getpid()}-"))
     # mkdtemp makes the folder private; what it becomes (a run, a report) is shared like any other.
@@ -184,7 +298,8 @@ def staged_folder(target: Path, tag: str) -> Iterator[Path]:
         raise
 
 
-def _process_alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process of that PID exists (under any user)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -16,6 +16,7 @@ import itertools
 import json
 import math
 import os
+import reprlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import ndimage
 
-from morphcomp import __version__
+from morphcomp import __version__, limits
 from morphcomp.body import ACTUATORS, Body
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import atomic_write_text, staged_folder
@@ -67,12 +68,21 @@ def _config_error(name: str, message: str) -> MorphcompError:
     return MorphcompError(f"map-elites {shown}: {message}")
 
 
-def _positive_int(name: str, value: Any, minimum: int = 1) -> int:
+def _positive_int(name: str, value: Any, minimum: int = 1, limit: limits.Limit | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise _config_error(name, f"expected an integer >= {minimum}, got {value!r}")
+        raise _config_error(name, f"expected an integer >= {minimum}, got {_shown(value)}")
     if value < minimum:
         raise _config_error(name, f"must be >= {minimum}, got {value}")
+    if limit is not None:
+        try:
+            limit.check(value, name)
+        except MorphcompError as err:
+            raise _config_error(name, str(err)) from None
     return int(value)
+
+
+def _shown(value: Any) -> str:
+    return reprlib.repr(value)
 
 
 def parse_grid(value: Any) -> tuple[int, int]:
@@ -81,11 +91,11 @@ def parse_grid(value: Any) -> tuple[int, int]:
     if isinstance(value, str):
         parts = value.lower().replace("×", "x").split("x")
         if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
-            raise _config_error("grid", f"cannot read {value!r}: {fix}")
+            raise _config_error("grid", f"cannot read {_shown(value)}: {fix}")
         value = tuple(int(part) for part in parts)
     if not isinstance(value, list | tuple) or len(value) != 2:
-        raise _config_error("grid", f"cannot read {value!r}: {fix}")
-    height, width = (_positive_int("grid", side) for side in value)
+        raise _config_error("grid", f"cannot read {_shown(value)}: {fix}")
+    height, width = (_positive_int("grid", side, limit=limits.BODY_SIDE) for side in value)
     return height, width
 
 
@@ -154,7 +164,7 @@ class MapElitesConfig:
     def __post_init__(self) -> None:
         set_field = object.__setattr__
         set_field(self, "grid", parse_grid(self.grid))
-        set_field(self, "levels", _positive_int("levels", self.levels))
+        set_field(self, "levels", _positive_int("levels", self.levels, limit=limits.LEVELS))
         if self.bins not in BIN_MODES:
             raise _config_error("bins", f"unknown mode {self.bins!r}: choose one of {', '.join(BIN_MODES)}")
         if self.bins == "fixed":
@@ -165,15 +175,23 @@ class MapElitesConfig:
             raise _config_error(
                 "edges", f"edges are given but bins is {self.bins!r}: set bins to 'fixed' to use them"
             )
-        set_field(self, "population", _positive_int("population", self.population))
-        set_field(self, "generations", _positive_int("generations", self.generations, minimum=0))
+        set_field(self, "population", _positive_int("population", self.population, limit=limits.POPULATION))
+        set_field(
+            self,
+            "generations",
+            _positive_int("generations", self.generations, minimum=0, limit=limits.GENERATIONS),
+        )
         rate = self.mutation_rate
         if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate <= 1:
             raise _config_error("mutation_rate", f"must be a probability in (0, 1], got {rate!r}")
         set_field(self, "mutation_rate", float(rate))
-        set_field(self, "per_cell", _positive_int("per_cell", self.per_cell))
+        set_field(self, "per_cell", _positive_int("per_cell", self.per_cell, limit=limits.PER_CELL))
         minimum_reference = 0 if self.bins == "fixed" else 2
-        set_field(self, "reference", _positive_int("reference", self.reference, minimum=minimum_reference))
+        set_field(
+            self,
+            "reference",
+            _positive_int("reference", self.reference, minimum=minimum_reference, limit=limits.REFERENCE),
+        )
         set_field(self, "seed", _positive_int("seed", self.seed, minimum=0))
 
     @property

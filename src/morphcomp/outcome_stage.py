@@ -14,9 +14,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from morphcomp.errors import MorphcompError, first_line
 from morphcomp.store import StudyStore, pack_run_dir
 from morphcomp.study_spec import OutcomesSpec
-from morphcomp.workers import OutcomeResults, OutcomeRun, OutcomeTask
+from morphcomp.workers import GroupOutcome, OutcomeResults, OutcomeRun, OutcomeTask
 
 Schedule = Callable[..., None]
 """An executor's ``run(tasks, *, on_start, on_outcome)``."""
@@ -47,7 +48,7 @@ def run_outcome_stage(
         by_run: dict[str, list[str]] = {}
         for run_key, group in todo:
             by_run.setdefault(run_key, []).append(group)
-        tasks = _tasks(store, by_run, outcomes, batched=batched)
+        tasks, refused = _tasks(store, by_run, outcomes, batched=batched)
 
         def on_outcome(results: OutcomeResults) -> None:
             for result in results.groups:
@@ -61,20 +62,29 @@ def run_outcome_stage(
                 if result.error is not None:
                     write(f"{result.group} outcomes of run {result.run_key} failed: {result.error}")
 
+        on_outcome(refused)
         schedule(tasks, on_start=lambda _task: None, on_outcome=on_outcome)
 
 
 def _tasks(
     store: StudyStore, by_run: dict[str, list[str]], outcomes: OutcomesSpec, *, batched: bool
-) -> list[OutcomeTask]:
-    """The tasks of the runs ``by_run`` (run key: its groups still to do), in run order."""
+) -> tuple[list[OutcomeTask], OutcomeResults]:
+    """The tasks of the runs ``by_run`` (run key: its groups still to do), in run order, and the
+    failed groups of the runs whose folders cannot be sent (a key that is a path, a symbolic link
+    inside): their damage fails those runs' outcomes only, never their batch-mates'."""
     rows = {row.run_key: row for row in store.runs("done")}
     tasks: dict[tuple[str, ...], list[OutcomeRun]] = {}
+    refused = []
     for run_key, groups in by_run.items():
         key = (rows[run_key].task, rows[run_key].controller) if batched else (run_key,)
-        folder = pack_run_dir(store.runs_dir / run_key)
+        try:
+            folder = pack_run_dir(store.run_dir(run_key))
+        except (MorphcompError, OSError) as err:
+            refused += [GroupOutcome(run_key, group, None, first_line(err), None) for group in groups]
+            continue
         tasks.setdefault(key, []).append(OutcomeRun(run_key=run_key, groups=tuple(groups), artefacts=folder))
-    return [
+    work = [
         OutcomeTask(runs=tuple(runs), episodes=outcomes.episodes, seed=outcomes.seed)
         for runs in tasks.values()
     ]
+    return work, OutcomeResults(tuple(refused))

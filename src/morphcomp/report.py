@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import base64
 import glob
+import hashlib
 import html
 import importlib.metadata
 import json
@@ -24,7 +25,6 @@ import platform
 import re
 import shutil
 import subprocess
-import sys
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -56,9 +56,18 @@ from morphcomp.analysis import (
     pareto_front,
     robustness_ratio_columns,
 )
-from morphcomp.errors import MorphcompError
+from morphcomp.children import python_command
+from morphcomp.errors import MorphcompError, first_line
 from morphcomp.executors import describe_exit
-from morphcomp.fileio import atomic_write_text, staged_folder
+from morphcomp.fileio import (
+    LinkRefused,
+    atomic_write_bytes,
+    atomic_write_text,
+    read_inside,
+    refuse_links,
+    staged_folder,
+)
+from morphcomp.store import is_run_key
 
 MARKER = ".morphcomp-report"
 VERSION_PACKAGES = (
@@ -616,19 +625,24 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
 
 def _archive_section(page: _Page, study_dir: Path | None, out: _Outputs) -> None:
     page.heading(2, "MAP-Elites archive", "archive")
-    bodies = study_dir / "bodies" if study_dir is not None else None
     shown = False
     for name, caption in (("archive.png", "MAP-Elites archive"), ("gallery.png", "Body gallery")):
-        if bodies is not None and (bodies / name).is_file():
-            target = page.figures / f"map-elites-{name}"
-            shutil.copyfile(bodies / name, target)
-            out.files.append(target)
-            page.image(target, caption)
-            shown = True
+        if study_dir is None or not (study_dir / "bodies" / name).exists():
+            continue
+        try:
+            figure = read_inside(study_dir, f"bodies/{name}")
+        except (LinkRefused, OSError) as err:
+            out.notes.append(f"the archive figure left out: {first_line(err)}")
+            continue
+        target = page.figures / f"map-elites-{name}"
+        atomic_write_bytes(target, figure)
+        out.files.append(target)
+        page.image(target, caption)
+        shown = True
     if not shown:
         where = (
             "the study has no bodies/archive.png or gallery.png"
-            if bodies
+            if study_dir is not None
             else "the report was made from a CSV"
         )
         page.paragraph(f"No archive figures: {where}.")
@@ -645,14 +659,22 @@ def _render_gif(study_dir: Path | None, run_key: str | None, out_path: Path) -> 
         return "no GIF: the report was made from a CSV dataset, without the study's runs", ""
     if run_key is None:
         return "no GIF: the dataset has no run_key column", ""
+    if not is_run_key(run_key):
+        return f"no GIF: the run key {run_key[:80]!r} is not a run key", ""
     run_dir = study_dir / "runs" / run_key
     if not run_dir.is_dir():
         return f"no GIF: the run folder {run_dir} is missing", ""
+    try:
+        if run_dir.parent.is_symlink():
+            raise LinkRefused(run_dir.parent)
+        refuse_links(run_dir)
+    except LinkRefused as err:
+        return f"no GIF: {err}", ""
     # The renderer runs in its own process: a crash in native code (OpenGL, X) then costs one GIF,
     # not the whole report.
     try:
         child = subprocess.run(
-            [sys.executable, "-c", _GIF_CHILD, str(run_dir), str(out_path)],
+            python_command("-c", _GIF_CHILD, str(run_dir), str(out_path)),
             capture_output=True,
             text=True,
             timeout=_GIF_TIMEOUT_S,
@@ -730,11 +752,19 @@ def _cell(value: Any) -> str:
 def _slug(task: str) -> str:
     """A file-name-safe form of ``task``, distinct for distinct names (``a.b`` and ``a_b`` get different
     files): ASCII letters, digits and ``-`` are kept, every other UTF-8 byte becomes ``_`` and two hex
-    digits, so ``Walker-v0`` stays ``Walker-v0``."""
-    return "".join(
+    digits, so ``Walker-v0`` stays ``Walker-v0``. A slug too long for a file name (255 bytes) is cut,
+    with a hash of the whole name to keep it distinct."""
+    slug = "".join(
         chr(byte) if chr(byte).isascii() and (chr(byte).isalnum() or chr(byte) == "-") else f"_{byte:02x}"
         for byte in task.encode()
     )
+    if len(slug) > _SLUG_CHARS:
+        slug = f"{slug[: _SLUG_CHARS - 17]}-{hashlib.sha256(task.encode()).hexdigest()[:16]}"
+    return slug
+
+
+# The longest slug: its figure names (a prefix, the slug, a suffix) stay far within 255 bytes.
+_SLUG_CHARS = 120
 
 
 def _caveats_section(page: _Page, analysis: Analysis) -> None:
@@ -834,6 +864,8 @@ def _recover_stranded(out_dir: Path) -> list[str]:
 
 
 def _prepare_out_dir(out_dir: Path) -> list[str]:
+    if out_dir.is_symlink():
+        raise LinkRefused(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     notes = _recover_stranded(out_dir)
     if out_dir.exists():

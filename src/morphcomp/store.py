@@ -27,6 +27,7 @@ import functools
 import json
 import math
 import os
+import re
 import shutil
 import sqlite3
 import tarfile
@@ -38,8 +39,8 @@ from io import BytesIO
 from pathlib import Path
 from typing import Any, TextIO, TypeVar
 
-from morphcomp.errors import MorphcompError
-from morphcomp.fileio import fsync_dir, fsync_tree, staged_folder
+from morphcomp.errors import MorphcompError, first_line
+from morphcomp.fileio import LinkRefused, fsync_dir, fsync_tree, refuse_links, staged_folder
 from morphcomp.metrics import METRIC_NAMES
 
 _T = TypeVar("_T")
@@ -160,6 +161,9 @@ class StudyStore:
         self.study_dir = Path(study_dir)
         self.db_path = self.study_dir / DB_NAME
         self._lock = None
+        for part in (self.db_path, self.runs_dir, self.study_dir / LOCK_NAME):
+            if part.is_symlink():
+                raise LinkRefused(part)
         if not create:
             if not self.db_path.exists():
                 raise MorphcompError(
@@ -301,6 +305,19 @@ class StudyStore:
     def runs_dir(self) -> Path:
         return self.study_dir / "runs"
 
+    def run_dir(self, run_key: str) -> Path:
+        """The folder of a run, ``runs/<run_key>``.
+
+        Raises:
+            MorphcompError: the key, read from the store, is not a run key but a path (``../x``).
+        """
+        if not is_run_key(run_key):
+            raise MorphcompError(
+                f"{self.db_path}: the run key {run_key!r:.80} is not a run key but a path; the store was "
+                "edited: restore it from a backup"
+            )
+        return self.runs_dir / run_key
+
     def close(self) -> None:
         if getattr(self, "_db", None) is not None:
             self._db.close()
@@ -433,7 +450,12 @@ class StudyStore:
             with self.transaction() as db:
                 db.execute("INSERT INTO meta (key, value) VALUES ('body_keys', ?)", (json.dumps(current),))
             return
-        before = set(json.loads(stored))
+        before = stored_json(self, stored, "the recorded body keys")
+        if not isinstance(before, list) or not all(isinstance(key, str) for key in before):
+            raise MorphcompError(
+                f"{self.db_path}: the recorded body keys are not a list; restore it from a backup"
+            )
+        before = set(before)
         if before != set(current):
             added, removed = len(set(current) - before), len(before - set(current))
             raise MorphcompError(
@@ -514,7 +536,7 @@ class StudyStore:
             )
 
     def _write_run_dir(self, run_key: str, artefacts: bytes) -> None:
-        final = self.runs_dir / run_key
+        final = self.run_dir(run_key)
         try:
             with staged_folder(final, _STAGING_TAG) as staging:
                 with tarfile.open(fileobj=BytesIO(artefacts), mode="r:") as tar:
@@ -627,8 +649,23 @@ def _lock_study(study_dir: Path) -> TextIO:
     return handle
 
 
+# A run's or batch's key as the planner makes them (body key, task, algo, controller, seed joined by
+# dashes); a key is a folder's name, so it must never be read as a path.
+_RUN_KEY = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+
+
+def is_run_key(key: object) -> bool:
+    """Whether ``key`` can be a run key: a plain folder name, never ``..``, a path or an absolute one."""
+    return isinstance(key, str) and _RUN_KEY.fullmatch(key) is not None and ".." not in key
+
+
 def pack_run_dir(run_dir: Path) -> bytes:
-    """The files of a run folder as an uncompressed tar (policies are already zip-compressed)."""
+    """The files of a run folder as an uncompressed tar (policies are already zip-compressed).
+
+    Raises:
+        LinkRefused: the folder holds a symbolic link, which the tar would carry to the worker.
+    """
+    refuse_links(run_dir)
     buffer = BytesIO()
     with tarfile.open(fileobj=buffer, mode="w:") as tar:
         for path in sorted(Path(run_dir).rglob("*")):
@@ -637,35 +674,66 @@ def pack_run_dir(run_dir: Path) -> bytes:
     return buffer.getvalue()
 
 
+def stored_json(store: StudyStore, text: str | None, what: str) -> Any:
+    """A JSON column or meta value of the store, parsed.
+
+    Raises:
+        MorphcompError: it is not JSON (or is nested absurdly deep); one line naming ``what``.
+    """
+    try:
+        return json.loads(text) if text is not None else None
+    except (ValueError, TypeError, RecursionError) as err:
+        reason = "nested too deeply" if isinstance(err, RecursionError) else first_line(err)
+        raise MorphcompError(
+            f"{store.db_path}: {what} is not valid JSON ({reason:.120}); the store was edited or is "
+            "damaged: restore it from a backup"
+        ) from None
+
+
 def dataset_records(store: StudyStore) -> list[dict[str, Any]]:
-    """The dataset of docs/architecture.md: one flat record per done run."""
+    """The dataset of docs/architecture.md: one flat record per done run.
+
+    Raises:
+        MorphcompError: a run's stored metrics or result are not what the store writes; one line.
+    """
     records = []
     for row in store.done_rows():
-        metrics = json.loads(row["metrics_json"])
-        cell = json.loads(row["cell_json"]) if row["cell_json"] else None
-        result = json.loads(row["result_json"])
-        record: dict[str, Any] = {
-            "run_key": row["run_key"],
-            "task": row["task"],
-            "algo": row["algo"],
-            "preset": result.get("preset"),
-            "controller": row["controller"],
-            "seed": row["seed"],
-            "timesteps": row["timesteps"],
-            "body_key": row["body_key"],
-            "body": row["body_text"],
-        }
-        for name in METRIC_NAMES:
-            record[name] = metrics[name]
-        for name in METRIC_NAMES:
-            record[f"{name}_norm"] = metrics["normalized"][name]
-        record["composite"] = metrics["composite"]
-        for i, name in enumerate(METRIC_NAMES):
-            record[f"{name}_level"] = None if cell is None else cell[i]
-        for name in ("obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return"):
-            record[name] = row[name]
-        records.append(record)
+        try:
+            records.append(_dataset_record(store, row))
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+            raise MorphcompError(
+                f"{store.db_path}: run {row['run_key']!r:.80}'s stored metrics or result lack what the "
+                f"dataset needs ({type(err).__name__}: {first_line(err):.80}); restore the store from a backup"
+            ) from None
     return records
+
+
+def _dataset_record(store: StudyStore, row: dict[str, Any]) -> dict[str, Any]:
+    where = f"run {row['run_key']!r:.80}'s"
+    metrics = stored_json(store, row["metrics_json"], f"{where} metrics_json")
+    cell = stored_json(store, row["cell_json"], f"{where} cell_json") if row["cell_json"] else None
+    result = stored_json(store, row["result_json"], f"{where} result_json")
+    record: dict[str, Any] = {
+        "run_key": row["run_key"],
+        "task": row["task"],
+        "algo": row["algo"],
+        "preset": result.get("preset"),
+        "controller": row["controller"],
+        "seed": row["seed"],
+        "timesteps": row["timesteps"],
+        "body_key": row["body_key"],
+        "body": row["body_text"],
+    }
+    for name in METRIC_NAMES:
+        record[name] = metrics[name]
+    for name in METRIC_NAMES:
+        record[f"{name}_norm"] = metrics["normalized"][name]
+    record["composite"] = metrics["composite"]
+    for i, name in enumerate(METRIC_NAMES):
+        record[f"{name}_level"] = None if cell is None else cell[i]
+    for name in ("obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return"):
+        record[name] = row[name]
+    return record
 
 
 def outcome_records(store: StudyStore) -> tuple[dict[str, dict[str, Any]], list[str]]:
@@ -682,7 +750,11 @@ def outcome_records(store: StudyStore) -> tuple[dict[str, dict[str, Any]], list[
         names = columns.setdefault(group, [])
         record = by_run.setdefault(row["run_key"], {})
         if row["values_json"] is not None:
-            values = json.loads(row["values_json"])
+            values = stored_json(store, row["values_json"], f"run {row['run_key']!r:.80}'s {group} outcomes")
+            if not isinstance(values, dict):
+                raise MorphcompError(
+                    f"{store.db_path}: run {row['run_key']!r:.80}'s {group} outcomes are not a table"
+                )
             names += [name for name in values if name not in names]
             record.update({k: math.nan if v is None else v for k, v in values.items()})
         record[f"{group}_error"] = row["error"] or ""

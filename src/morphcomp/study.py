@@ -41,7 +41,7 @@ from morphcomp.executors import LocalExecutor, RayExecutor
 from morphcomp.fileio import atomic_write_bytes
 from morphcomp.metrics import compute_metrics
 from morphcomp.outcome_stage import run_outcome_stage
-from morphcomp.store import StudyStore, load_dataset, load_eval_curves
+from morphcomp.store import StudyStore, load_dataset, load_eval_curves, stored_json
 from morphcomp.study_spec import (
     ExecutorSpec,
     SpecError,
@@ -257,7 +257,8 @@ def run_study(
             dynamic_ncols=True,
         )
 
-        checkpoints_dir = study_dir / CHECKPOINTS_DIR
+        # Absolute: a worker may run in another working folder (Ray's start in a neutral one).
+        checkpoints_dir = Path(os.path.abspath(study_dir)) / CHECKPOINTS_DIR
         ticker = BatchTicker(bar, study_dir)
 
         def on_start(batch: BatchTask) -> None:
@@ -418,7 +419,11 @@ class StudyStatus:
 def study_status(study_dir: Path) -> StudyStatus:
     """Reads a study's progress from its store (it may be running at the same time)."""
     with StudyStore(Path(study_dir)) as store:
-        spec_json = json.loads(store.get_meta("spec_json") or "{}")
+        spec_json = stored_json(store, store.get_meta("spec_json") or "{}", "the recorded spec_json")
+        if not isinstance(spec_json, dict):
+            raise MorphcompError(
+                f"{store.db_path}: the recorded spec_json is not a table; restore it from a backup"
+            )
         executor = _recorded_executor(store.get_meta("spec_text") or "")
         counts = store.counts()
         walls = [row["wall_time_s"] for row in store.done_rows() if row["wall_time_s"] is not None]

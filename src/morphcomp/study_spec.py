@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from morphcomp import limits
 from morphcomp.body import Body
 from morphcomp.control.backends import BACKENDS, EVOGYM, get_backend
 from morphcomp.errors import MorphcompError
@@ -360,6 +361,10 @@ def _parse_seeds(value: Any) -> tuple[int, ...]:
         )
     if len(set(value)) != len(value):
         raise SpecError(f'field "seeds" lists a seed twice: {_shown(value)}')
+    try:
+        limits.SEEDS.check(len(value), 'field "seeds": the number of seeds')
+    except MorphcompError as err:
+        raise SpecError(str(err)) from None
     return tuple(value)
 
 
@@ -497,7 +502,16 @@ def run_key(body: Body, task: str, algo: str, hidden: tuple[int, ...], seed: int
 
 
 def plan_runs(spec: StudySpec, bodies: list[Body]) -> list[RunTask]:
-    """Every run of the study: bodies × tasks × controllers × seeds, in a stable order."""
+    """Every run of the study: bodies × tasks × controllers × seeds, in a stable order.
+
+    Raises:
+        SpecError: more runs than :data:`morphcomp.limits.RUNS`, before any is planned.
+    """
+    count = len(spec.tasks) * len(spec.controllers) * len(spec.seeds) * len(bodies)
+    try:
+        limits.RUNS.check(count, "the study's runs (bodies × tasks × controllers × seeds)")
+    except MorphcompError as err:
+        raise SpecError(str(err)) from None
     return [
         RunTask(
             run_key=run_key(body, task, spec.algo, hidden, seed),

@@ -259,8 +259,14 @@ def compute_outcomes(task: OutcomeTask) -> OutcomeResults:
     with tempfile.TemporaryDirectory(prefix="morphcomp-outcomes-") as tmp:
         for run in task.runs:
             run_dir = Path(tmp) / run.run_key
-            with tarfile.open(fileobj=BytesIO(run.artefacts), mode="r:") as tar:
-                tar.extractall(run_dir, filter="data")
+            try:
+                with tarfile.open(fileobj=BytesIO(run.artefacts), mode="r:") as tar:
+                    tar.extractall(run_dir, filter="data")
+            except (tarfile.TarError, OSError) as err:  # this run's folder fails this run only
+                results += [
+                    GroupOutcome(run.run_key, group, None, failure_reason(err), None) for group in run.groups
+                ]
+                continue
             for group in run.groups:
                 start = time.perf_counter()
                 try:

@@ -70,8 +70,10 @@ def parse_edges(specs: list[str]) -> dict[str, list[float]]:
             raise MorphcompError(
                 f"--edges {specs[0]!r}: no such file and not NAME=E1,E2 ({example})"
             ) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        except (OSError, ValueError) as err:  # ValueError: bad JSON or text
             raise MorphcompError(f"--edges {path}: not a readable JSON file ({err})") from None
+        except RecursionError:
+            raise MorphcompError(f"--edges {path}: not a readable JSON file (nested too deeply)") from None
         edges = data.get("edges", data) if isinstance(data, dict) else data
         if not isinstance(edges, dict):
             raise MorphcompError(f"--edges {path}: expected a JSON table of metric name -> list of edges")

@@ -49,6 +49,7 @@ def run_study_command(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from morphcomp.errors import MorphcompError
+    from morphcomp.executors import check_ray_address
     from morphcomp.study import run_study
     from morphcomp.study_spec import StudySpec
 
@@ -72,6 +73,8 @@ def run_study_command(args: argparse.Namespace) -> int:
     )
     if executor.ray_address and executor.kind != "ray":
         executor = replace(executor, kind="ray")
+    if executor.ray_address:
+        check_ray_address(executor.ray_address)  # before the study folder is made or a bar drawn
     spec_text = args.spec.read_text()
     counts = run_study(
         spec,

@@ -229,7 +229,7 @@ def _fast_env(
     import gymnasium as gym
 
     import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
-    from morphcomp.sim.padding import Padding
+    from morphcomp.sim.padding import checked_padding
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
 
     if render_mode is not None:
@@ -244,14 +244,7 @@ def _fast_env(
         )
     if not isinstance(body, Body):
         raise MorphcompError(f"the fast simulator needs a morphcomp Body, got {type(body).__name__}")
-    padding = None
-    if sim_padding is not None:
-        try:
-            padding = Padding(**{name: int(sim_padding[name]) for name in Padding._fields})
-        except (KeyError, TypeError, ValueError):
-            raise MorphcompError(
-                f"sim_padding {sim_padding!r} is not a padding (it needs {', '.join(Padding._fields)})"
-            ) from None
+    padding = None if sim_padding is None else checked_padding(sim_padding)
     env = gym.make(f"morphcomp/{task}", body=body.grid, padding=padding)
     env.action_space.seed(seed)
     return env

@@ -301,11 +301,14 @@ def load_checkpoint(
             arrays do not fit the batch; the message is one line naming the file.
     """
     path = Path(path)
-    if not path.exists():
-        return None
 
     def refuse(reason: str) -> CheckpointError:
         return CheckpointError(f"{path}: {reason}")
+
+    if path.is_symlink():
+        raise refuse("a symbolic link, which morphcomp does not follow")
+    if not path.exists():
+        return None
 
     try:
         arrays = read_plain_npz(path)
@@ -331,8 +334,22 @@ def load_checkpoint(
         return _decode(arrays, metadata, n_updates, template, policy_sizes, hidden, rescale_actions)
     except CheckpointError as err:
         raise refuse(str(err)) from None
-    except (KeyError, ValueError, TypeError, IndexError, AttributeError, MorphcompError) as err:
+    except (
+        KeyError, ValueError, TypeError, IndexError, AttributeError, OverflowError, MemoryError, RecursionError,
+        MorphcompError,
+    ) as err:  # fmt: skip
         raise refuse(f"malformed checkpoint ({type(err).__name__}: {first_line(err)})") from None
+
+
+def set_aside(path: Path) -> Path:
+    """Renames a checkpoint that cannot be used to ``<name>.damaged-<time>`` beside it, so that it
+    is kept for a look but never read again; returns the new path."""
+    path = Path(path)
+    aside = path.with_name(
+        f"{path.name}.damaged-{time.strftime('%Y%m%dT%H%M%S')}-{time.time_ns() % 10**9:09d}"
+    )
+    path.rename(aside)
+    return aside
 
 
 def _decode(
@@ -532,6 +549,8 @@ def read_progress(folder: Path) -> BatchProgress | None:
     """The progress file of a batch's folder; None where there is none or it cannot be read (it is
     rewritten every few seconds, and only informs)."""
     folder = Path(folder)
+    if (folder / PROGRESS_FILE).is_symlink():
+        return None
     try:
         data = json.loads((folder / PROGRESS_FILE).read_text())
         return BatchProgress(
@@ -544,7 +563,8 @@ def read_progress(folder: Path) -> BatchProgress | None:
             checkpoint_update=None if data["checkpoint_update"] is None else int(data["checkpoint_update"]),
             written_at=float(data["written_at"]),
         )
-    except (OSError, ValueError, TypeError, KeyError, UnicodeDecodeError):
+    except (OSError, ValueError, TypeError, KeyError, OverflowError, RecursionError):
+        # ValueError covers bad JSON and text; OverflowError an Infinity where a count belongs.
         return None
 
 

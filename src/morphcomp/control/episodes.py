@@ -202,6 +202,16 @@ def _read_weights_entry(path: Path) -> bytes:
                     f"{path}: {SB3_WEIGHTS_ENTRY} is over {_MAX_WEIGHTS_BYTES >> 20} MiB, more than any "
                     "morphcomp controller; train the run again"
                 )
-            return archive.read(info)
+            raw = archive.read(info)
+        # torch.save's archive is a zip too, whose entries torch inflates whole: their sizes count.
+        if zipfile.is_zipfile(io.BytesIO(raw)):
+            with zipfile.ZipFile(io.BytesIO(raw)) as inner:
+                inflated = sum(entry.file_size for entry in inner.infolist())
+            if inflated > _MAX_WEIGHTS_BYTES:
+                raise MorphcompError(
+                    f"{path}: {SB3_WEIGHTS_ENTRY} inflates to {inflated:,} bytes, over "
+                    f"{_MAX_WEIGHTS_BYTES >> 20} MiB, more than any morphcomp controller; train the run again"
+                )
+        return raw
     except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as err:
         raise MorphcompError(f"{path}: not a readable zip ({first_line(err)}); train the run again") from None

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from morphcomp import limits
 from morphcomp.body import Body
 from morphcomp.control.backends import BACKENDS, TrainingBackend, get_backend
 from morphcomp.control.episodes import NonFiniteObservation, evaluate_policy, wrap_env
@@ -172,6 +173,7 @@ def evaluate_run(
     """
     if episodes < 1:
         raise MorphcompError(f"episodes must be at least 1, got {episodes}")
+    limits.EPISODES.check(episodes, "episodes")
     if simulator is not None:
         get_backend(simulator, what="simulator")
     run = load_run(Path(run_dir))

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from morphcomp import limits
 from morphcomp.body import Body
 from morphcomp.control.batch_checkpoint import (
     Checkpoint,
@@ -47,6 +48,7 @@ from morphcomp.control.batch_checkpoint import (
     CheckpointKeeper,
     CheckpointSchedule,
     load_checkpoint,
+    set_aside,
 )
 from morphcomp.control.episodes import Episode
 from morphcomp.control.portable import PortablePolicy
@@ -67,7 +69,7 @@ from morphcomp.control.run_folder import (
     write_run_outputs,
 )
 from morphcomp.control.spec import ControllerSpec, flops
-from morphcomp.errors import MorphcompError
+from morphcomp.errors import MorphcompError, first_line
 
 if TYPE_CHECKING:
     from morphcomp.control.ppo_config import PPOConfig
@@ -220,8 +222,8 @@ def train_fast(
     """
     # JAX is imported here, not with the module: the EvoGym backend never needs it.
     from morphcomp.control.ppo_jax import PPOConfig, make_train
-    from morphcomp.sim.batched import Padding
     from morphcomp.sim.env import BatchedTask
+    from morphcomp.sim.padding import checked_padding
     from morphcomp.sim.tasks import TASKS as FAST_TASKS
     from morphcomp.tasks import resolve_task
 
@@ -237,6 +239,8 @@ def train_fast(
         raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
     ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
     _check_runs(runs)
+    limits.BATCH_ENVS.check(len(runs) * n_envs, "lanes × n_envs")
+    limits.BATCH_ROLLOUT.check(len(runs) * ppo.rollout_size, "lanes × n_envs × n_steps")
     if eval_workers is not None and (
         isinstance(eval_workers, bool) or not isinstance(eval_workers, int) or eval_workers < 1
     ):
@@ -246,7 +250,7 @@ def train_fast(
 
     bodies = {run.body.key: run.body for run in runs}  # each body once, in order of first use
     slot = {key: i for i, key in enumerate(bodies)}
-    fixed = None if padding is None else Padding(**{name: int(padding[name]) for name in Padding._fields})
+    fixed = None if padding is None else checked_padding(padding)
     sim = BatchedTask.build(task, [body.grid for body in bodies.values()], padding=fixed)
     body_index = np.array([slot[run.body.key] for run in runs])
     trainer = make_train(ppo, sim, body_index)
@@ -492,7 +496,15 @@ def _resume(
             rescale_actions=trainer.config.rescale_actions,
         )
     except CheckpointError as err:
-        print(f"morphcomp: ignoring {err}; training the batch from the start", file=sys.stderr, flush=True)
+        try:
+            where = f"set aside as {set_aside(checkpoints.path).name}"
+        except OSError as move_err:
+            where = f"not set aside ({first_line(move_err)})"
+        print(
+            f"morphcomp: ignoring {err} ({where}); training the batch from the start",
+            file=sys.stderr,
+            flush=True,
+        )
         return None
 
 

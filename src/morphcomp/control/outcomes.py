@@ -35,6 +35,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from morphcomp import limits
 from morphcomp.body import Body
 from morphcomp.control.episodes import NonFiniteObservation, run_episode
 from morphcomp.control.evaluation import (
@@ -994,7 +995,8 @@ def _same_world(a: Any, b: Any) -> bool:
 
 def _episode_count(episodes: Any) -> int:
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise MorphcompError(f"episodes must be a whole number of at least 1, got {episodes!r}")
+        raise MorphcompError(f"episodes must be a whole number of at least 1, got {str(episodes)[:40]}")
+    limits.EPISODES.check(episodes, "episodes")
     return episodes
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from morphcomp import limits
 from morphcomp.control.presets import TrainConfig
 from morphcomp.errors import MorphcompError
 
@@ -55,6 +56,8 @@ class PPOConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise MorphcompError(f"{name} must be a positive integer, got {value!r}")
+        limits.ENVS.check(self.n_envs, "n_envs")
+        limits.ROLLOUT.check(self.rollout_size, "n_steps × n_envs")
         if self.rollout_size % self.batch_size:
             raise MorphcompError(
                 f"n_steps * n_envs = {self.rollout_size} is not a multiple of batch_size "

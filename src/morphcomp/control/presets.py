@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from morphcomp import limits
 from morphcomp.errors import MorphcompError
 
 ALGOS = ("ppo", "sac", "td3", "ddpg")
@@ -73,6 +74,7 @@ class RunSettings:
         for name in ("timesteps", "eval_interval", "eval_episodes", "log_interval"):
             if getattr(self, name) < 1:
                 raise MorphcompError(f"{name} must be at least 1, got {getattr(self, name)}")
+        limits.EPISODES.check(self.eval_episodes, "eval_episodes")
         if self.timesteps > MAX_TIMESTEPS:
             raise MorphcompError(
                 f"timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {_shown_count(self.timesteps)}: "
@@ -167,6 +169,18 @@ _RANGES: dict[str, tuple[Callable[[float], bool], str]] = {
     "gradient_steps": (lambda v: v >= -1, "at least -1"),
 }
 
+# The sizes that allocate memory or time in proportion, bounded (morphcomp.limits).
+_UPPER_LIMITS = {
+    "n_steps": limits.ROLLOUT,
+    "batch_size": limits.ROLLOUT,
+    "buffer_size": limits.REPLAY,
+    "n_epochs": limits.EPOCHS,
+    "gradient_steps": limits.EPOCHS,
+    "train_freq": limits.ROLLOUT,
+    "learning_starts": limits.REPLAY,
+    "stats_window_size": limits.REPLAY,
+}
+
 # Constructor arguments that morphcomp sets itself and --set must not change.
 _RESERVED = {"policy", "env", "seed", "device", "verbose", "policy_kwargs", "tensorboard_log", "action_noise"}
 
@@ -259,6 +273,8 @@ def _check_hyperparameter(key: str, value: Any) -> None:
         check, wanted = _RANGES[key]
         if not check(value):
             raise MorphcompError(f"--set {key} must be {wanted}, got {value!r}")
+    if key in _UPPER_LIMITS and _is_number(value):
+        _UPPER_LIMITS[key].check(value, f"--set {key}")
 
 
 def resolve_config(

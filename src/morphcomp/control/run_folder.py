@@ -481,6 +481,10 @@ def _check_replay_fields(path: Path, run: dict[str, Any]) -> None:
     for key in ("obs_dim", "act_dim"):
         if not (is_int(run[key]) and run[key] >= 1):
             raise refuse(f"{key} {run[key]!r} is not a positive integer")
+    for key in ("fitness", "final_return"):
+        value = run.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise refuse(f"{key} {str(value)[:40]!r} is not a number")
     if not isinstance(run["settings"]["rescale_actions"], bool):
         raise refuse(f"settings.rescale_actions {run['settings']['rescale_actions']!r} is not true or false")
     hidden = run["hidden"]

@@ -7,10 +7,13 @@ retrained after an interruption runs the same arithmetic, and its driver never i
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from morphcomp import limits
+from morphcomp.errors import MorphcompError
 from morphcomp.sim.model import World
 from morphcomp.sim.reference import rigid_waves
 from morphcomp.sim.tasks import task_world
@@ -25,6 +28,25 @@ class Padding(NamedTuple):
     voxels: int
     waves: int
     wave_width: int
+
+
+def checked_padding(sizes: Mapping[str, Any]) -> Padding:
+    """A padding from a mapping read from a file (run.json's ``sim_padding``, a study's batch).
+
+    Raises:
+        MorphcompError: a field is missing, not a whole number, negative or over
+            :data:`morphcomp.limits.PADDING`; one line.
+    """
+    fields = ", ".join(Padding._fields)
+    try:
+        values = {name: sizes[name] for name in Padding._fields}
+    except (KeyError, TypeError):
+        raise MorphcompError(f"sim_padding is not a padding: it needs {fields}") from None
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise MorphcompError(f"sim_padding {name} must be a non-negative integer, got {str(value)[:40]}")
+        limits.PADDING.check(value, f"sim_padding {name}")
+    return Padding(**values)
 
 
 def padding_for(worlds: list[World]) -> Padding:
