@@ -92,7 +92,9 @@ def test_row_7_8_18_validate_reads_long_text_and_refuses_bad_files_one_line_each
 
 
 def test_row_7_metrics_of_a_long_body_text_is_one_line() -> None:
-    assert_one_line_error(morphcomp("metrics", "3" * 30 + "0" + "3" * 30), "body is disconnected: 2 components")
+    assert_one_line_error(
+        morphcomp("metrics", "3" * 30 + "0" + "3" * 30), "body is disconnected: 2 components"
+    )
     assert_one_line_error(morphcomp("metrics", "3" * 2500 + "0" + "3" * 2500), "a 1x5001 body's longest side")
     assert Body.parse("3" * 64).shape == (1, 64)
     with pytest.raises(MorphcompError, match="File name too long"):

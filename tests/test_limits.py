@@ -8,7 +8,6 @@ timed in-process too, since the acceptance asks for a refusal within seconds.
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
 import subprocess
@@ -17,7 +16,6 @@ import time
 import zipfile
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from morphcomp import limits
@@ -25,6 +23,7 @@ from morphcomp.body import Body, InvalidBodyError
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import UnreadableArchive, read_plain_npz
 from morphcomp.study_spec import StudySpec
+from tests.bombs import npy_header, zip_of_zeros
 from tests.cli_helpers import MORPHCOMP, assert_one_line_error
 
 GIB = 1 << 30
@@ -68,28 +67,6 @@ def _timed_refusal(call, *args, error=MorphcompError, **kwargs) -> str:
     return message
 
 
-def _zip_of_zeros(path: Path, entry: str, size: int, *, header: bytes = b"") -> None:
-    """A zip whose one deflated ``entry`` is ``header`` then ``size`` zero bytes: a few hundred KB
-    on disk, written in chunks so that the test itself never holds it."""
-    chunk = bytes(1 << 20)
-    with (
-        zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive,
-        archive.open(entry, "w", force_zip64=True) as member,
-    ):
-        member.write(header)
-        for _ in range(size >> 20):
-            member.write(chunk)
-
-
-def _npy_header(shape: tuple[int, ...], dtype: str) -> bytes:
-    """The header of an ``.npy`` file (magic and all) for an array of ``shape`` and ``dtype``."""
-    buffer = io.BytesIO()
-    np.lib.format.write_array_header_1_0(
-        buffer, {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": shape}
-    )
-    return buffer.getvalue()
-
-
 # --- row 2: one flag --------------------------------------------------------------------------
 
 
@@ -107,7 +84,7 @@ def test_row_2_a_hundred_million_envs_is_refused_before_anything_is_allocated(tm
 
 def test_row_4_an_npz_that_inflates_past_the_limit_is_refused_unread(tmp_path) -> None:
     bomb = tmp_path / "policy.npz"
-    _zip_of_zeros(bomb, "weights.npy", limits.FILE_BYTES.value + (64 << 20))
+    zip_of_zeros(bomb, "weights.npy", limits.FILE_BYTES.value + (64 << 20))
     assert bomb.stat().st_size < 4 << 20
     message = _timed_refusal(read_plain_npz, bomb, error=UnreadableArchive)
     assert "over the limit" in message and "MORPHCOMP_LIMIT_FILE_BYTES" in message
@@ -116,17 +93,17 @@ def test_row_4_an_npz_that_inflates_past_the_limit_is_refused_unread(tmp_path) -
 def test_row_4_an_array_header_claiming_more_than_its_entry_is_refused(tmp_path) -> None:
     claims = tmp_path / "claims.npz"
     with zipfile.ZipFile(claims, "w") as archive:
-        archive.writestr("metadata.npy", _npy_header((10**14,), "<f8") + bytes(64))
+        archive.writestr("metadata.npy", npy_header((10**14,), "<f8") + bytes(64))
     assert "over the limit" in _timed_refusal(read_plain_npz, claims, error=UnreadableArchive)
     modest = tmp_path / "modest.npz"
     with zipfile.ZipFile(modest, "w") as archive:
-        archive.writestr("weights.npy", _npy_header((1000,), "<f8") + bytes(64))
+        archive.writestr("weights.npy", npy_header((1000,), "<f8") + bytes(64))
     assert "more than its entry holds" in _timed_refusal(read_plain_npz, modest, error=UnreadableArchive)
 
 
 def test_row_4_a_huge_body_npz_is_refused_from_its_header(tmp_path) -> None:
     body = tmp_path / "huge.npz"
-    _zip_of_zeros(body, "structure.npy", 12000 * 12000, header=_npy_header((12000, 12000), "|i1"))
+    zip_of_zeros(body, "structure.npy", 12000 * 12000, header=npy_header((12000, 12000), "|i1"))
     assert body.stat().st_size < 2 << 20
     assert "over the limit of 4,096" in _timed_refusal(Body.load, body, error=InvalidBodyError)
     result, peak = _measured("validate", str(body))
@@ -137,7 +114,7 @@ def test_row_4_a_zip_nested_in_policy_pth_counts_its_inflated_size(tmp_path, tin
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
     inner = tmp_path / "policy.pth"
-    _zip_of_zeros(inner, "archive/data/0", 300 << 20)
+    zip_of_zeros(inner, "archive/data/0", 300 << 20)
     for name in ("policy_best.zip", "policy_final.zip"):
         with zipfile.ZipFile(run / name) as archive:
             entries = {n: archive.read(n) for n in archive.namelist() if n != "policy.pth"}

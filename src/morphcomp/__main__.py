@@ -1,5 +1,5 @@
 import sys
 
-from morphcomp.cli import main
+from morphcomp.cli import entry
 
-sys.exit(main())
+sys.exit(entry())

@@ -62,8 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def entry() -> int:
+    """The ``morphcomp`` command (and ``python -m morphcomp``): :func:`main` in a process whose
+    Python children never import from the working folder (:mod:`morphcomp.children`)."""
     protect_command_process()
+    return main()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs one command; what it prints and the exit status are the command's."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args) or 0)
@@ -100,4 +107,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

@@ -157,6 +157,23 @@ def _check_npy_header(member: BinaryIO, entry_bytes: int, element_bound: int) ->
         raise ValueError(f"an array header declaring {elements:.3g} elements, more than its entry holds")
 
 
+def check_writable_parent(path: Path, flag: str = "--out") -> None:
+    """Raises a one-line MorphcompError unless a file or folder can be made beside ``path``: its
+    folder (made if missing) takes a new file. Commands call it before hours of work or heavy
+    imports, so that an ``--out`` under a file, on a read-only or virtual file system, or without
+    permission is refused at once."""
+    parent = Path(path).absolute().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=parent, prefix=".morphcomp-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise MorphcompError(
+            f"cannot write {path} ({err.strerror or first_line(err)} in {parent}): choose another {flag}"
+        ) from None
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path = Path(path)

@@ -733,6 +733,18 @@ def _dataset_record(store: StudyStore, row: dict[str, Any]) -> dict[str, Any]:
         record[f"{name}_level"] = None if cell is None else cell[i]
     for name in ("obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return"):
         record[name] = row[name]
+    if not isinstance(record["preset"], str | None):
+        raise TypeError(f"preset {record['preset']!r:.40} is not a name")
+    numeric = [
+        *METRIC_NAMES,
+        *(f"{m}_norm" for m in METRIC_NAMES),
+        "composite",
+        *(f"{m}_level" for m in METRIC_NAMES),
+    ]
+    for name in numeric:
+        value = record[name]
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise TypeError(f"{name} {value!r:.40} is not a number")
     return record
 
 
@@ -751,9 +763,12 @@ def outcome_records(store: StudyStore) -> tuple[dict[str, dict[str, Any]], list[
         record = by_run.setdefault(row["run_key"], {})
         if row["values_json"] is not None:
             values = stored_json(store, row["values_json"], f"run {row['run_key']!r:.80}'s {group} outcomes")
-            if not isinstance(values, dict):
+            if not isinstance(values, dict) or not all(
+                v is None or isinstance(v, int | float | str) for v in values.values()
+            ):
                 raise MorphcompError(
-                    f"{store.db_path}: run {row['run_key']!r:.80}'s {group} outcomes are not a table"
+                    f"{store.db_path}: run {row['run_key']!r:.80}'s {group} outcomes are not a table of "
+                    "plain values; the store was edited or is damaged: restore it from a backup"
                 )
             names += [name for name in values if name not in names]
             record.update({k: math.nan if v is None else v for k, v in values.items()})

@@ -86,6 +86,10 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from morphcomp.analysis import analyze, format_text, load_dataset
+    from morphcomp.fileio import check_writable_parent
+
+    if args.figure is not None:
+        check_writable_parent(args.figure, "--figure")
 
     if (
         args.budget_sensitivity

@@ -30,7 +30,9 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from morphcomp.control.render import render_gif
+    from morphcomp.fileio import check_writable_parent
 
+    check_writable_parent(Path(args.out))
     rendered = render_gif(
         Path(args.run_dir),
         Path(args.out),

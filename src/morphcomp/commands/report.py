@@ -36,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from morphcomp.errors import MorphcompError
+    from morphcomp.fileio import check_writable_parent
+
+    if args.out is not None:
+        check_writable_parent(args.out)
     from morphcomp.report import ReportInputs, default_out_dir, write_report
 
     if args.data.is_dir():

@@ -68,7 +68,9 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.control.run_folder import BatchRun
     from morphcomp.control.spec import parse_hidden
     from morphcomp.errors import MorphcompError
+    from morphcomp.fileio import check_writable_parent
 
+    check_writable_parent(Path(args.out))
     timesteps = None
     if args.timesteps is not None:
         if not float(args.timesteps).is_integer() or args.timesteps < 1:
