@@ -130,9 +130,11 @@ def killed(tmp_path_factory) -> tuple[Path, BatchTask]:
 def test_a_garbage_checkpoint_is_refused_in_one_line_and_the_batch_trains_afresh(killed) -> None:
     root, batch = killed
     (log,) = (root / "tmp").glob(f"*/{WORKER_LOG}")
+    (aside,) = batch.checkpoints.folder.glob(f"{CHECKPOINT_FILE}.damaged-*")
+    assert aside.read_bytes() == GARBAGE  # kept for a look, never read again
     assert [line for line in log.read_text().splitlines() if "checkpoint" in line] == [
-        f"morphcomp: ignoring {batch.checkpoints.path}: not a readable checkpoint (File is not a zip file); "
-        "training the batch from the start"
+        f"morphcomp: ignoring {batch.checkpoints.path}: not a readable checkpoint (File is not a zip file) "
+        f"(set aside as {aside.name}); training the batch from the start"
     ]
     # It trained from update 0: its checkpoint of update 2 replaced the garbage, and it said so.
     assert batch.checkpoints.path.read_bytes() != GARBAGE
