@@ -28,9 +28,11 @@ from morphcomp.analysis import (
     PAPER_REGRESSION,
     analyze,
     fit_ols,
+    format_fit,
     format_text,
     load_csv_dataset,
     paper_row,
+    paper_verdicts,
     prepare_dataset,
 )
 from morphcomp.body import ACTUATORS, Body, InvalidBodyError
@@ -580,14 +582,47 @@ def test_level_summaries_and_kruskal_wallis_by_hand() -> None:
     sens = analyze(prepare_dataset(frame, source="t")).sensitivity["Walker-v0"]
     het = sens.metrics[0]
     assert het.levels == (0, 1, 2)
-    assert [s.n for s in het.fitness] == [3, 2, 2]
-    assert [s.median for s in het.fitness] == [2.0, 15.0, 35.0]
-    assert [s.mean for s in het.fitness] == [2.0, 15.0, 35.0]
-    assert (het.fitness[0].q1, het.fitness[0].q3) == (1.5, 2.5)  # linear interpolation
+    assert [s.n for s in het.response] == [3, 2, 2]
+    assert [s.median for s in het.response] == [2.0, 15.0, 35.0]
+    assert [s.mean for s in het.response] == [2.0, 15.0, 35.0]
+    assert (het.response[0].q1, het.response[0].q3) == (1.5, 2.5)  # linear interpolation
     assert [s.median for s in het.log2_flops] == [12.0, 15.5, 17.0]
     # Kruskal-Wallis by hand: ranks 1,3,2 | 4,5 | 6,7; H = 12/(n(n+1)) Σ R_i²/n_i - 3(n+1), no ties.
     h = 12 / (7 * 8) * (6**2 / 3 + 9**2 / 2 + 13**2 / 2) - 3 * 8
-    assert het.fitness_p == pytest.approx(stats.chi2.sf(h, 2), rel=1e-12)
+    assert het.response_p == pytest.approx(stats.chi2.sf(h, 2), rel=1e-12)
+
+
+def test_the_sensitivity_tables_use_the_chosen_outcome() -> None:
+    # evogym_fitness is fitness reversed, one run has none (NaN): by hand, per heterogeneity level,
+    # the medians of the runs that have it; the per-metric regression fits it, not fitness.
+    fitness = [1.0, 3.0, 2.0, 10.0, 20.0, 30.0, 40.0]
+    evogym = [40.0, 30.0, np.nan, 20.0, 10.0, 3.0, 1.0]
+    frame = pd.DataFrame(
+        {
+            "task": "Walker-v0",
+            "fitness": fitness,
+            "evogym_fitness": evogym,
+            "composite": np.linspace(0, 1, 7),
+            "log2_flops": [12.0, 12.0, 14.0, 14.0, 17.0, 17.0, 17.0],
+            **{c: np.linspace(0, 1, 7) ** (i + 1) for i, c in enumerate(NORM_COLUMNS)},
+            **{c: [0, 0, 0, 1, 1, 2, 2] for c in LEVEL_COLUMNS},
+        }
+    )
+    analysis = analyze(prepare_dataset(frame, source="t"), outcome="evogym_fitness")
+    sens = analysis.sensitivity["Walker-v0"]
+    het = sens.metrics[0]
+    assert [s.n for s in het.response] == [2, 2, 2]
+    assert [s.median for s in het.response] == [35.0, 15.0, 2.0]
+    assert [s.n for s in het.log2_flops] == [2, 2, 2]
+    assert sens.outcome == "evogym_fitness" and sens.metric_regression.n == 6
+    h = 12 / (6 * 7) * (11**2 / 2 + 7**2 / 2 + 3**2 / 2) - 3 * 7  # ranks 6,5 | 4,3 | 2,1
+    assert het.response_p == pytest.approx(stats.chi2.sf(h, 2), rel=1e-12)
+    text = format_text(analysis)
+    assert "median evogym_fitness [runs]" in text and "p(evogym_fitness)" in text
+    assert "per-metric regression: evogym_fitness ~" in text
+    as_json = analysis.to_json()["sensitivity"]["Walker-v0"]
+    assert as_json["outcome"] == "evogym_fitness"
+    assert as_json["metrics"]["heterogeneity"]["levels"]["0"]["evogym_fitness"]["median"] == 35.0
 
 
 def test_per_metric_regression_recovers_metric_coefficients() -> None:
@@ -623,7 +658,7 @@ def test_text_output_is_the_paper_table_with_the_paper_rows(tmp_path) -> None:
         row = PAPER_REGRESSION[task.split("-")[0]]
         assert paper == [
             "paper",
-            f"{row.beta0:.6f}",
+            "-",  # β0 is not compared: it moves with any rescaling of FLOPs
             f"{row.beta1:.6f}",
             f"{row.beta2:.6f}",
             f"{row.r2:.6f}",
@@ -668,16 +703,29 @@ def test_the_paper_agreement_lines_follow_our_intervals_signs_and_p_values() -> 
     lines = format_text(analysis).splitlines()
     start = lines.index("  Walker-v0:")
     assert lines[start - 1].startswith("Against the paper's Table 2")
-    verdicts = [line.split(": ", 1)[1] for line in lines[start + 1 : start + 4]]
+    verdicts = [line.split(": ", 1)[1] for line in lines[start + 1 : start + 3]]
     assert verdicts == [
-        "inside our CI; same sign; ours significant",
         "outside our CI; opposite sign; ours significant",
         "inside our CI; same sign; ours significant",
-    ]
-    for line, i in zip(lines[start + 1 : start + 4], range(3), strict=True):
+    ]  # β0 is not compared
+    for line, i in zip(lines[start + 1 : start + 3], (1, 2), strict=True):
         lo, hi = fit.ci95[i]
         assert f"[{lo:.4g}, {hi:.4g}]" in line and f"{fit.params[i]:.6f}" in line
-    assert lines[start + 4].split() == ["R²", f"{fit.r2:.6f}", "paper", "0.193674"]
+        assert f"std. {fit.standardized[i]:>7.3f}" in line
+    assert lines[start + 3].split() == ["R²", f"{fit.r2:.6f}", "paper", "0.193674"]
+
+
+def test_beta2_of_a_one_controller_design_is_marked_not_comparable() -> None:
+    runs, _ = synthetic_study(tasks=("Walker-v0",), controllers=((256, 256),), noise=0.05)
+    analysis = analyze(prepare_dataset(runs, source="t"))
+    (beta1, beta2) = paper_verdicts(analysis)["Walker-v0"]
+    low, high = runs["log2_flops"].min(), runs["log2_flops"].max()
+    assert beta1.not_comparable is None
+    assert beta2.not_comparable == (
+        f"one controller, so log2 FLOPs moves only with the body ({low:.2f} to {high:.2f}, "
+        f"{high - low:.2f} doublings)"
+    )
+    assert beta2.words().startswith("not comparable: one controller")
 
 
 def test_the_paper_agreement_of_a_constant_fitness_says_what_is_not_estimated() -> None:
@@ -685,7 +733,7 @@ def test_the_paper_agreement_of_a_constant_fitness_says_what_is_not_estimated() 
     text = format_text(analyze(prepare_dataset(runs.assign(fitness=2.0), source="t")))
     lines = text.splitlines()
     start = lines.index("  Walker-v0:")
-    assert lines[start + 4].split() == ["R²", "-", "paper", "0.193674"]
+    assert lines[start + 3].split() == ["R²", "-", "paper", "0.193674"]
 
 
 def test_no_paper_agreement_for_a_model_that_is_not_the_papers() -> None:
@@ -736,3 +784,52 @@ def test_the_x2_choices_are_defined_once_and_match_the_analysis_type() -> None:
     assert get_args(X2Column) == analyze_command.X2_CHOICES
     with pytest.raises(MorphcompError, match="unknown x2 'x': choose one of log2_flops, flops"):
         analyze(prepare_dataset(small_frame(40), source="t"), x2="x")  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------------
+# Standard errors clustered by body
+
+
+def _cluster_robust_by_hand(design: np.ndarray, y: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """CR1 standard errors, written out: (X'X)⁻¹ (Σ_g X_g' u_g u_g' X_g) (X'X)⁻¹ · G/(G-1) · (N-1)/(N-K)."""
+    n, k = design.shape
+    bread = np.linalg.inv(design.T @ design)
+    beta = bread @ design.T @ y
+    residuals = y - design @ beta
+    meat = np.zeros((k, k))
+    for g in np.unique(groups):
+        score = design[groups == g].T @ residuals[groups == g]
+        meat += np.outer(score, score)
+    count = len(np.unique(groups))
+    return np.sqrt(np.diag(bread @ meat @ bread) * count / (count - 1) * (n - 1) / (n - k))
+
+
+def test_repeated_bodies_get_standard_errors_clustered_by_body() -> None:
+    # 12 bodies x 4 controller sizes: a body effect shared by its runs, as in the control sweep.
+    rng = np.random.default_rng(8)
+    bodies = np.repeat(np.arange(12), 4)
+    composite = rng.uniform(0, 1, 12)[bodies]
+    log2_flops = np.tile([10.0, 12.0, 14.0, 16.0], 12)
+    fitness = 1 + 2 * composite + 0.5 * log2_flops + rng.normal(0, 1, 12)[bodies] + rng.normal(0, 0.3, 48)
+    frame = pd.DataFrame(
+        {
+            "body_key": [f"b{b}" for b in bodies],
+            "composite": composite,
+            "log2_flops": log2_flops,
+            "fitness": fitness,
+        }
+    )
+    fit = fit_ols(frame, "fitness", ("composite", "log2_flops"))
+    design = np.column_stack([np.ones(48), composite, log2_flops])
+    expected = _cluster_robust_by_hand(design, fitness, bodies)
+    np.testing.assert_allclose(fit.se, expected, rtol=1e-10)
+    assert fit.se_kind == "clustered by body (12 bodies)"
+    half = stats.t.ppf(0.975, 11) * expected  # t on G - 1 degrees of freedom
+    np.testing.assert_allclose([hi for _, hi in fit.ci95], np.asarray(fit.params) + half, rtol=1e-10)
+    plain = fit_ols(frame, "fitness", ("composite", "log2_flops"), cluster_by_body=False)
+    assert plain.se_kind == "OLS" and plain.params == fit.params
+    # The body effect makes composite's OLS SE optimistic; clustering widens it.
+    assert fit.se[1] > plain.se[1]
+    one_each = frame.drop_duplicates("body_key")
+    assert fit_ols(one_each, "fitness", ("composite", "log2_flops")).se_kind == "OLS"
+    assert "SE clustered by body (12 bodies)" in "\n".join(format_fit(fit))

@@ -242,6 +242,11 @@ def test_noise_ceiling_by_hand() -> None:
     assert result.ceiling == pytest.approx(1 - (10 / 3) / 7.3, abs=1e-12)
     assert result.r2_cell_means == pytest.approx(1 - 10 / 29.2, abs=1e-12)
     assert not result.reference
+    # σ_w² lies in [SS_w / χ²(0.975, 3), SS_w / χ²(0.025, 3)] = [10 / 9.3484, 10 / 0.21580].
+    low, high = result.ceiling_ci
+    assert low == pytest.approx(1 - 10 / 0.2157953 / 7.3, rel=1e-6)
+    assert high == pytest.approx(1 - 10 / 9.3484036 / 7.3, rel=1e-6)
+    assert low < result.ceiling < high
 
 
 def test_noise_ceiling_against_a_reference_study() -> None:
@@ -352,7 +357,7 @@ def _beta2_and_se(frame: pd.DataFrame) -> tuple[float, float]:
 
 
 def test_design_comparison_by_hand(tmp_path) -> None:
-    from tests.test_analysis import synthetic_study
+    from tests.test_analysis import _cluster_robust_by_hand, synthetic_study
 
     sizes = ((16, 16), (32, 32), (64, 64), (128, 128), (256, 256))
     free_runs, _ = synthetic_study(n_bodies=27, tasks=("Walker-v0",), controllers=sizes, rng_seed=11)
@@ -367,7 +372,12 @@ def test_design_comparison_by_hand(tmp_path) -> None:
     walker = confounded_runs[confounded_runs["task"] == task]
     disjoint = walker[~walker["body_key"].isin(set(free_runs["body_key"]))]
     assert (c.free_n, c.confounded_n, c.shared_bodies) == (135, 54, 27) and len(disjoint) == 54
-    (b_free, se_free), (b_conf, se_conf) = _beta2_and_se(free_runs), _beta2_and_se(disjoint)
+    (b_free, _), (b_conf, se_conf) = _beta2_and_se(free_runs), _beta2_and_se(disjoint)
+    # The free design repeats each body over 5 controllers: its SE is clustered by body (CR1).
+    design = np.column_stack([np.ones(len(free_runs)), free_runs["composite"], free_runs["log2_flops"]])
+    codes = pd.factorize(free_runs["body_key"])[0]
+    se_free = float(_cluster_robust_by_hand(design, free_runs["fitness"].to_numpy(), codes)[2])
+    assert (c.free_se_kind, c.confounded_se_kind) == ("clustered by body (27 bodies)", "OLS")
     assert (c.free_beta2, c.free_se) == pytest.approx((b_free, se_free), rel=1e-9)
     assert (c.confounded_beta2, c.confounded_se) == pytest.approx((b_conf, se_conf), rel=1e-9)
     assert c.difference == pytest.approx(b_free - b_conf, rel=1e-9)

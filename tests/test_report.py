@@ -182,12 +182,12 @@ def test_the_table_stands_beside_the_papers(csv_report) -> None:
         ours = f"| {task} | this study | " + " | ".join(f"{v:.6f}" for v in fit.params)
         ours += f" | {fit.r2:.6f} | {fit.r2_adj:.6f} | {fit.n} |"
         paper = PAPER_REGRESSION[task.split("-")[0]]
-        theirs = f"| {task} | paper | {paper.beta0:.6f} | {paper.beta1:.6f} | {paper.beta2:.6f} | {paper.r2:.6f} | - | - |"
+        theirs = f"| {task} | paper | - | {paper.beta1:.6f} | {paper.beta2:.6f} | {paper.r2:.6f} | - | - |"
         lines = markdown.splitlines()
         assert lines[lines.index(ours) + 1] == theirs
     html = (folder / "out" / "report.html").read_text()
     assert html.count('<tr class="paper">') == 3
-    assert '<td class="num">-7.169022</td>' in html
+    assert '<td class="num">0.605433</td>' in html and "-7.169022" not in html  # the paper's β0 is not compared
 
 
 def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
@@ -289,7 +289,7 @@ def test_chromium_renders_the_page_with_no_broken_image(csv_report, tmp_path) ->
     for task, fit in analysis.regression.items():
         ours = [task, "this study", *(f"{v:.6f}" for v in fit.params), f"{fit.r2:.6f}", f"{fit.r2_adj:.6f}"]
         paper = PAPER_REGRESSION[task.split("-")[0]]
-        theirs = [task, "paper", *(f"{v:.6f}" for v in (paper.beta0, paper.beta1, paper.beta2, paper.r2))]
+        theirs = [task, "paper", "-", *(f"{v:.6f}" for v in (paper.beta1, paper.beta2, paper.r2))]
         row = table.index([*ours, str(fit.n)])
         assert table[row + 1] == [*theirs, "-", "-"]
     # Each task's trade-off and box-plot figure is on the page, decoded at the size of its PNG.

@@ -60,3 +60,13 @@ def test_vector_env_steps_copies_and_autoresets() -> None:
     assert int(envs._state.t[1]) == 0 and int(envs._state.t[0]) == 2
     assert not np.allclose(obs[0], first)
     assert jnp.all(envs._state.done == jnp.array([False, False, False]))
+
+
+def test_the_fast_env_passes_gymnasiums_check_env() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("morphcomp/Walker-v0", body=BODY)
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+    finally:
+        env.close()

@@ -139,3 +139,13 @@ def test_plan_expands_the_whole_grid(spec_dir) -> None:
 def test_spread_subset_is_evenly_spaced(n: int, limit: int | None, expected: list[int]) -> None:
     bodies = list(range(n))
     assert spread_subset(bodies, limit) == expected  # type: ignore[arg-type]
+
+
+def test_both_executors_satisfy_the_executor_protocol() -> None:
+    import inspect
+
+    from morphcomp.executors import Executor, LocalExecutor, RayExecutor
+
+    wanted = inspect.signature(Executor.run)
+    for executor in (LocalExecutor, RayExecutor):
+        assert inspect.signature(executor.run) == wanted, executor

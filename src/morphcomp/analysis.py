@@ -342,6 +342,9 @@ class OlsFit:
         r2: R²; None when the response is constant.
         r2_adj: adjusted R².
         warnings: why a fit was refused, or why its numbers need care.
+        se_kind: which standard errors: ``"OLS"``, or ``"clustered by body (G bodies)"`` where the
+            runs hold several runs of one body (statsmodels' cluster-robust covariance, CR1, with
+            t on G - 1 degrees of freedom).
     """
 
     response: str
@@ -355,6 +358,7 @@ class OlsFit:
     r2: float | None = None
     r2_adj: float | None = None
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    se_kind: str = "OLS"
 
     @property
     def ok(self) -> bool:
@@ -385,6 +389,7 @@ class OlsFit:
             ci95=None if self.ci95 is None else [list(pair) for pair in self.ci95],
             p=None if self.p is None else list(self.p),
             standardized=None if self.standardized is None else list(self.standardized),
+            se_kind=self.se_kind,
             warnings=list(self.warnings),
         )
         return out
@@ -394,6 +399,16 @@ def _is_constant(values: np.ndarray) -> bool:
     return bool(np.ptp(values) <= _CONSTANT_RTOL * max(1.0, float(np.abs(values).max())))
 
 
+def body_clusters(frame: pd.DataFrame) -> np.ndarray | None:
+    """Each run's body as a cluster code, where some body has several runs (seeds, controller sizes);
+    None where every run has a body of its own or the frame names no body (``body_key`` or ``body``)."""
+    column = next((c for c in ("body_key", "body") if c in frame), None)
+    if column is None or frame[column].isna().any():
+        return None
+    codes, uniques = pd.factorize(frame[column])
+    return codes if len(uniques) < len(frame) else None
+
+
 def fit_ols(
     frame: pd.DataFrame,
     response: str,
@@ -401,6 +416,7 @@ def fit_ols(
     *,
     interaction: tuple[str, str] | None = None,
     constant_hints: Mapping[str, str] | None = None,
+    cluster_by_body: bool = True,
 ) -> OlsFit:
     """Fits ``response ~ const + predictors [+ a:b]`` by OLS (statsmodels), or refuses with reasons.
 
@@ -410,12 +426,18 @@ def fit_ols(
     :data:`RUNS_PER_COEFFICIENT` runs per coefficient, when the response is constant, or when the
     residuals are all zero.
 
+    Where the runs hold several runs of one body (:func:`body_clusters`), they share that body's
+    effect and are not independent: the standard errors, intervals and p-values are then
+    statsmodels' cluster-robust ones, clustered by body (``OlsFit.se_kind`` says so); the
+    coefficients are OLS's either way.
+
     Args:
         frame: the runs.
         response: the response column.
         predictors: predictor columns.
         interaction: two predictors whose product is added as the term ``"a:b"``.
         constant_hints: per predictor, a sentence added to the warning when it is constant.
+        cluster_by_body: cluster the standard errors by body where bodies repeat.
     """
     import statsmodels.api as sm
     from scipy import stats
@@ -455,13 +477,22 @@ def fit_ols(
             f"only N = {n} runs for {k} coefficients (fewer than {RUNS_PER_COEFFICIENT} per coefficient): "
             "estimates are unstable and standard errors unreliable"
         )
+    clusters = body_clusters(frame) if cluster_by_body else None
+    groups = 0 if clusters is None else int(clusters.max()) + 1
+    if clusters is not None and groups < 3:
+        notes.append(f"only {groups} bodies: the standard errors are OLS's, too few bodies to cluster by")
+        clusters = None
     with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
         # statsmodels warns (divide by zero) for an exact fit; that case is reported below instead.
         warnings.simplefilter("ignore", RuntimeWarning)
-        result = sm.OLS(y, design).fit()
+        if clusters is None:
+            result = sm.OLS(y, design).fit()
+            dof = n - k
+        else:
+            result = sm.OLS(y, design).fit(cov_type="cluster", cov_kwds={"groups": clusters}, use_t=True)
+            dof = groups - 1
         params = np.asarray(result.params, dtype=float)
         se = np.asarray(result.bse, dtype=float)
-        dof = n - k
         half = stats.t.ppf(0.975, dof) * se
         with np.errstate(divide="ignore", invalid="ignore"):
             t_values = params / se
@@ -491,8 +522,9 @@ def fit_ols(
         p=tuple(none_if_nan(v) for v in p),
         standardized=standardized,
         r2=r2,
-        r2_adj=None if r2 is None else 1.0 - (1.0 - r2) * (n - 1) / dof,
+        r2_adj=None if r2 is None else 1.0 - (1.0 - r2) * (n - 1) / (n - k),
         warnings=tuple(notes),
+        se_kind="OLS" if clusters is None else f"clustered by body ({groups} bodies)",
     )
 
 
@@ -619,90 +651,96 @@ def _kruskal_p(groups: list[np.ndarray]) -> float | None:
 
 @dataclass(frozen=True)
 class MetricSensitivity:
-    """log2 FLOPs and fitness per level of one metric, within one task.
+    """log2 FLOPs and the outcome per level of one metric, within one task.
 
     Attributes:
         metric: the metric name.
         levels: the levels present (sorted).
         log2_flops: summary of log2 FLOPs at each level.
-        fitness: summary of fitness at each level.
+        response: summary of the outcome (fitness unless ``--outcome`` says otherwise) at each level.
         log2_flops_p: Kruskal–Wallis p-value for a level effect on log2 FLOPs (None if undefined).
-        fitness_p: the same for fitness.
+        response_p: the same for the outcome.
     """
 
     metric: str
     levels: tuple[int, ...]
     log2_flops: tuple[BoxStats, ...]
-    fitness: tuple[BoxStats, ...]
+    response: tuple[BoxStats, ...]
     log2_flops_p: float | None
-    fitness_p: float | None
+    response_p: float | None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, outcome: str = "fitness") -> dict[str, Any]:
         return {
             "levels": {
-                str(level): {"log2_flops": flops.to_json(), "fitness": fit.to_json()}
-                for level, flops, fit in zip(self.levels, self.log2_flops, self.fitness, strict=True)
+                str(level): {"log2_flops": flops.to_json(), outcome: fit.to_json()}
+                for level, flops, fit in zip(self.levels, self.log2_flops, self.response, strict=True)
             },
-            "kruskal_p": {"log2_flops": self.log2_flops_p, "fitness": self.fitness_p},
+            "kruskal_p": {"log2_flops": self.log2_flops_p, outcome: self.response_p},
         }
 
 
 @dataclass(frozen=True)
 class TaskSensitivity:
-    """The sensitivity analysis of one task: per-metric level summaries and the per-metric regression."""
+    """The sensitivity analysis of one task: per-metric level summaries and the per-metric
+    regression, both of ``outcome``."""
 
     task: str
     metrics: tuple[MetricSensitivity, ...]
     metric_regression: OlsFit
+    outcome: str = "fitness"
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "metrics": {m.metric: m.to_json() for m in self.metrics},
+            "outcome": self.outcome,
+            "metrics": {m.metric: m.to_json(self.outcome) for m in self.metrics},
             "metric_regression": self.metric_regression.to_json(),
         }
 
 
-def _metric_sensitivity(frame: pd.DataFrame, metric: str) -> MetricSensitivity:
+def _metric_sensitivity(frame: pd.DataFrame, metric: str, outcome: str) -> MetricSensitivity:
     level_column = f"{metric}_level"
     levels = tuple(sorted(int(v) for v in frame[level_column].unique()))
     groups = [frame[frame[level_column] == level] for level in levels]
     flops = [g["log2_flops"].to_numpy(float) for g in groups]
-    fitness = [g["fitness"].to_numpy(float) for g in groups]
+    response = [g[outcome].to_numpy(float) for g in groups]
     return MetricSensitivity(
         metric=metric,
         levels=levels,
         log2_flops=tuple(BoxStats.of(v) for v in flops),
-        fitness=tuple(BoxStats.of(v) for v in fitness),
+        response=tuple(BoxStats.of(v) for v in response),
         log2_flops_p=_kruskal_p(flops),
-        fitness_p=_kruskal_p(fitness),
+        response_p=_kruskal_p(response),
     )
 
 
-def metric_regression(frame: pd.DataFrame) -> OlsFit:
-    """``fitness ~ the four *_norm metrics + log2_flops``; log2_flops is left out (with a warning)
+def metric_regression(frame: pd.DataFrame, outcome: str = "fitness") -> OlsFit:
+    """``outcome ~ the four *_norm metrics + log2_flops``; log2_flops is left out (with a warning)
     where it is constant, since the metrics' contributions can still be estimated."""
     predictors: tuple[str, ...] = (*NORM_COLUMNS, "log2_flops")
     dropped = len(frame) > 0 and _is_constant(frame["log2_flops"].to_numpy(float))
     if dropped:
         predictors = NORM_COLUMNS
-    fit = fit_ols(frame, "fitness", predictors)
+    fit = fit_ols(frame, outcome, predictors)
     if dropped:
         note = f"log2_flops is constant ({frame['log2_flops'].iloc[0]:.6g}), so it was left out of this fit"
         fit = replace(fit, warnings=(note, *fit.warnings))
     return fit
 
 
-def sensitivity(dataset: Dataset) -> dict[str, TaskSensitivity]:
-    """The sensitivity analysis per task; empty when the dataset has no metric columns."""
+def sensitivity(dataset: Dataset, outcome: str = "fitness") -> dict[str, TaskSensitivity]:
+    """The sensitivity analysis of ``outcome`` per task, on the runs that have a value of it (see
+    :func:`select_outcome`); empty when the dataset has no metric columns."""
     if not dataset.has_metrics:
         return {}
+    dataset, _ = select_outcome(dataset, outcome)
     out = {}
     for task in dataset.tasks:
         frame = dataset.task_frame(task)
         out[task] = TaskSensitivity(
             task=task,
-            metrics=tuple(_metric_sensitivity(frame, metric) for metric in METRIC_NAMES),
-            metric_regression=metric_regression(frame),
+            metrics=tuple(_metric_sensitivity(frame, metric, outcome) for metric in METRIC_NAMES),
+            metric_regression=metric_regression(frame, outcome),
+            outcome=outcome,
         )
     return out
 
@@ -800,15 +838,15 @@ def model_formula(x2: X2Column, interaction: bool, outcome: str = "fitness") -> 
 def analyze(
     dataset: Dataset, *, x2: X2Column = "log2_flops", interaction: bool = False, outcome: str = "fitness"
 ) -> Analysis:
-    """Runs the regression of ``outcome`` (see :func:`regress`) and the sensitivity analysis (of
-    fitness, on every run) on ``dataset``."""
+    """Runs the regression of ``outcome`` (see :func:`regress`) and the sensitivity analysis of
+    the same outcome on ``dataset``."""
     _, notes = select_outcome(dataset, outcome)
     return Analysis(
         dataset=dataset,
         x2=x2,
         interaction=interaction,
         regression=regress(dataset, x2=x2, interaction=interaction, outcome=outcome),
-        sensitivity=sensitivity(dataset),
+        sensitivity=sensitivity(dataset, outcome),
         outcome=outcome,
         outcome_notes=notes,
     )
@@ -868,7 +906,8 @@ def format_table(analysis: Analysis) -> list[str]:
         lines.append(f"{task:<24}" + "".join(f"{c:>{w}}" for c, w in zip(cells, widths[1:], strict=True)))
         row = paper_row(task) if analysis.outcome == "fitness" else None  # the paper regresses fitness
         if row is not None:
-            paper = [f"{row.beta0:.6f}", f"{row.beta1:.6f}", f"{row.beta2:.6f}", *(["-"] * len(extra))]
+            # β0 is left out: it is not comparable (see paper_verdicts).
+            paper = ["-", f"{row.beta1:.6f}", f"{row.beta2:.6f}", *(["-"] * len(extra))]
             paper += [f"{row.r2:.6f}", "-"]
             lines.append(
                 f"{'  paper':<24}" + "".join(f"{c:>{w}}" for c, w in zip(paper, widths[1:], strict=True))
@@ -888,6 +927,8 @@ class PaperVerdict:
         inside: whether the paper's value lies in our interval (None: no interval).
         same_sign: whether ours has the paper's sign.
         significant: whether ours differs from zero at p < 0.05 (None: no p-value).
+        standardized: our standardised coefficient (the paper reports none).
+        not_comparable: why ours and the paper's measure different things, or None.
     """
 
     term: str
@@ -897,10 +938,14 @@ class PaperVerdict:
     inside: bool | None
     same_sign: bool
     significant: bool | None
+    standardized: float | None = None
+    not_comparable: str | None = None
 
     def words(self) -> str:
-        """``inside our CI; same sign; ours significant``, or "not estimated" where a value is missing."""
-        return "; ".join(
+        """``inside our CI; same sign; ours significant``, or "not estimated" where a value is
+        missing; ``not comparable: REASON`` first where the two measure different things."""
+        prefix = f"not comparable: {self.not_comparable}; " if self.not_comparable else ""
+        return prefix + "; ".join(
             [
                 "CI not estimated"
                 if self.inside is None
@@ -917,10 +962,28 @@ class PaperVerdict:
         )
 
 
+def x2_span(frame: pd.DataFrame, x2: str = "log2_flops") -> tuple[float, float]:
+    """The lowest and highest x2 of a task's runs: the range a β2 is estimated over."""
+    values = frame[x2].to_numpy(float)
+    return float(values.min()), float(values.max())
+
+
+def x2_moves_with_the_body_only(frame: pd.DataFrame) -> bool:
+    """Whether the runs have one controller architecture, so that x2 varies only through the body's
+    observation and action sizes (the paper's design) and β2 is a body effect, not a controller's."""
+    return "controller" in frame and frame["controller"].nunique() == 1
+
+
 def paper_verdicts(analysis: Analysis) -> dict[str, list[PaperVerdict]]:
-    """Each task's β0–β2 against the paper's: is the paper's value inside our 95 % CI, do the signs
-    agree, is ours significant (p < 0.05). Only for the paper's model (fitness ~ composite +
-    log2_flops, no interaction) and tasks of the paper whose fit was estimated."""
+    """Each task's β1 and β2 against the paper's: is the paper's value inside our 95 % CI, do the
+    signs agree, is ours significant (p < 0.05). Only for the paper's model (fitness ~ composite +
+    log2_flops, no interaction) and tasks of the paper whose fit was estimated.
+
+    β0 is not compared: it is the prediction at x2 = 0 (1 FLOP), far outside both designs' data, and
+    moves by −β2·log2 c under any rescaling c of the FLOP count (actor or actor and critic,
+    multiply-adds or FLOPs). β2 is marked not comparable where x2 moves only with the body (one
+    controller architecture): it then measures the body's observation and action sizes over a
+    fraction of a doubling, not control complexity."""
     if analysis.outcome != "fitness" or paper_comparability(analysis.x2, analysis.interaction) is not None:
         return {}
     verdicts = {}
@@ -929,19 +992,30 @@ def paper_verdicts(analysis: Analysis) -> dict[str, list[PaperVerdict]]:
         if row is None or not fit.ok:
             continue
         assert fit.params is not None and fit.ci95 is not None and fit.p is not None
+        assert fit.standardized is not None
+        frame = analysis.dataset.task_frame(task)
+        low, high = x2_span(frame, analysis.x2)
+        body_only = (
+            f"one controller, so log2 FLOPs moves only with the body ({low:.2f} to {high:.2f}, "
+            f"{high - low:.2f} doublings)"
+            if x2_moves_with_the_body_only(frame)
+            else None
+        )
         verdicts[task] = []
-        for i, (term, paper) in enumerate(zip(fit.terms, (row.beta0, row.beta1, row.beta2), strict=True)):
+        for i, paper in ((1, row.beta1), (2, row.beta2)):
             lo, hi = fit.ci95[i]
             estimate, p = fit.params[i], fit.p[i]
             verdicts[task].append(
                 PaperVerdict(
-                    term=f"β{i} {term}",
+                    term=f"β{i} {fit.terms[i]}",
                     estimate=estimate,
                     ci95=(lo, hi),
                     paper=paper,
                     inside=None if lo is None or hi is None else lo <= paper <= hi,
                     same_sign=math.copysign(1, estimate) == math.copysign(1, paper),
                     significant=None if p is None else p < 0.05,
+                    standardized=fit.standardized[i],
+                    not_comparable=body_only if i == 2 else None,
                 )
             )
     return verdicts
@@ -955,15 +1029,19 @@ def paper_agreement(analysis: Analysis) -> list[str]:
         for v in verdicts:
             ci = f"[{format_number(v.ci95[0], '.4g')}, {format_number(v.ci95[1], '.4g')}]"
             lines.append(
-                f"    {v.term:<16}{format_coefficient(v.estimate):>12} {ci:<22} paper "
-                f"{format_coefficient(v.paper):>10}: {v.words()}"
+                f"    {v.term:<16}{format_coefficient(v.estimate):>12} {ci:<22} std. "
+                f"{format_number(v.standardized, '.3f'):>7} paper {format_coefficient(v.paper):>10}: {v.words()}"
             )
         row = paper_row(task)
         assert row is not None
         lines.append(
             f"    {'R²':<16}{format_number(analysis.regression[task].r2):>12} {'':<22} paper {row.r2:>10.6f}"
         )
-    header = "Against the paper's Table 2 (ours, our 95% CI, the paper's value: is it inside our CI)"
+    header = (
+        "Against the paper's Table 2 (ours, our 95% CI, our standardised coefficient, the paper's value: "
+        "is it inside our CI); β0, the prediction at 1 FLOP, is not compared: it moves by −β2·log2 c "
+        "under any rescaling c of the FLOP count"
+    )
     return ["", header, *lines] if lines else []
 
 
@@ -985,6 +1063,7 @@ def format_fit(fit: OlsFit, *, indent: str = "  ") -> list[str]:
         )
     lines.append(
         f"{indent}R² = {format_number(fit.r2, '.4f')}, adjusted R² = {format_number(fit.r2_adj, '.4f')}, N = {fit.n}"
+        f"; SE {fit.se_kind}"
     )
     lines += [f"{indent}warning: {w}" for w in fit.warnings]
     return lines
@@ -1023,22 +1102,28 @@ def format_text(analysis: Analysis) -> str:
     if not analysis.sensitivity:
         lines += ["", "Sensitivity: not available (the dataset has no *_norm metric columns)"]
         return "\n".join(lines)
-    lines += ["", "Sensitivity: median fitness [runs] per metric level; Kruskal-Wallis p of a level effect"]
+    outcome = analysis.outcome
+    lines += [
+        "",
+        f"Sensitivity: median {outcome} [runs] per metric level; Kruskal-Wallis p of a level effect",
+    ]
     for task, sens in analysis.sensitivity.items():
         columns = sorted(set(range(DERIVED_LEVELS)).union(*(m.levels for m in sens.metrics)))
+        p_label = f"p({outcome})"
         lines.append(
             f"{task:<24}"
             + "".join(f"{'level ' + str(level):>14}" for level in columns)
-            + f"{'p(fitness)':>12}{'p(log2 FLOPs)':>15}"
+            + f"{p_label:>{max(12, len(p_label) + 2)}}{'p(log2 FLOPs)':>15}"
         )
         for m in sens.metrics:
             by_level = {
-                level: f"{fit.median:.4g} [{fit.n}]" for level, fit in zip(m.levels, m.fitness, strict=True)
+                level: f"{fit.median:.4g} [{fit.n}]" for level, fit in zip(m.levels, m.response, strict=True)
             }
             cells = "".join(f"{by_level.get(level, '-'):>14}" for level in columns)
-            lines.append(f"  {m.metric:<22}{cells}{format_p(m.fitness_p):>12}{format_p(m.log2_flops_p):>15}")
+            p_cell = f"{format_p(m.response_p):>{max(12, len(p_label) + 2)}}"
+            lines.append(f"  {m.metric:<22}{cells}{p_cell}{format_p(m.log2_flops_p):>15}")
         lines += [
-            "  per-metric regression: fitness ~ 4 normalised metrics + log2_flops",
+            f"  per-metric regression: {outcome} ~ 4 normalised metrics + log2_flops",
             *format_fit(sens.metric_regression, indent="    "),
         ]
     return "\n".join(lines)

@@ -359,6 +359,9 @@ class NoiseCeiling:
             ``Σ (y − ȳ)² / (total_runs − 1)``.
         total_runs: the replicates' runs, or a reference dataset's runs of the task.
         ceiling: ``1 − within_variance / total_variance``.
+        ceiling_ci: its 95% interval from ``within_variance``'s χ² interval on ``within_dof``
+            degrees of freedom, ``total_variance`` held fixed: the uncertainty of the seed noise,
+            which a handful of replicate groups estimates loosely.
         r2_cell_means: R² of one mean per group on the replicates, ``1 − SS_within / SS_total``:
             the highest R² any model of body and controller reaches on these runs.
         reference: whether ``total_variance`` is the reference dataset's.
@@ -372,6 +375,7 @@ class NoiseCeiling:
     total_variance: float
     total_runs: int
     ceiling: float
+    ceiling_ci: tuple[float, float]
     r2_cell_means: float
     reference: bool
 
@@ -421,6 +425,8 @@ def noise_ceiling(
     Raises:
         MorphcompError: no task has two runs of one body × controller, or a column is missing.
     """
+    from scipy import stats
+
     frame = replicates.frame
     if fitness not in frame:
         raise MorphcompError(f"{replicates.source}: no column {fitness!r}")
@@ -449,6 +455,8 @@ def noise_ceiling(
         if total_variance == 0.0:
             raise MorphcompError(f"{task}: fitness is constant, so no R² (and no ceiling) is defined")
         within_variance = ss_within / (n - g)
+        # s_w² (n - g) / σ_w² is χ² on n - g degrees of freedom: σ_w²'s interval bounds the ceiling's.
+        sigma_high, sigma_low = (ss_within / stats.chi2.ppf(q, n - g) for q in (0.025, 0.975))
         out[task] = NoiseCeiling(
             task=task,
             groups=g,
@@ -458,6 +466,7 @@ def noise_ceiling(
             total_variance=total_variance,
             total_runs=len(total),
             ceiling=1.0 - within_variance / total_variance,
+            ceiling_ci=(1.0 - sigma_high / total_variance, 1.0 - sigma_low / total_variance),
             r2_cell_means=1.0 - ss_within / ss_total if ss_total > 0 else math.nan,
             reference=reference is not None,
         )
@@ -486,7 +495,8 @@ def interaction_comparison(dataset: Dataset, *, x2: X2Column = "log2_flops") -> 
         One row per task × model (``paper``, ``interaction``): ``n``, ``r2``, ``r2_adj``, ``beta2``
         with ``beta2_ci_low`` / ``beta2_ci_high`` / ``beta2_p``, ``beta3`` (the interaction; NaN
         for the paper's model) with its interval and p, ``corr_composite_x2`` (Pearson r of the
-        two predictors: near ±1 they are confounded) and ``note`` (the fit's warnings).
+        two predictors: near ±1 they are confounded), ``se_kind`` (OLS, or clustered by body where
+        bodies repeat: :func:`morphcomp.analysis.fit_ols`) and ``note`` (the fit's warnings).
     """
     rows = []
     for task in dataset.tasks:
@@ -502,7 +512,9 @@ def interaction_comparison(dataset: Dataset, *, x2: X2Column = "log2_flops") -> 
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = float(frame["composite"].corr(frame[x2]))  # NaN where either is constant
         for model, fit in fits.items():
-            row: dict[str, object] = {"task": task, "model": model, "n": fit.n, "corr_composite_x2": corr}
+            row: dict[str, object] = {
+                "task": task, "model": model, "n": fit.n, "corr_composite_x2": corr, "se_kind": fit.se_kind,
+            }  # fmt: skip
             row["r2"] = math.nan if fit.r2 is None else fit.r2
             row["r2_adj"] = math.nan if fit.r2_adj is None else fit.r2_adj
             for name, index in (("beta2", 2), ("beta3", 3)):
@@ -534,7 +546,8 @@ class DesignComparison:
             fits share no body.
         free_corr, confounded_corr: Pearson r of composite and x2 in each (near ±1: confounded).
         free_beta2, confounded_beta2: β2 of ``fitness ~ composite + x2`` in each.
-        free_se, confounded_se: their (OLS) standard errors.
+        free_se, confounded_se: their standard errors (clustered by body where bodies repeat).
+        free_se_kind, confounded_se_kind: which (``OlsFit.se_kind``).
         difference: ``free_beta2 − confounded_beta2``.
         difference_se: ``√(free_se² + confounded_se²)``: the fits share no body, so no run.
         p: two-sided normal p-value of ``difference / difference_se`` (NaN where that SE is 0).
@@ -550,6 +563,8 @@ class DesignComparison:
     confounded_beta2: float
     free_se: float
     confounded_se: float
+    free_se_kind: str
+    confounded_se_kind: str
     difference: float
     difference_se: float
     p: float
@@ -563,8 +578,9 @@ def design_comparison(
     The confounded fit leaves out the bodies the free design also trains (``studies/control-sweep.toml``
     repeats 27 of the reproduction's bodies, one of its runs per body the same configuration), so
     that the two estimates come from disjoint runs and the SE of their difference is the root sum
-    of squares. The SEs are OLS's, as everywhere in the paper's model: the free design's runs of
-    one body share that body's effect, so its SE is, if anything, optimistic.
+    of squares. The free design's runs of one body share that body's effect, so its SE is
+    clustered by body (:func:`morphcomp.analysis.fit_ols`); the confounded design's, one run per
+    body, is OLS's.
 
     Args:
         free: a design in which x2 varies within each body (``studies/control-sweep.toml``).
@@ -595,7 +611,8 @@ def design_comparison(
         out[task] = DesignComparison(
             task=task, free_n=fits[0].n, confounded_n=fits[1].n, shared_bodies=shared, free_corr=corr[0],
             confounded_corr=corr[1], free_beta2=b_free, confounded_beta2=b_conf, free_se=se_free,
-            confounded_se=se_conf, difference=difference, difference_se=difference_se, p=p,
+            confounded_se=se_conf, free_se_kind=fits[0].se_kind, confounded_se_kind=fits[1].se_kind,
+            difference=difference, difference_se=difference_se, p=p,
         )  # fmt: skip
     return out
 
@@ -830,18 +847,21 @@ def format_noise(ceilings: dict[str, NoiseCeiling], r2: dict[str, float | None])
     """The noise-ceiling table, each task's ceiling beside the paper model's R² on the main dataset."""
     lines = [
         "Seed noise: pooled between-seed variance of fitness and the noise ceiling 1 − s_w² / s_T²",
-        f"{'task':<24}{'groups':>7}{'runs':>6}{'s_w²':>12}{'sd':>12}{'s_T²':>12}{'M':>6}{'ceiling':>9}{'R²':>8}{'R² cells':>10}",
+        f"{'task':<24}{'groups':>7}{'runs':>6}{'s_w²':>12}{'sd':>12}{'s_T²':>12}{'M':>6}{'ceiling':>9}"
+        f"{'95% CI':>18}{'R²':>8}{'R² cells':>10}",
     ]
     for task, c in ceilings.items():
         fitted = r2.get(task)
         lines.append(
             f"{task:<24}{c.groups:>7}{c.runs:>6}{c.within_variance:>12.4g}{c.between_seed_sd:>12.4g}"
-            f"{c.total_variance:>12.4g}{c.total_runs:>6}{c.ceiling:>9.4f}{format_number(fitted, '.4f'):>8}"
+            f"{c.total_variance:>12.4g}{c.total_runs:>6}{c.ceiling:>9.4f}{_interval(*c.ceiling_ci):>18}"
+            f"{format_number(fitted, '.4f'):>8}"
             f"{format_number(None if math.isnan(c.r2_cell_means) else c.r2_cell_means, '.4f'):>10}"
         )
     lines.append(
-        "  s_T² and M: the variance and runs of the analysed dataset; R²: the paper's model on it; "
-        "R² cells: one mean per body × controller on the replicates"
+        "  s_T² and M: the variance and runs of the analysed dataset; 95% CI: from s_w²'s χ² interval "
+        "(s_T² held fixed); R²: the paper's model on it; R² cells: one mean per body × controller on the "
+        "replicates (an in-sample fit of one parameter per group, not a model's R²)"
     )
     return lines
 
@@ -865,8 +885,7 @@ def format_interaction(frame: pd.DataFrame) -> list[str]:
             f"{_interval(row.beta3_ci_low, row.beta3_ci_high) if row.model == 'interaction' else '':>22}"
             f"{num(row.corr_composite_x2, '.3f'):>10}"
         )
-        if row.note:
-            lines.append(f"  note: {row.note}")
+        lines.append(f"  SE {row.se_kind}" + (f"; note: {row.note}" if row.note else ""))
     return lines
 
 
@@ -892,6 +911,7 @@ def format_designs(comparisons: dict[str, DesignComparison], confounded_source: 
             else ""
         )
         lines.append(f"  the two designs' β2 {verdict} at p < 0.05{left_out}")
+        lines.append(f"  SE here {c.free_se_kind}; confounded {c.confounded_se_kind}")
     if not comparisons:
         lines.append("  no task is in both datasets with both fits estimated")
     return lines

@@ -27,10 +27,10 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
-from typing import Any
+from typing import Any, Protocol
 
 from morphcomp.children import python_command, safe_path_environment, working_folder
-from morphcomp.errors import MorphcompError, first_line
+from morphcomp.errors import MorphcompError, describe_exit, first_line
 from morphcomp.fileio import process_alive
 from morphcomp.workers import PRELOAD_MODULES, BatchOutcome, BatchTask, Worker, execute
 
@@ -64,15 +64,16 @@ def _local_child(
     conn.close()
 
 
-def describe_exit(exitcode: int | None) -> str:
-    """A worker's exit status in words, e.g. 'worker died from signal SIGSEGV'."""
-    if exitcode is not None and exitcode < 0:
-        try:
-            name = signal.Signals(-exitcode).name
-        except ValueError:
-            name = str(-exitcode)
-        return f"worker died from signal {name}"
-    return f"worker exited with status {exitcode} without a result"
+class Executor(Protocol):
+    """What the study driver needs of an executor: run every task, calling back in the driver."""
+
+    def run(
+        self,
+        tasks: Iterable[BatchTask],
+        *,
+        on_start: Callable[[BatchTask], None],
+        on_outcome: Callable[[BatchOutcome], None],
+    ) -> None: ...
 
 
 class LocalExecutor:

@@ -57,8 +57,7 @@ from morphcomp.analysis import (
     robustness_ratio_columns,
 )
 from morphcomp.children import python_command
-from morphcomp.errors import MorphcompError, first_line
-from morphcomp.executors import describe_exit
+from morphcomp.errors import MorphcompError, describe_exit, first_line
 from morphcomp.fileio import (
     LinkRefused,
     atomic_write_bytes,
@@ -335,21 +334,24 @@ def _regression_section(page: _Page, analysis: Analysis) -> None:
         classes.append("")
         row = paper_row(task)
         if row is not None:
-            paper = [f"{row.beta0:.6f}", f"{row.beta1:.6f}", f"{row.beta2:.6f}"]
+            paper = ["-", f"{row.beta1:.6f}", f"{row.beta2:.6f}"]  # β0 is not comparable (paper_verdicts)
             rows.append([task, "paper", *paper, *["-"] * (len(betas) - 3), f"{row.r2:.6f}", "-", "-"])
             classes.append("paper")
     page.table(header, rows, classes)
     if verdicts := paper_verdicts(analysis):
         page.paragraph(
             "Against the paper, coefficient by coefficient: is the paper's value inside our 95% "
-            "confidence interval, does ours have its sign, and is ours significant (p < 0.05)?"
+            "confidence interval, does ours have its sign, and is ours significant (p < 0.05)? β0, the "
+            "prediction at 1 FLOP, is not compared: it moves by −β2·log2 c under any rescaling c of the "
+            "FLOP count. Where the study has one controller, log2 FLOPs moves only with the body, and β2 "
+            "is marked not comparable."
         )
         page.table(
-            ["Task", "term", "ours", "our 95% CI", "paper", "verdict"],
+            ["Task", "term", "ours", "our 95% CI", "std. coef", "paper", "verdict"],
             [
                 [task, v.term, format_coefficient(v.estimate),
                  f"[{format_number(v.ci95[0], '.4g')}, {format_number(v.ci95[1], '.4g')}]",
-                 format_coefficient(v.paper), v.words()]
+                 format_number(v.standardized, ".3f"), format_coefficient(v.paper), v.words()]
                 for task, task_verdicts in verdicts.items()
                 for v in task_verdicts
             ],
@@ -413,8 +415,9 @@ def _sensitivity_figures(page: _Page, analysis: Analysis, out: _Outputs) -> dict
     dataset = analysis.dataset
     figures = {}
     for task in tqdm(dataset.tasks, desc="sensitivity figures", unit="task", disable=None):
+        frame = dataset.task_frame(task)
         paths = save_figure(
-            sensitivity_figure(dataset.task_frame(task), task=task),
+            sensitivity_figure(frame[frame[analysis.outcome].notna()], task=task, outcome=analysis.outcome),
             page.figures / f"sensitivity-{_slug(task)}.png",
             formats=("png", "svg"),
         )
@@ -432,39 +435,40 @@ def _sensitivity_section(page: _Page, analysis: Analysis, out: _Outputs) -> None
             "grouped by metric level."
         )
         return
+    outcome = analysis.outcome
     page.paragraph(
-        "Per task: log2 FLOPs (left) and fitness (right) at each level of each metric (the MAP-Elites "
-        "bin of the body, or a derived tertile where a note above says so). The table gives the median fitness [runs] per level and the Kruskal-Wallis "
-        "p-value for any difference between levels. The per-metric regression fits fitness on the four "
-        "normalised metrics plus log2 FLOPs; its standardised coefficients put each metric's "
-        "contribution on one scale."
+        f"Per task: log2 FLOPs (left) and {outcome} (right) at each level of each metric (the MAP-Elites "
+        f"bin of the body, or a derived tertile where a note above says so). The table gives the median {outcome} "
+        "[runs] per level and the Kruskal-Wallis p-value for any difference between levels. The per-metric "
+        f"regression fits {outcome} on the four normalised metrics plus log2 FLOPs; its standardised "
+        "coefficients put each metric's contribution on one scale."
     )
     for task, sens in analysis.sensitivity.items():
         page.heading(3, task)
         if task in figures:
-            page.image(figures[task], f"{task}: log2 FLOPs and fitness by metric level")
+            page.image(figures[task], f"{task}: log2 FLOPs and {outcome} by metric level")
         levels = sorted({level for m in sens.metrics for level in m.levels})
         rows = []
         for m in sens.metrics:
-            by_level = {lv: f"{s.median:.4g} [{s.n}]" for lv, s in zip(m.levels, m.fitness, strict=True)}
+            by_level = {lv: f"{s.median:.4g} [{s.n}]" for lv, s in zip(m.levels, m.response, strict=True)}
             rows.append(
                 [
                     m.metric,
                     *(by_level.get(lv, "-") for lv in levels),
-                    format_p(m.fitness_p),
+                    format_p(m.response_p),
                     format_p(m.log2_flops_p),
                 ]
             )
         page.table(
             [
                 "metric",
-                *(f"level {lv}: median fitness [runs]" for lv in levels),
-                "p (fitness)",
+                *(f"level {lv}: median {outcome} [runs]" for lv in levels),
+                f"p ({outcome})",
                 "p (log2 FLOPs)",
             ],
             rows,
         )
-        page.paragraph("Per-metric regression: fitness ~ the four normalised metrics + log2_flops.")
+        page.paragraph(f"Per-metric regression: {outcome} ~ the four normalised metrics + log2_flops.")
         _fit_table(page, sens.metric_regression)
 
 

@@ -37,7 +37,7 @@ from morphcomp.control.batch_checkpoint import (
     read_progress,
 )
 from morphcomp.errors import MorphcompError
-from morphcomp.executors import LocalExecutor, RayExecutor
+from morphcomp.executors import Executor, LocalExecutor, RayExecutor
 from morphcomp.fileio import atomic_write_bytes
 from morphcomp.metrics import compute_metrics
 from morphcomp.outcome_stage import run_outcome_stage
@@ -205,7 +205,7 @@ def batch_runs(
     return batches
 
 
-def make_executor(spec: ExecutorSpec, worker: Worker = execute) -> LocalExecutor | RayExecutor:
+def make_executor(spec: ExecutorSpec, worker: Worker = execute) -> Executor:
     """The executor an :class:`ExecutorSpec` names."""
     if spec.kind == "ray":
         return RayExecutor(address=spec.ray_address, workers=spec.workers, worker=worker)

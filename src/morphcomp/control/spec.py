@@ -8,7 +8,7 @@ forward pass of the **actor only** (the critic is not needed at deployment), at 
   ``torch.utils.flop_counter.FlopCounterMode`` (one multiply-accumulate = 2 FLOPs; biases and
   activations not counted). For a biased layer it equals the exact count of multiplies and adds
   (``in`` multiplies, ``in - 1`` adds and one bias add per output).
-- ``log2_flops = log2(flops)``: the paper's values of about 17-18.
+- ``log2_flops = log2(flops)``: about 17.3-17.5 for 2 x 256 actors on 5x5 bodies.
 - ``flops_detailed = flops + sum(out)`` (one add per bias) ``+`` one operation per activation
   evaluation (the tanh of every hidden unit, plus the tanh that squashes SAC's and TD3's actions).
 
@@ -146,7 +146,7 @@ def flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)) -> i
 
 
 def log2_flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)) -> float:
-    """``log2`` of :func:`flops`, the scale the paper reports (about 17-18 for 2 x 256)."""
+    """``log2`` of :func:`flops`, the scale the paper reports its β2 on (about 17.3-17.5 for 2 x 256)."""
     return math.log2(flops(obs_dim, act_dim, hidden))
 
 

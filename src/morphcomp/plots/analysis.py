@@ -148,20 +148,24 @@ def _wrap(text: str, width: int) -> str:
     return "\n".join([*lines, line])
 
 
-def sensitivity_figure(frame: pd.DataFrame, *, task: str) -> Figure:
-    """Box plots of log2 FLOPs (left) and fitness (right) per level of each metric, for one task.
+def sensitivity_figure(frame: pd.DataFrame, *, task: str, outcome: str = "fitness") -> Figure:
+    """Box plots of log2 FLOPs (left) and the outcome (right) per level of each metric, for one task.
 
     The four metrics are groups of boxes, one box per level (the MAP-Elites bin, or a derived
     tertile), each metric in its own colour, with dashed lines between the metrics; the number of
     runs is written above each box (a level with no run has no box and "n=0").
 
     Args:
-        frame: the task's runs, with ``log2_flops``, ``fitness`` and the four ``*_level`` columns.
+        frame: the task's runs, with ``log2_flops``, ``outcome`` and the four ``*_level`` columns.
         task: the task name, for the title.
+        outcome: the column on the right: fitness (the default) or another outcome.
     """
     levels = sorted({int(v) for column in LEVEL_COLUMNS for v in frame[column].unique()} | {0, 1, 2})
     group = len(levels) + 1
-    panels = (("log2_flops", "control complexity (log$_2$ FLOPs)"), ("fitness", FITNESS_LABEL))
+    panels = (
+        ("log2_flops", "control complexity (log$_2$ FLOPs)"),
+        (outcome, FITNESS_LABEL if outcome == "fitness" else outcome),
+    )
     with _style():
         figure = Figure(figsize=(13.5, 5.0), layout="constrained")
         axes = figure.subplots(1, 2)
@@ -212,7 +216,7 @@ def sensitivity_figure(frame: pd.DataFrame, *, task: str) -> Figure:
             names.set_xlabel("metric level (0 = lowest) under each morphology metric")
             ax.set_ylabel(label)
         axes[0].set_title("control complexity by metric level", pad=16)
-        axes[1].set_title("fitness by metric level", pad=16)
+        axes[1].set_title(f"{outcome} by metric level", pad=16)
         figure.suptitle(f"{task}: sensitivity to each morphology metric (N = {len(frame)} runs)")
     return figure
 

@@ -42,7 +42,6 @@ TL, TR, BR, BL = range(4)
 #: Side slots of :attr:`VoxelObject.voxel_edges`, in EvoGym's ``Boxel::edges`` order.
 SIDE_TOP, SIDE_RIGHT, SIDE_BOT, SIDE_LEFT = range(4)
 
-_MAIN_K = {RIGID: c.RIGID_MAIN_K, FIXED: c.RIGID_MAIN_K, SOFT: c.SOFT_MAIN_K}
 _DIAGONAL_K = {
     RIGID: c.RIGID_DIAGONAL_K,
     FIXED: c.RIGID_DIAGONAL_K,
