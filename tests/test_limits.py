@@ -16,6 +16,7 @@ import time
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from morphcomp import limits
@@ -124,6 +125,34 @@ def test_row_4_a_zip_nested_in_policy_pth_counts_its_inflated_size(tmp_path, tin
             archive.writestr("policy.pth", inner.read_bytes())
     result, peak = _measured("evaluate", str(run))
     _assert_refused_small(result, peak, "policy.pth inflates to", "over 256 MiB")
+
+
+def test_row_12_numpys_three_line_header_message_is_one_line(tmp_path) -> None:
+    # An .npy header past numpy's 10,000-byte safety bound gets a message of three lines from numpy.
+    text = npy_header((2, 2), "|i1")[10:].rstrip()  # the header's dict, after magic and length
+    long_header = text.ljust(19_999) + b"\n"
+    body = tmp_path / "long-header.npz"
+    with zipfile.ZipFile(body, "w") as archive:
+        archive.writestr(
+            "structure.npy",
+            np.lib.format.magic(2, 0) + len(long_header).to_bytes(4, "little") + long_header + bytes(4),
+        )
+    with (
+        pytest.raises(ValueError) as numpy_says,
+        zipfile.ZipFile(body) as archive,
+        archive.open("structure.npy") as member,
+    ):
+        np.lib.format.read_array(member)
+    assert len(str(numpy_says.value).splitlines()) == 3
+    message = _timed_refusal(Body.load, body, error=InvalidBodyError)
+    assert "not a readable .npz file" in message and "is large and may not be safe" in message
+
+
+def test_row_2_the_envs_bound_is_checked_before_anything_is_built() -> None:
+    from morphcomp.control.ppo_config import PPOConfig
+
+    message = _timed_refusal(PPOConfig, hidden=(8,), n_envs=100_000_000, n_steps=128, batch_size=128)
+    assert "n_envs is 100,000,000" in message
 
 
 # --- row 5: sizes in specs and flags ----------------------------------------------------------
