@@ -45,10 +45,14 @@ def valid_grids(draw: st.DrawFn, max_side: int = 6, shape: tuple[int, int] | Non
     return grid
 
 
-TINY_STUDY_SPEC = """
-name = "tiny"
+def tiny_spec(*, name: str = "tiny", controllers: str = "[[8]]", workers: int = 1, extra: str = "") -> str:
+    """The smallest real study: one body folder's bodies on Walker-v0, an 8-unit controller, 256 steps
+    of the sane preset, one worker; ``extra`` is appended after the executor's ``workers`` (an
+    executor setting, or an ``[outcomes]`` table)."""
+    return f"""
+name = "{name}"
 tasks = ["Walker-v0"]
-controllers = [[8]]
+controllers = {controllers}
 preset = "sane"
 timesteps = 256
 seeds = [0]
@@ -61,8 +65,11 @@ path = "bodies"
 eval_interval = 256
 
 [executor]
-workers = 1
-"""
+workers = {workers}
+{extra}"""
+
+
+TINY_STUDY_SPEC = tiny_spec()
 
 
 @pytest.fixture(scope="session")

@@ -187,7 +187,9 @@ def test_the_table_stands_beside_the_papers(csv_report) -> None:
         assert lines[lines.index(ours) + 1] == theirs
     html = (folder / "out" / "report.html").read_text()
     assert html.count('<tr class="paper">') == 3
-    assert '<td class="num">0.605433</td>' in html and "-7.169022" not in html  # the paper's β0 is not compared
+    assert (
+        '<td class="num">0.605433</td>' in html and "-7.169022" not in html
+    )  # the paper's β0 is not compared
 
 
 def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:

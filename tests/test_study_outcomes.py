@@ -28,35 +28,22 @@ from morphcomp.report import ReportInputs, write_report
 from morphcomp.store import StudyStore, dataset_columns, pack_run_dir
 from morphcomp.study_spec import SpecError, StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
+from tests.conftest import tiny_spec
 from tests.run_folders import study_fingerprints
 from tests.test_analysis import synthetic_study
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = """
-name = "outcomes"
-tasks = ["Walker-v0"]
-controllers = [[8]]
-preset = "sane"
-timesteps = 256
-seeds = [0]
-
-[bodies]
-source = "folder"
-path = "bodies"
-
-[overrides]
-eval_interval = 256
-
-[executor]
-workers = 1
-
+SPEC = tiny_spec(
+    name="outcomes",
+    extra="""
 [outcomes]
 energy = true
 robustness = true
 transfer = true
 episodes = 1
 seed = 3
-"""
+""",
+)
 
 
 def _spec_dict(**outcomes: object) -> dict:

@@ -18,31 +18,14 @@ from morphcomp.store import dataset_columns
 from morphcomp.study import run_study
 from morphcomp.study_spec import ExecutorSpec, StudySpec
 from tests.cli_helpers import MORPHCOMP, morphcomp
+from tests.conftest import tiny_spec
 from tests.run_folders import study_fingerprints
 from tests.study_workers import crash_for_width_8
 from tests.test_fast_training import FAST_SPEC
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SPEC = """
-name = "tiny"
-tasks = ["Walker-v0"]
-controllers = [[8], [16]]
-preset = "sane"
-timesteps = 256
-seeds = [0]
-
-[bodies]
-source = "folder"
-path = "bodies"
-
-[overrides]
-eval_interval = 256
-
-[executor]
-workers = 2
-max_attempts = {max_attempts}
-"""
+SPEC = tiny_spec(controllers="[[8], [16]]", workers=2, extra="max_attempts = {max_attempts}\n")
 
 pytestmark = pytest.mark.slow
 
