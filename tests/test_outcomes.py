@@ -427,8 +427,19 @@ def test_a_fast_runs_transfer_replays_the_fast_simulators_goals_in_evogym(tmp_pa
     moved = transfer_outcomes(runs.fast)
     assert moved.evogym_fitness == _evogym_return_with_goals(best, seed, goals, body=body)
     assert evaluate_run(runs.fast, simulator="evogym") == [moved.evogym_fitness]
-    # An EvoGym run plays EvoGym's own goals, as it was trained and evaluated.
-    assert transfer_outcomes(runs.sb3).evogym_fitness == runs.fitness
+    # Beside it, the same policy on EvoGym's own goal draw for that seed: a test of following goals.
+    own_goals = make_env("BidirectionalWalker-v0", Body.from_text(body), seed=seed)
+    own_goals.reset(seed=seed)
+    evogym_draw = [g.x_goal for g in own_goals.unwrapped.goals]
+    own_goals.close()
+    assert moved.evogym_own_goals_fitness == _evogym_return_with_goals(best, seed, evogym_draw, body=body)
+    as_columns = moved.to_dict()
+    assert as_columns["transfer_own_goals_ratio"] == pytest.approx(
+        robustness_ratio(moved.evogym_own_goals_fitness, moved.fitness), nan_ok=True
+    )
+    # An EvoGym run plays EvoGym's own goals, as it was trained and evaluated: the two are one.
+    own = transfer_outcomes(runs.sb3)
+    assert own.evogym_fitness == runs.fitness == own.evogym_own_goals_fitness
 
 
 def test_evogym_replays_given_goals_and_refuses_a_later_reset_without_a_seed() -> None:

@@ -219,7 +219,8 @@ def test_a_study_killed_in_its_outcome_stage_resumes_with_nothing_recomputed_or_
     )
     frame = pd.read_csv(_export(study, tmp_path / "data.csv"))
     outcome_columns = [*ENERGY_COLUMNS, "energy_error", *robustness_columns(), "robustness_error",
-                       "evogym_fitness", "transfer_ratio", "transfer_episodes", "transfer_error"]  # fmt: skip
+                       "evogym_fitness", "transfer_ratio", "evogym_own_goals_fitness", "transfer_own_goals_ratio",
+                       "transfer_episodes", "transfer_error"]  # fmt: skip
     assert list(frame.columns) == dataset_columns(outcome_columns)
     # In EvoGym both groups replay the fitness episodes exactly (docs/outcomes.md).
     assert (frame["energy_return"] == frame["fitness"]).all()

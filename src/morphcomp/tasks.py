@@ -70,6 +70,11 @@ TASKS: dict[str, Task] = {
 _GOAL_TASKS = {"BidirectionalWalker-v0"}
 
 
+def has_random_goals(task_id: str) -> bool:
+    """Whether the task draws a random goal sequence at each reset (so its episodes differ by seed)."""
+    return task_id in _GOAL_TASKS
+
+
 def _evogym_ids() -> list[str]:
     """The gymnasium ids registered by ``evogym.envs``."""
     import evogym.envs  # noqa: F401  (registers the ids)

@@ -91,6 +91,7 @@ def run_env(
     render_mode: str | None = None,
     simulator: str = "evogym",
     around_simulator: Callable[[gym.Env], gym.Env] | None = None,
+    replay_goals: bool = True,
 ) -> gym.Env:
     """The evaluation environment of a run read by :func:`load_run` (its task, body and eval seed).
 
@@ -99,11 +100,13 @@ def run_env(
         render_mode: EvoGym's render mode, or None.
         simulator: ``evogym`` or ``fast``, whichever backend the run was trained on.
         around_simulator: see :func:`build_env`.
+        replay_goals: in another simulator than the run's own, play the goals the run was
+            evaluated on (where its simulator can say them); False plays that simulator's own draws.
     """
     own = simulator == run_backend(run)
     # In another simulator, the goals the run was evaluated on where its own simulator can say them.
     trained = BACKENDS.get(run_backend(run))
-    replay = None if own or trained is None else trained.goal_sequence
+    replay = None if own or trained is None or not replay_goals else trained.goal_sequence
     env = build_env(
         run["task"],
         Body.from_json(run["body"]),
@@ -157,7 +160,12 @@ def trained_on(run_dir: Path, run: dict[str, Any]) -> TrainingBackend:
 
 
 def evaluate_run(
-    run_dir: Path, *, episodes: int = 1, which: str = "best", simulator: str | None = None
+    run_dir: Path,
+    *,
+    episodes: int = 1,
+    which: str = "best",
+    simulator: str | None = None,
+    replay_goals: bool = True,
 ) -> list[float]:
     """Re-evaluates a saved policy: the returns of ``episodes`` deterministic full episodes.
 
@@ -170,6 +178,7 @@ def evaluate_run(
         episodes: number of episodes (episode ``k`` uses the same reset seed as in training).
         which: ``best`` or ``final``.
         simulator: ``evogym``, ``fast``, or None for the run's own backend.
+        replay_goals: see :func:`run_env`.
     """
     if episodes < 1:
         raise MorphcompError(f"episodes must be at least 1, got {episodes}")
@@ -178,7 +187,7 @@ def evaluate_run(
         get_backend(simulator, what="simulator")
     run = load_run(Path(run_dir))
     model = load_policy(Path(run_dir), run, which)
-    env = run_env(run, simulator=simulator or trained_on(Path(run_dir), run).name)
+    env = run_env(run, simulator=simulator or trained_on(Path(run_dir), run).name, replay_goals=replay_goals)
     try:
         with one_torch_thread():
             played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])

@@ -50,6 +50,7 @@ from morphcomp.control.run_folder import check_seed, load_run
 from morphcomp.control.spec import flops
 from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
+from morphcomp.tasks import has_random_goals
 
 EVOGYM = "evogym"
 FAST = "fast"
@@ -242,21 +243,30 @@ class TransferOutcomes:
 
     Args:
         fitness: the run's fitness in the simulator it was trained in (run.json's ``fitness``).
-        evogym_fitness: the mean return of the same episodes in EvoGym; for an EvoGym-trained run
-            this is its fitness again, exactly.
+        evogym_fitness: the mean return of the same episodes in EvoGym (a task with random goals
+            plays the goals the run was evaluated on); for an EvoGym-trained run this is its
+            fitness again, exactly.
+        evogym_own_goals_fitness: the same, but with EvoGym's own goal draws for those seeds: a
+            test of goal following, not of the goals the fitness was selected on. Where the task
+            has no random goals, or the run trained in EvoGym, these are the same episodes and it
+            equals ``evogym_fitness``.
         episodes: evaluation episodes played (episode ``k`` reset with ``eval_seed + k``).
     """
 
     fitness: float
     evogym_fitness: float
+    evogym_own_goals_fitness: float
     episodes: int
 
     def to_dict(self) -> dict[str, float | int]:
         """``evogym_fitness``, ``transfer_ratio`` (EvoGym over trained-in fitness: NaN unless that
-        fitness is positive, as :func:`robustness_ratio`) and ``transfer_episodes``."""
+        fitness is positive, as :func:`robustness_ratio`), ``evogym_own_goals_fitness``, its ratio
+        ``transfer_own_goals_ratio``, and ``transfer_episodes``."""
         return {
             "evogym_fitness": self.evogym_fitness,
             "transfer_ratio": robustness_ratio(self.evogym_fitness, self.fitness),
+            "evogym_own_goals_fitness": self.evogym_own_goals_fitness,
+            "transfer_own_goals_ratio": robustness_ratio(self.evogym_own_goals_fitness, self.fitness),
             "transfer_episodes": self.episodes,
         }
 
@@ -270,8 +280,16 @@ def transfer_outcomes(run_dir: Path) -> TransferOutcomes:
     run = load_run(Path(run_dir))
     episodes = _episode_count(run["settings"].get("eval_episodes", 1))
     returns = evaluate_run(Path(run_dir), episodes=episodes, which="best", simulator=EVOGYM)
+    own_goals = returns
+    if has_random_goals(run["task"]) and trained_on(Path(run_dir), run).name != EVOGYM:
+        own_goals = evaluate_run(
+            Path(run_dir), episodes=episodes, which="best", simulator=EVOGYM, replay_goals=False
+        )
     return TransferOutcomes(
-        fitness=float(run["fitness"]), evogym_fitness=float(np.mean(returns)), episodes=episodes
+        fitness=float(run["fitness"]),
+        evogym_fitness=float(np.mean(returns)),
+        evogym_own_goals_fitness=float(np.mean(own_goals)),
+        episodes=episodes,
     )
 
 
