@@ -1,9 +1,10 @@
 """Every size is bounded before anything is allocated (morphcomp.limits), and refused in one line.
 
 The rows are those of the second hardening probe: one flag or one spec field that took all memory
-or ran for ever, and small files that inflate to gigabytes. Each refusal is made by the real CLI,
-whose peak resident memory is measured from a parent of its own; the functions that refuse are
-timed in-process too, since the acceptance asks for a refusal within seconds.
+or ran for ever, and small files that inflate to gigabytes. Each refusal is made by the real CLI
+under a memory limit (:data:`DATA_LIMIT`), whose peak resident memory is measured from a parent of
+its own; the functions that refuse are timed in-process too, since the acceptance asks for a
+refusal within seconds.
 """
 
 from __future__ import annotations
@@ -28,13 +29,18 @@ from tests.bombs import npy_header, zip_of_zeros
 from tests.cli_helpers import MORPHCOMP, assert_one_line_error
 
 GIB = 1 << 30
-# Runs a command and prints its exit status, stderr and peak RSS (KiB) as JSON: a parent of its own,
-# so that no other child of the test process counts towards the peak.
-_MEASURE = """
+# The data segment a refused command may have at most (RLIMIT_DATA: the heap and private
+# mappings, where numpy puts its arrays). A command importing torch, JAX and matplotlib runs well
+# within it; an allocation of a gigabyte or more on top fails with a MemoryError, a traceback.
+DATA_LIMIT = 3 * GIB // 2
+# Runs a command under that limit and prints its exit status, stderr and peak RSS (KiB) as JSON: a
+# parent of its own, so that no other child of the test process counts towards the peak.
+_MEASURE = f"""
 import json, resource, subprocess, sys
-child = subprocess.run(sys.argv[1:], capture_output=True, text=True)
+limit = lambda: resource.setrlimit(resource.RLIMIT_DATA, ({DATA_LIMIT}, {DATA_LIMIT}))
+child = subprocess.run(sys.argv[1:], capture_output=True, text=True, preexec_fn=limit)
 peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-print(json.dumps({"rc": child.returncode, "stderr": child.stderr, "peak_kib": peak}))
+print(json.dumps({{"rc": child.returncode, "stderr": child.stderr, "peak_kib": peak}}))
 """
 
 
@@ -50,6 +56,16 @@ def _measured(*args: str, cwd: Path | None = None) -> tuple[subprocess.Completed
     data = json.loads(out.stdout)
     result = subprocess.CompletedProcess(args, data["rc"], "", data["stderr"])
     return result, data["peak_kib"] * 1024
+
+
+def test_the_memory_limit_stops_an_allocation_of_two_gigabytes() -> None:
+    # The control: under the limit the refusals run in, a 2 GiB array fails (so those tests can fail).
+    out = subprocess.run(
+        [sys.executable, "-c", _MEASURE, sys.executable, "-c", "import numpy as np; np.ones(1 << 28)"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    data = json.loads(out.stdout)
+    assert data["rc"] != 0 and "MemoryError" in data["stderr"]
 
 
 def _assert_refused_small(result: subprocess.CompletedProcess[str], peak: int, *needles: str) -> None:
