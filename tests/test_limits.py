@@ -92,7 +92,7 @@ def test_row_2_a_hundred_million_envs_is_refused_before_anything_is_allocated(tm
         "train", "--task", "Walker-v0", "--body", "333/343", "--backend", "fast",
         "--n-envs", "100000000", "--timesteps", "128", "--out", str(tmp_path / "x"),
     )  # fmt: skip
-    _assert_refused_small(result, peak, "n_envs is 100,000,000", "MORPHCOMP_LIMIT_ENVS")
+    _assert_refused_small(result, peak, "--n-envs is 100,000,000", "MORPHCOMP_LIMIT_ENVS")
     assert not (tmp_path / "x").exists()
 
 

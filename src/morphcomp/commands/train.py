@@ -62,6 +62,7 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from morphcomp import limits
     from morphcomp.body import Body
     from morphcomp.control.backends import BatchRequest, get_backend
     from morphcomp.control.presets import MAX_TIMESTEPS
@@ -71,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.fileio import check_writable_parent
 
     check_writable_parent(Path(args.out))
+    # Before the trainer's imports (JAX, torch): a refused size costs no start-up.
+    limits.ENVS.check(args.n_envs, "--n-envs")
     timesteps = None
     if args.timesteps is not None:
         if not float(args.timesteps).is_integer() or args.timesteps < 1:
