@@ -70,7 +70,9 @@ def test_the_memory_limit_stops_an_allocation_of_two_gigabytes() -> None:
 
 def _assert_refused_small(result: subprocess.CompletedProcess[str], peak: int, *needles: str) -> None:
     assert_one_line_error(result, *needles)
-    assert peak < GIB, f"peak RSS {peak / GIB:.2f} GiB"
+    # The peak includes the libraries the command imported (torch, JAX and EvoGym together come to
+    # about 1 GiB on CI's machine); the data-segment limit is what bounds any allocation on top.
+    assert peak < DATA_LIMIT, f"peak RSS {peak / GIB:.2f} GiB"
 
 
 def _timed_refusal(call, *args, error=MorphcompError, **kwargs) -> str:
