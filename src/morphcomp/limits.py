@@ -60,13 +60,14 @@ class Limit:
         bound = self.value
         if value > bound:
             raise error(
-                f"{label or self.what} is {_shown(value)}, over the limit of {bound:,} {self.what}; "
+                f"{label or self.what} is {shown_count(value)}, over the limit of {bound:,} {self.what}; "
                 f"use a smaller value, or raise the limit with {self.variable}=N"
             )
 
 
-def _shown(value: int | float) -> str:
-    """A size for a message: digits up to 1e15, then ``1e+99`` (never a 400-digit number)."""
+def shown_count(value: int | float) -> str:
+    """A size for a message: digits up to 1e15, then ``1e+99`` (never a 400-digit number); a
+    number beyond floats by its count of digits."""
     try:
         return f"{value:,}" if abs(value) < 10**15 else f"{value:.3g}"
     except OverflowError:

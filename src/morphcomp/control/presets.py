@@ -41,14 +41,6 @@ MAX_TIMESTEPS = 1_000_000_000
 days of training, and a budget such as 1e99 would never end."""
 
 
-def _shown_count(value: int) -> str:
-    """An integer for a message: ``1e+99`` rather than 100 digits; a number beyond floats by its digits."""
-    try:
-        return f"{value:,}" if abs(value) < 10**15 else f"{value:.3g}"
-    except OverflowError:
-        return f"a {len(str(abs(value)))}-digit number"
-
-
 @dataclass(frozen=True, kw_only=True)
 class RunSettings:
     """What a preset sets besides the algorithm's own hyperparameters.
@@ -77,7 +69,7 @@ class RunSettings:
         limits.EPISODES.check(self.eval_episodes, "eval_episodes")
         if self.timesteps > MAX_TIMESTEPS:
             raise MorphcompError(
-                f"timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {_shown_count(self.timesteps)}: "
+                f"timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {limits.shown_count(self.timesteps)}: "
                 "a run that long would not finish; give a smaller budget"
             )
         if not math.isfinite(self.action_noise_std) or self.action_noise_std < 0:
