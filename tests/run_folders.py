@@ -206,7 +206,23 @@ def assert_matches_golden(run_dir: Path, name: str, *, new_files: tuple[str, ...
     expected = json.loads(path.read_text())
     actual = golden_fingerprint(run_dir)
     actual["files"] = [f for f in actual["files"] if f not in new_files]
+    _check_heldout_fields(actual["run.json"])
     assert actual == expected
+
+
+def _check_heldout_fields(run: dict[str, Any]) -> None:
+    """Checks, and removes, the run.json fields the golden folders predate: the held-out fitness.
+
+    Both golden runs are Walker-v0, which is deterministic, so the one held-out episode replays the
+    best evaluation's exactly and the fitness (held-out) equals the best evaluation return, as the
+    golden's ``fitness`` recorded it.
+    """
+    settings = run["settings"]
+    assert (run.pop("fitness_protocol"), settings.pop("fitness_protocol")) == ("held-out", "held-out")
+    assert settings.pop("heldout_episodes") == 1
+    assert run.pop("heldout_seed") == run["seed"] + 2_000_000
+    assert run.pop("heldout_returns") == [run["fitness"]]
+    assert run.pop("best_eval_return") == run["fitness"]
 
 
 def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Path, Path]:

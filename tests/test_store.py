@@ -17,7 +17,13 @@ from morphcomp.store import MAX_INTERRUPTIONS, StudyStore, dataset_columns, data
 
 def _store(tmp_path, **spec) -> StudyStore:
     store = StudyStore(tmp_path / "study", create=True)
-    store.init_spec(spec_hash=spec.get("hash", "h1"), spec_text="name = 'x'", spec_json="{}", version="0")
+    store.init_spec(
+        spec_hash=spec.get("hash", "h1"),
+        spec_text="name = 'x'",
+        spec_json="{}",
+        version="0",
+        fitness_protocol="held-out",
+    )
     body = Body.from_text("33/34")
     store.add_bodies(
         [(body.key, body.text, body.grid.tolist(), [0, 1, 2, 0], compute_metrics(body).to_json())]
@@ -53,9 +59,13 @@ def test_a_missing_study_is_a_clear_error(tmp_path) -> None:
 def test_a_different_spec_is_refused(tmp_path) -> None:
     _store(tmp_path).close()
     with StudyStore(tmp_path / "study", create=True) as store:
-        store.init_spec(spec_hash="h1", spec_text="", spec_json="{}", version="0")  # same: fine
+        store.init_spec(
+            spec_hash="h1", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out"
+        )  # same: fine
         with pytest.raises(MorphcompError, match="different spec"):
-            store.init_spec(spec_hash="h2", spec_text="", spec_json="{}", version="0")
+            store.init_spec(
+                spec_hash="h2", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out"
+            )
 
 
 def test_runs_are_added_once(tmp_path) -> None:
@@ -184,6 +194,30 @@ def test_dataset_records_have_every_column(tmp_path) -> None:
     assert (record["heterogeneity_level"], record["symmetry_level"]) == (0, 2)
     assert record["flops"] == 2 * (20 * 16 + 16 * 16 + 16 * 3)
     assert record["preset"] == "sane"
+    # A result without a protocol was stored before held-out fitness: its fitness is the best evaluation.
+    assert (record["fitness_protocol"], record["best_eval_return"]) == ("best-eval", record["fitness"])
+
+
+def test_a_held_out_result_exports_its_protocol_and_its_selection_score(tmp_path) -> None:
+    result = {**_result(), "fitness": 0.25, "fitness_protocol": "held-out", "best_eval_return": 0.75}
+    with _store(tmp_path) as store:
+        store.complete_run("r0", result, _tar({}))
+        [record] = dataset_records(store)
+    assert (record["fitness"], record["best_eval_return"], record["fitness_protocol"]) == (0.25, 0.75, "held-out")
+
+
+def test_a_store_keeps_the_fitness_protocol_it_was_made_with(tmp_path) -> None:
+    with StudyStore(tmp_path / "new", create=True) as store:
+        made = store.init_spec(spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out")
+        assert made == store.fitness_protocol() == "held-out"
+    with StudyStore(tmp_path / "old", create=True) as store:
+        # A store of the code before protocols: its spec is recorded, its protocol is not.
+        with store.transaction() as db:
+            db.execute("INSERT INTO meta (key, value) VALUES ('spec_hash', 'h')")
+        assert store.fitness_protocol() == "best-eval"
+        resumed = store.init_spec(spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out")
+        assert resumed == "best-eval"
+        assert store.get_meta("fitness_protocol") == "best-eval"
 
 
 def test_pack_run_dir_round_trips(tmp_path) -> None:

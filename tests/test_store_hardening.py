@@ -46,7 +46,9 @@ def _spec(root: Path) -> Path:
 def _real_store(study: Path, runs: int = 200) -> None:
     """A store with enough rows to span several pages, so damage lands inside its tables."""
     with StudyStore(study, create=True) as store:
-        store.init_spec(spec_hash="h", spec_text="name = 'x'", spec_json="{}", version="0")
+        store.init_spec(
+            spec_hash="h", spec_text="name = 'x'", spec_json="{}", version="0", fitness_protocol="held-out"
+        )
         body = Body.from_text("33/34")
         store.add_bodies([(body.key, body.text, body.grid.tolist(), None, compute_metrics(body).to_json())])
         store.add_runs(

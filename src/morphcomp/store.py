@@ -39,6 +39,7 @@ from io import BytesIO
 from pathlib import Path
 from typing import Any, TextIO, TypeVar
 
+from morphcomp.control.presets import FITNESS_PROTOCOLS, LEGACY_FITNESS_PROTOCOL
 from morphcomp.errors import MorphcompError, first_line
 from morphcomp.fileio import LinkRefused, fsync_dir, fsync_tree, refuse_links, staged_folder
 from morphcomp.metrics import METRIC_NAMES
@@ -353,8 +354,16 @@ class StudyStore:
         row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         return None if row is None else row["value"]
 
-    def init_spec(self, *, spec_hash: str, spec_text: str, spec_json: str, version: str) -> None:
-        """Records the spec of a new study, or refuses a different spec for an existing one."""
+    def init_spec(
+        self, *, spec_hash: str, spec_text: str, spec_json: str, version: str, fitness_protocol: str
+    ) -> str:
+        """Records the spec of a new study, or refuses a different spec for an existing one; returns
+        the study's fitness protocol.
+
+        A new study records ``fitness_protocol``. One made before protocols were recorded measured
+        fitness as ``best-eval``, which is recorded then, so that its runs still to train keep the
+        meaning of those already done.
+        """
         existing = self.get_meta("spec_hash")
         if existing is None:
             with self.transaction() as db:
@@ -366,14 +375,35 @@ class StudyStore:
                         ("spec_json", spec_json),
                         ("created_at", str(time.time())),
                         ("morphcomp_version", version),
+                        ("fitness_protocol", fitness_protocol),
                     ],
                 )
-            return
+            return fitness_protocol
         if existing != spec_hash:
             raise MorphcompError(
                 f"{self.study_dir} holds a study with a different spec (hash {existing[:12]}, this spec "
                 f"{spec_hash[:12]}); use a new --out folder, or the original spec to resume"
             )
+        return self.fitness_protocol(record=True)
+
+    def fitness_protocol(self, *, record: bool = False) -> str:
+        """The study's fitness protocol (``presets.FITNESS_PROTOCOLS``); a store without one is
+        ``best-eval``, which ``record`` writes into it."""
+        stored = self.get_meta("fitness_protocol")
+        if stored is None:
+            if record:
+                with self.transaction() as db:
+                    db.execute(
+                        "INSERT INTO meta (key, value) VALUES ('fitness_protocol', ?)",
+                        (LEGACY_FITNESS_PROTOCOL,),
+                    )
+            return LEGACY_FITNESS_PROTOCOL
+        if stored not in FITNESS_PROTOCOLS:
+            raise MorphcompError(
+                f"{self.db_path}: the recorded fitness protocol {stored[:40]!r} is none of "
+                f"{', '.join(FITNESS_PROTOCOLS)}; restore the store from a backup"
+            )
+        return stored
 
     # --- bodies and runs --------------------------------------------------------------------
 
@@ -733,6 +763,13 @@ def _dataset_record(store: StudyStore, row: dict[str, Any]) -> dict[str, Any]:
         record[f"{name}_level"] = None if cell is None else cell[i]
     for name in ("obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return"):
         record[name] = row[name]
+    # A result stored before protocols existed is best-eval: its fitness is the best evaluation.
+    record["best_eval_return"] = result.get("best_eval_return", row["fitness"])
+    record["fitness_protocol"] = result.get("fitness_protocol", LEGACY_FITNESS_PROTOCOL)
+    if record["fitness_protocol"] not in FITNESS_PROTOCOLS:
+        raise ValueError(
+            f"fitness_protocol {record['fitness_protocol']!r:.40} is none of {FITNESS_PROTOCOLS}"
+        )
     if not isinstance(record["preset"], str | None):
         raise TypeError(f"preset {record['preset']!r:.40} is not a name")
     numeric = [
@@ -740,6 +777,7 @@ def _dataset_record(store: StudyStore, row: dict[str, Any]) -> dict[str, Any]:
         *(f"{m}_norm" for m in METRIC_NAMES),
         "composite",
         *(f"{m}_level" for m in METRIC_NAMES),
+        "best_eval_return",
     ]
     for name in numeric:
         value = record[name]
@@ -796,7 +834,8 @@ def dataset_columns(outcome_columns: Sequence[str] = ()) -> list[str]:
         "run_key", "task", "algo", "preset", "controller", "seed", "timesteps", "body_key", "body",
         *METRIC_NAMES, *(f"{m}_norm" for m in METRIC_NAMES), "composite",
         *(f"{m}_level" for m in METRIC_NAMES),
-        "obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return", *outcome_columns,
+        "obs_dim", "act_dim", "flops", "log2_flops", "fitness", "final_return", "best_eval_return",
+        "fitness_protocol", *outcome_columns,
     ]  # fmt: skip
 
 

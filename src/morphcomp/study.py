@@ -128,11 +128,12 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
     """Creates or reopens the store, refusing a different spec, and records the bodies and the runs."""
     store = StudyStore(study_dir, create=True)
     try:
-        store.init_spec(
+        fitness_protocol = store.init_spec(
             spec_hash=spec.spec_hash,
             spec_text=spec_text,
             spec_json=json.dumps(spec.identity(), sort_keys=True),
             version=__version__,
+            fitness_protocol=spec.fitness_protocol,
         )
         bodies = resolve_bodies(spec, study_dir, progress=progress)
         store.check_bodies([sb.body.key for sb in bodies])
@@ -141,7 +142,7 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
              compute_metrics(sb.body).to_json())
             for sb in bodies
         )  # fmt: skip
-        planned = plan_runs(spec, [sb.body for sb in bodies])
+        planned = plan_runs(spec, [sb.body for sb in bodies], fitness_protocol=fitness_protocol)
         store.add_runs(
             (t.run_key, Body.from_grid(t.grid).key, t.task, t.algo, controller_name(t.hidden), t.seed)
             for t in planned

@@ -229,6 +229,13 @@ class StudySpec:
         _check_training_fields(spec)
         return spec
 
+    @property
+    def fitness_protocol(self) -> str:
+        """The fitness protocol the spec asks for: its override, or the presets' default."""
+        from morphcomp.control.presets import HELD_OUT
+
+        return str(self.overrides.get("fitness_protocol", HELD_OUT))
+
     def identity(self) -> dict[str, Any]:
         """Everything that decides which runs exist and what they compute (no executor).
 
@@ -501,8 +508,11 @@ def run_key(body: Body, task: str, algo: str, hidden: tuple[int, ...], seed: int
     return f"{body.key}-{task}-{algo}-{controller_name(hidden)}-s{seed}"
 
 
-def plan_runs(spec: StudySpec, bodies: list[Body]) -> list[RunTask]:
+def plan_runs(spec: StudySpec, bodies: list[Body], *, fitness_protocol: str | None = None) -> list[RunTask]:
     """Every run of the study: bodies × tasks × controllers × seeds, in a stable order.
+
+    ``fitness_protocol`` is the store's (:meth:`morphcomp.store.StudyStore.init_spec`), given to
+    every run whose spec does not set one; None leaves the runs the preset's default.
 
     Raises:
         SpecError: more runs than :data:`morphcomp.limits.RUNS`, before any is planned.
@@ -512,6 +522,9 @@ def plan_runs(spec: StudySpec, bodies: list[Body]) -> list[RunTask]:
         limits.RUNS.check(count, "the study's runs (bodies × tasks × controllers × seeds)")
     except MorphcompError as err:
         raise SpecError(str(err)) from None
+    overrides = dict(spec.overrides)
+    if fitness_protocol is not None:
+        overrides.setdefault("fitness_protocol", fitness_protocol)
     return [
         RunTask(
             run_key=run_key(body, task, spec.algo, hidden, seed),
@@ -522,7 +535,7 @@ def plan_runs(spec: StudySpec, bodies: list[Body]) -> list[RunTask]:
             hidden=hidden,
             timesteps=spec.timesteps,
             seed=seed,
-            overrides=dict(spec.overrides),
+            overrides=dict(overrides),
         )
         for task in spec.tasks
         for hidden in spec.controllers

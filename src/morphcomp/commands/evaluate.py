@@ -33,8 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--episodes",
         default=None,
-        help=f"episodes to run (default 1; --energy: the run's evaluation episodes; --robustness: "
-        f"{ROBUSTNESS_EPISODES} per perturbation)",
+        help=f"episodes to run (default: those of the recorded return, so that it is reproduced: the "
+        f"fitness's held-out episodes for --which best; --robustness: {ROBUSTNESS_EPISODES} per perturbation)",
     )
     parser.add_argument(
         "--which", choices=("best", "final"), default="best", help="policy at the best evaluation or the end"
@@ -89,7 +89,9 @@ def run(args: argparse.Namespace) -> int:
     recorded_run = load_run(Path(args.run_dir))
     trained = trained_on(Path(args.run_dir), recorded_run).name
     backend = args.backend or trained
-    episodes = _whole_number("--episodes", args.episodes, default=1, minimum=1)
+    episodes = (
+        None if args.episodes is None else _whole_number("--episodes", args.episodes, default=1, minimum=1)
+    )
     returns = evaluate_run(Path(args.run_dir), episodes=episodes, which=args.which, simulator=backend)
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"

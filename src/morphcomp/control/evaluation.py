@@ -4,10 +4,12 @@ An evaluation runs full episodes with the deterministic policy (the Gaussian's m
 sums every step's reward, the last one included: EvoGym's own example zeroes the reward of the step
 on which an episode ends, so its fitness misses the goal bonus and the -3 instability penalty.
 
-Episode ``k`` of every evaluation starts with ``reset(seed=eval_seed + k)``. The physics is
-deterministic, so for most tasks this only matters for BidirectionalWalker-v0, whose goal sequence
-it fixes: every evaluation of a run sees the same goals, and a re-evaluation of a saved policy
-reproduces the evaluation made during training exactly.
+Episode ``k`` of every evaluation during training starts with ``reset(seed=eval_seed + k)``, and
+the best of those evaluations selects the policy. Under the ``held-out`` protocol (the default) the
+fitness is that policy's mean return on other episodes, reset with ``heldout_seed + k``. The physics
+is deterministic, so for most tasks the seeds only matter for BidirectionalWalker-v0, whose goal
+sequence they fix: every evaluation of a run sees the same goals, the held-out episodes other
+goals, and a re-evaluation of a saved policy reproduces its recorded return exactly.
 
 A run is trained on one of the backends of :mod:`morphcomp.control.backends`, named by run.json's
 ``backend`` (``evogym`` when absent, as in runs written before the field existed); the backend
@@ -37,7 +39,7 @@ from morphcomp import limits
 from morphcomp.body import Body
 from morphcomp.control.backends import BACKENDS, TrainingBackend, get_backend
 from morphcomp.control.episodes import NonFiniteObservation, evaluate_policy, wrap_env
-from morphcomp.control.run_folder import RUN_JSON, load_run, run_backend
+from morphcomp.control.run_folder import RUN_JSON, fitness_episodes, load_run, run_backend, selection_episodes
 from morphcomp.errors import MorphcompError
 
 if TYPE_CHECKING:
@@ -159,38 +161,50 @@ def trained_on(run_dir: Path, run: dict[str, Any]) -> TrainingBackend:
     return BACKENDS[name]
 
 
+def recorded_episodes(run: dict[str, Any], which: str) -> tuple[int, int]:
+    """(first reset seed, count) of the episodes behind the ``which`` policy's recorded return: the
+    fitness's for ``best`` (held-out, or the selection's under ``best-eval``), the last
+    evaluation's for ``final`` (``final_return``)."""
+    return fitness_episodes(run) if which == "best" else selection_episodes(run)
+
+
 def evaluate_run(
     run_dir: Path,
     *,
-    episodes: int = 1,
+    episodes: int | None = None,
     which: str = "best",
     simulator: str | None = None,
     replay_goals: bool = True,
 ) -> list[float]:
-    """Re-evaluates a saved policy: the returns of ``episodes`` deterministic full episodes.
+    """Re-evaluates a saved policy: the returns of deterministic full episodes.
 
-    With ``episodes`` equal to the run's ``eval_episodes`` and the simulator the run was trained
-    on, the mean of the ``best`` policy's returns equals the run's ``fitness`` exactly, and the
-    ``final`` policy's its ``final_return``. In the other simulator it is a transfer check.
+    By default it plays the episodes of the policy's recorded return (:func:`recorded_episodes`):
+    in the simulator the run was trained on, the mean of the ``best`` policy's returns equals the
+    run's ``fitness`` exactly, and the ``final`` policy's its ``final_return``. In the other
+    simulator it is a transfer check.
 
     Args:
         run_dir: a folder written by :func:`morphcomp.control.train` or the fast backend.
-        episodes: number of episodes (episode ``k`` uses the same reset seed as in training).
+        episodes: the first this many of those episodes' seeds (continued past their count), or
+            None for all of them.
         which: ``best`` or ``final``.
         simulator: ``evogym``, ``fast``, or None for the run's own backend.
         replay_goals: see :func:`run_env`.
     """
-    if episodes < 1:
-        raise MorphcompError(f"episodes must be at least 1, got {episodes}")
-    limits.EPISODES.check(episodes, "episodes")
+    if episodes is not None:
+        if episodes < 1:
+            raise MorphcompError(f"episodes must be at least 1, got {episodes}")
+        limits.EPISODES.check(episodes, "episodes")
     if simulator is not None:
         get_backend(simulator, what="simulator")
     run = load_run(Path(run_dir))
+    first_seed, count = recorded_episodes(run, which)
+    episodes = count if episodes is None else episodes
     model = load_policy(Path(run_dir), run, which)
     env = run_env(run, simulator=simulator or trained_on(Path(run_dir), run).name, replay_goals=replay_goals)
     try:
         with one_torch_thread():
-            played = evaluate_policy(model, env, episodes=episodes, eval_seed=run["eval_seed"])
+            played = evaluate_policy(model, env, episodes=episodes, eval_seed=first_seed)
     except NonFiniteObservation as err:
         raise MorphcompError(f"{run_dir}: re-evaluating the {which} policy failed: {err}") from None
     finally:

@@ -52,9 +52,10 @@ from morphcomp.control.batch_checkpoint import (
 )
 from morphcomp.control.episodes import Episode
 from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.presets import TrainConfig, resolve_config
+from morphcomp.control.presets import HELD_OUT, TrainConfig, for_task, resolve_config
 from morphcomp.control.run_folder import (
     EVAL_SEED_OFFSET,
+    HELDOUT_SEED_OFFSET,
     PORTABLE_POLICY_FILES,
     BatchRun,
     EvalPoint,
@@ -85,12 +86,14 @@ class _Lane:
 
     run: BatchRun
     eval_seed: int
+    heldout_seed: int
     obs_dim: int
     act_dim: int
     record: RunRecord = dataclasses.field(default_factory=RunRecord)
     best_policy: PortablePolicy | None = None
     error: str | None = None
     failed_at: int | None = None  # env steps trained when the lane failed
+    heldout: EvalPoint | None = None  # the best policy's held-out episodes (the fitness)
 
 
 def _check_runs(runs: list[BatchRun]) -> None:
@@ -230,6 +233,7 @@ def train_fast(
     started, started_at = time.perf_counter(), utc_now()
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
+    config = for_task(config, task)
     if task not in FAST_TASKS:
         raise MorphcompError(
             f"the fast backend has no task {task!r} (it has {', '.join(FAST_TASKS)}): use --backend evogym"
@@ -259,6 +263,7 @@ def train_fast(
         _Lane(
             run=run,
             eval_seed=run.seed + EVAL_SEED_OFFSET,
+            heldout_seed=run.seed + HELDOUT_SEED_OFFSET,
             obs_dim=int(sim.obs_dims[b]),
             act_dim=int(sim.act_dims[b]),
         )
@@ -401,6 +406,26 @@ def _train_lanes(
                 lane.best_policy = policies[i]
         eval_time += time.perf_counter() - start
 
+    def measure_heldout(timestep: int) -> None:
+        """Each healthy lane's best policy on its held-out episodes, whose mean is its fitness."""
+        nonlocal eval_time
+        start = time.perf_counter()
+        live = [i for i, lane in enumerate(lanes) if not lane.error and lane.best_policy is not None]
+
+        def episodes_of(i: int) -> list[Episode | None]:
+            lane = lanes[i]
+            return [
+                evaluator.run(i, lane.best_policy, lane.heldout_seed + k)
+                for k in range(settings.heldout_episodes)
+            ]
+
+        for i, episodes in zip(live, eval_pool.map(episodes_of, live), strict=True):
+            if any(episode is None for episode in episodes):
+                lanes[i].error = f"{_DIVERGED} (held-out evaluation of the best policy)"
+            else:
+                lanes[i].heldout = EvalPoint.of(timestep, episodes)
+        eval_time += time.perf_counter() - start
+
     bar = tqdm(
         total=n_updates * rollout * len(lanes),
         initial=first_update * rollout * len(lanes),
@@ -451,6 +476,8 @@ def _train_lanes(
             if keeper is not None:
                 keeper.after_update(done_updates, snapshot)
         evaluate(n_updates * rollout)
+        if settings.fitness_protocol == HELD_OUT:
+            measure_heldout(n_updates * rollout)
     finally:
         bar.close()
         eval_pool.shutdown()
@@ -605,6 +632,7 @@ def _result(
         squash_output=False,
         versions=package_versions("jax", "optax"),
         sim_padding=sim_padding,
+        heldout=lane.heldout,
     )
 
 

@@ -43,6 +43,7 @@ from morphcomp.control.evaluation import (
     evaluate_run,
     load_policy,
     one_torch_thread,
+    recorded_episodes,
     run_env,
     trained_on,
 )
@@ -250,7 +251,8 @@ class TransferOutcomes:
             test of goal following, not of the goals the fitness was selected on. Where the task
             has no random goals, or the run trained in EvoGym, these are the same episodes and it
             equals ``evogym_fitness``.
-        episodes: evaluation episodes played (episode ``k`` reset with ``eval_seed + k``).
+        episodes: episodes played: those of the run's fitness (held-out, or under ``best-eval`` the
+            selection's; :func:`~morphcomp.control.evaluation.recorded_episodes`).
     """
 
     fitness: float
@@ -278,13 +280,11 @@ def transfer_outcomes(run_dir: Path) -> TransferOutcomes:
         MorphcompError: an unreadable run folder, or an episode that diverged.
     """
     run = load_run(Path(run_dir))
-    episodes = _episode_count(run["settings"].get("eval_episodes", 1))
-    returns = evaluate_run(Path(run_dir), episodes=episodes, which="best", simulator=EVOGYM)
+    episodes = _episode_count(recorded_episodes(run, "best")[1])
+    returns = evaluate_run(Path(run_dir), which="best", simulator=EVOGYM)
     own_goals = returns
     if has_random_goals(run["task"]) and trained_on(Path(run_dir), run).name != EVOGYM:
-        own_goals = evaluate_run(
-            Path(run_dir), episodes=episodes, which="best", simulator=EVOGYM, replay_goals=False
-        )
+        own_goals = evaluate_run(Path(run_dir), which="best", simulator=EVOGYM, replay_goals=False)
     return TransferOutcomes(
         fitness=float(run["fitness"]),
         evogym_fitness=float(np.mean(returns)),
@@ -303,7 +303,8 @@ class EnergyOutcomes:
     Args:
         simulator: where the episodes ran (``evogym`` or ``fast``).
         policy: ``best`` (the policy the fitness was measured with) or ``final``.
-        episodes: evaluation episodes played (episode ``k`` reset with ``eval_seed + k``).
+        episodes: episodes played: by default those of the policy's recorded return
+            (:func:`~morphcomp.control.evaluation.recorded_episodes`).
         mean_return: their mean return; the run's fitness for ``best`` in the run's own simulator.
         steps: mean episode length.
         effort: :func:`actuation_effort` (dimensionless: target length ratios summed).
@@ -381,7 +382,7 @@ def energy_outcomes(
     Args:
         run_dir: a run folder.
         which: ``best`` (default: the policy of the run's fitness) or ``final``.
-        episodes: episodes to play; None is the run's own ``eval_episodes``, so that the episodes
+        episodes: episodes to play; None is the count of the policy's recorded return, so that the episodes
             are exactly those of its fitness.
         simulator: ``evogym``, ``fast``, or None for the one the run was trained on.
 
@@ -390,8 +391,9 @@ def energy_outcomes(
     """
     run_dir = Path(run_dir)
     run, model, simulator = _load(run_dir, which, simulator)
-    count = _episode_count(run["settings"].get("eval_episodes", 1) if episodes is None else episodes)
-    seeds = [run["eval_seed"] + k for k in range(count)]
+    first_seed, recorded = recorded_episodes(run, which)
+    count = _episode_count(recorded if episodes is None else episodes)
+    seeds = [first_seed + k for k in range(count)]
     with one_torch_thread():
         if simulator == FAST:
             player = _FastPlayer(run, own=trained_on(run_dir, run).name == FAST)
@@ -659,7 +661,8 @@ def robustness_outcomes(
 ) -> RobustnessOutcomes:
     """The robustness outcomes of a saved run: K seeded perturbed episodes per perturbation.
 
-    The baseline is the run's evaluation episodes unperturbed (reset with ``eval_seed + k``),
+    The baseline is the episodes of the policy's recorded return, unperturbed (for ``best``, the
+    fitness's: :func:`~morphcomp.control.evaluation.recorded_episodes`),
     played by the same code as the perturbed ones, so a zero perturbation reproduces it bit for
     bit. In EvoGym the episodes run one after another; in the fast simulator every episode, the
     baseline's included, is a lane of one vmapped step per env step (the baseline then equals the
@@ -682,9 +685,8 @@ def robustness_outcomes(
     check_seed(seed)
     episodes = _episode_count(episodes)
     run, model, simulator = _load(run_dir, which, simulator)
-    reset_seeds = [
-        run["eval_seed"] + k for k in range(_episode_count(run["settings"].get("eval_episodes", 1)))
-    ]
+    first_seed, recorded = recorded_episodes(run, which)
+    reset_seeds = [first_seed + k for k in range(_episode_count(recorded))]
     rescale = run["settings"]["rescale_actions"]
     player = _FastPlayer(run, own=trained_on(run_dir, run).name == FAST) if simulator == FAST else None
     baseline_lanes = [_Lane(reset_seed=s, baseline=True) for s in reset_seeds]

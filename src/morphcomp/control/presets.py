@@ -36,6 +36,17 @@ from morphcomp.errors import MorphcompError
 
 ALGOS = ("ppo", "sac", "td3", "ddpg")
 PRESETS = ("paper", "sane")
+HELD_OUT = "held-out"
+BEST_EVAL = "best-eval"
+FITNESS_PROTOCOLS = (HELD_OUT, BEST_EVAL)
+"""How a run's fitness is measured (docs/controllers.md, "Fitness"): ``held-out``, the selected
+policy's mean return on evaluation episodes whose seeds did not select it; ``best-eval``, the best
+evaluation's own mean return (EvoGym's and the paper's protocol)."""
+LEGACY_FITNESS_PROTOCOL = BEST_EVAL
+"""The protocol of a run or study recorded before protocols existed."""
+GOAL_TASK_EPISODES = 10
+"""Selection and held-out episodes by default on a task that draws random goals: one episode is one
+goal sequence, which a policy can learn by heart."""
 MAX_TIMESTEPS = 1_000_000_000
 """The largest training budget: at EvoGym's few thousand steps per second, 1e9 steps is already
 days of training, and a budget such as 1e99 would never end."""
@@ -48,7 +59,11 @@ class RunSettings:
     Args:
         timesteps: training budget in env steps.
         eval_interval: evaluate the deterministic policy every this many env steps (and at the end).
-        eval_episodes: episodes per evaluation.
+        eval_episodes: episodes per evaluation, which selects the best policy; None is the task's
+            default (:func:`for_task`).
+        heldout_episodes: ``held-out`` protocol: episodes of the selected policy whose mean return is
+            the fitness, on seeds no evaluation used; None is the task's default.
+        fitness_protocol: ``held-out`` (the default) or ``best-eval`` (:data:`FITNESS_PROTOCOLS`).
         log_interval: SB3's log interval (PPO: rollouts; SAC/TD3: episodes) for progress.csv.
         rescale_actions: the policy acts in [-1, 1], mapped linearly onto EvoGym's [0.6, 1.6].
         action_noise_std: TD3's and DDPG's Gaussian exploration noise, as a fraction of the action
@@ -57,16 +72,27 @@ class RunSettings:
 
     timesteps: int = 1_000_000
     eval_interval: int = 100_000
-    eval_episodes: int = 1
+    eval_episodes: int | None = None
+    heldout_episodes: int | None = None
+    fitness_protocol: str = HELD_OUT
     log_interval: int = 50
     rescale_actions: bool = False
     action_noise_std: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("timesteps", "eval_interval", "eval_episodes", "log_interval"):
-            if getattr(self, name) < 1:
-                raise MorphcompError(f"{name} must be at least 1, got {getattr(self, name)}")
-        limits.EPISODES.check(self.eval_episodes, "eval_episodes")
+        for name in ("timesteps", "eval_interval", "eval_episodes", "heldout_episodes", "log_interval"):
+            value = getattr(self, name)
+            if value is None and name.endswith("_episodes"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise MorphcompError(f"{name} must be a whole number of at least 1, got {value!r}")
+        for name in ("eval_episodes", "heldout_episodes"):
+            if getattr(self, name) is not None:
+                limits.EPISODES.check(getattr(self, name), name)
+        if self.fitness_protocol not in FITNESS_PROTOCOLS:
+            raise MorphcompError(
+                f"fitness_protocol must be one of {', '.join(FITNESS_PROTOCOLS)}, got {self.fitness_protocol!r}"
+            )
         if self.timesteps > MAX_TIMESTEPS:
             raise MorphcompError(
                 f"timesteps must be at most {MAX_TIMESTEPS:,} (1e9), got {limits.shown_count(self.timesteps)}: "
@@ -229,7 +255,12 @@ def parse_value(text: str) -> bool | int | float | str | None:
 
 
 def _coerce(key: str, value: Any, default: Any) -> Any:
-    """Makes ``value`` the type of the preset's ``default`` where that is a number or a bool."""
+    """Makes ``value`` the type of the preset's ``default`` where that is a number or a bool
+    (an episode count, whose default None means the task's, takes an integer or none)."""
+    if key.endswith("_episodes") and value is None:
+        return None
+    if key.endswith("_episodes") and default is None:
+        default = 1
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise MorphcompError(f"--set {key} needs true or false, got {value!r}")
@@ -311,3 +342,29 @@ def resolve_config(
         # A buffer longer than the run is never filled; capping it saves memory on short runs.
         hyperparameters["buffer_size"] = min(int(hyperparameters["buffer_size"]), resolved.timesteps)
     return TrainConfig(algo=algo, preset=preset, hyperparameters=hyperparameters, settings=resolved)
+
+
+def for_task(config: TrainConfig, task: str) -> TrainConfig:
+    """``config`` with its episode counts fixed for ``task``, as a run records them.
+
+    A task that draws random goals (BidirectionalWalker-v0) gets :data:`GOAL_TASK_EPISODES` goal
+    sequences to select on and as many held out; the others are deterministic, so one episode each
+    plays everything there is (a held-out episode then repeats the selection's exactly). The
+    ``best-eval`` protocol keeps the paper's one evaluation episode and plays none held out.
+    """
+    from morphcomp.tasks import has_random_goals
+
+    settings = config.settings
+    if settings.fitness_protocol == BEST_EVAL:
+        default = 1
+    else:
+        default = GOAL_TASK_EPISODES if has_random_goals(task) else 1
+    fixed = dataclasses.replace(
+        settings,
+        eval_episodes=default if settings.eval_episodes is None else settings.eval_episodes,
+        heldout_episodes=(
+            None if settings.fitness_protocol == BEST_EVAL
+            else default if settings.heldout_episodes is None else settings.heldout_episodes
+        ),
+    )  # fmt: skip
+    return dataclasses.replace(config, settings=fixed)

@@ -33,7 +33,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from morphcomp import limits
 from morphcomp.body import Body
+from morphcomp.control.presets import HELD_OUT, LEGACY_FITNESS_PROTOCOL
 from morphcomp.errors import MorphcompError, first_line
 from morphcomp.fileio import atomic_write_text, staged_folder
 
@@ -52,6 +54,10 @@ PORTABLE_POLICY_FILES = {"best": "policy_best.npz", "final": "policy_final.npz"}
 """The :class:`~morphcomp.control.portable.PortablePolicy` files (``fast`` runs)."""
 EVAL_SEED_OFFSET = 1_000_000
 """Episode ``k`` of every evaluation of a run with seed ``s`` is reset with ``s + EVAL_SEED_OFFSET + k``."""
+HELDOUT_SEED_OFFSET = 2_000_000
+"""Held-out episode ``k`` of a run with seed ``s`` is reset with ``s + HELDOUT_SEED_OFFSET + k``: with
+at most ``limits.EPISODES`` (10,000) episodes of each kind, and training envs seeded below
+``EVAL_SEED_OFFSET``, no held-out seed is a selection or a training seed."""
 VERSIONED_PACKAGES = ("morphcomp", "evogym", "stable-baselines3", "torch", "gymnasium", "numpy")
 # What replaying a run's policy reads from its run.json.
 _REPLAY_KEYS = ("task", "algo", "body", "eval_seed", "settings", "hidden", "obs_dim", "act_dim")
@@ -153,8 +159,9 @@ class RunResult:
         flops: ``2 * sum(in * out)`` of the actor.
         log2_flops: ``log2(flops)``.
         flops_detailed: ``flops`` plus bias adds and one operation per activation.
-        fitness: best evaluation mean return over training (EvoGym's convention); None if no
-            evaluation finished.
+        fitness: ``held-out`` protocol: the mean return of the selected (best) policy on the held-out
+            episodes (``heldout_seed + k``); ``best-eval``: the best evaluation's mean return
+            (EvoGym's convention). None if no evaluation finished.
         best_timestep: when the best evaluation was made.
         final_return: the last evaluation's mean return (made at the end of training).
         timesteps: env steps actually trained (PPO rounds up to whole rollouts of ``n_steps``).
@@ -176,6 +183,13 @@ class RunResult:
             a run.json without it is an ``evogym`` run.
         sim_padding: fast runs: the batched simulator's array sizes during training, with which
             a re-evaluation in the fast simulator reproduces the fitness bit for bit.
+        fitness_protocol: how ``fitness`` was measured (``presets.FITNESS_PROTOCOLS``); a run.json
+            without it is ``best-eval``.
+        best_eval_return: the best evaluation's mean return, the policy's selection score (the
+            paper's fitness); for a run.json without it, ``fitness``.
+        heldout_seed: held-out episode ``k`` is reset with ``heldout_seed + k``; None under
+            ``best-eval``.
+        heldout_returns: each held-out episode's return.
     """
 
     status: str
@@ -215,6 +229,10 @@ class RunResult:
     run_dir: str = ""
     backend: str = LEGACY_BACKEND
     sim_padding: dict[str, int] | None = None
+    fitness_protocol: str = LEGACY_FITNESS_PROTOCOL
+    best_eval_return: float | None = None
+    heldout_seed: int | None = None
+    heldout_returns: list[float] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-serialisable dict (evals as lists of two)."""
@@ -285,9 +303,18 @@ def build_result(
     squash_output: bool,
     versions: dict[str, str],
     sim_padding: dict[str, int] | None = None,
+    heldout: EvalPoint | None = None,
 ) -> RunResult:
-    """run.json's content for a run that ``record`` describes; ``started`` is its perf_counter start."""
+    """run.json's content for a run that ``record`` describes; ``started`` is its perf_counter start.
+
+    ``heldout`` is the selected policy's held-out evaluation (``held-out`` protocol; None where the
+    run failed before it), whose mean return is then the fitness.
+    """
     from morphcomp.control.spec import flops, flops_detailed, log2_flops
+
+    protocol = config.settings.fitness_protocol
+    held_out = None if heldout is None else heldout.mean_return
+    fitness = held_out if protocol == HELD_OUT else record.best
 
     result = RunResult(
         status=status,
@@ -307,7 +334,7 @@ def build_result(
         flops=flops(obs_dim, act_dim, spec.hidden),
         log2_flops=log2_flops(obs_dim, act_dim, spec.hidden),
         flops_detailed=flops_detailed(obs_dim, act_dim, spec.hidden, squash_output=squash_output),
-        fitness=record.best,
+        fitness=fitness,
         best_timestep=record.best_timestep,
         final_return=record.evals[-1].mean_return if status == "done" and record.evals else None,
         timesteps=timesteps,
@@ -326,6 +353,10 @@ def build_result(
         run_dir=str(run_dir),
         backend=backend,
         sim_padding=sim_padding,
+        fitness_protocol=protocol,
+        best_eval_return=record.best,
+        heldout_seed=seed + HELDOUT_SEED_OFFSET if protocol == HELD_OUT else None,
+        heldout_returns=[] if heldout is None else list(heldout.returns),
     )
     result.finished_at = utc_now()
     result.wall_time_s = time.perf_counter() - started
@@ -357,7 +388,7 @@ def _floats(values: Sequence[float]) -> str:
     return ";".join(repr(float(value)) for value in values)
 
 
-def _learning_curve(path: Path, record: RunRecord, title: str) -> None:
+def _learning_curve(path: Path, record: RunRecord, result: RunResult, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -383,9 +414,24 @@ def _learning_curve(path: Path, record: RunRecord, title: str) -> None:
             color="tab:blue",
             label="evaluation (deterministic)",
         )
+        held_out = result.fitness_protocol == HELD_OUT
         axes.plot(
-            [record.best_timestep], [record.best], "*", color="tab:red", markersize=14, label="best = fitness"
+            [record.best_timestep],
+            [record.best],
+            "*",
+            color="tab:red",
+            markersize=14,
+            label="best evaluation (selects the policy)" if held_out else "best = fitness",
         )
+        if held_out and result.fitness is not None:
+            axes.plot(
+                [record.best_timestep],
+                [result.fitness],
+                "D",
+                color="black",
+                markersize=8,
+                label=f"fitness: held-out ({len(result.heldout_returns)} episodes)",
+            )
     axes.set_xlabel("env steps")
     axes.set_ylabel("episode return")
     axes.set_title(title, fontsize=9)
@@ -412,7 +458,7 @@ def write_run_outputs(work_dir: Path, result: RunResult, record: RunRecord) -> N
         [[t, repr(r), n, int(u)] for t, r, n, u in record.episodes],
     )
     title = f"{result.task}  {result.algo}/{result.preset}  {result.controller}  body {result.body_text}"
-    _learning_curve(work_dir / "learning_curve.png", record, title)
+    _learning_curve(work_dir / "learning_curve.png", record, result, title)
     if record.progress:
         header = list(record.progress[0])
         _write_csv(work_dir / PROGRESS_CSV, header, [[row[key] for key in header] for row in record.progress])
@@ -454,6 +500,21 @@ def load_run(run_dir: Path) -> dict[str, Any]:
     return run
 
 
+def selection_episodes(run: dict[str, Any]) -> tuple[int, int]:
+    """(first reset seed, count) of the evaluation episodes of a run read by :func:`load_run`: each
+    evaluation during training played them, and the best one selected the policy."""
+    return run["eval_seed"], run["settings"].get("eval_episodes", 1)
+
+
+def fitness_episodes(run: dict[str, Any]) -> tuple[int, int]:
+    """(first reset seed, count) of the episodes a run read by :func:`load_run` measured its
+    ``fitness`` on with its ``best`` policy: the held-out ones, or under ``best-eval`` the
+    selection's."""
+    if run.get("fitness_protocol", LEGACY_FITNESS_PROTOCOL) == HELD_OUT:
+        return run["heldout_seed"], run["settings"]["heldout_episodes"]
+    return selection_episodes(run)
+
+
 def run_backend(run: dict[str, Any]) -> str:
     """The backend a run read by :func:`load_run` was trained on (:data:`LEGACY_BACKEND` for runs
     that predate the field)."""
@@ -485,6 +546,20 @@ def _check_replay_fields(path: Path, run: dict[str, Any]) -> None:
         value = run.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
             raise refuse(f"{key} {str(value)[:40]!r} is not a number")
+    from morphcomp.control.presets import FITNESS_PROTOCOLS
+
+    protocol = run.get("fitness_protocol", LEGACY_FITNESS_PROTOCOL)
+    if protocol not in FITNESS_PROTOCOLS:
+        raise refuse(f"fitness_protocol {str(protocol)[:40]!r} is none of {', '.join(FITNESS_PROTOCOLS)}")
+    counts = ["eval_episodes", "heldout_episodes"] if protocol == HELD_OUT else ["eval_episodes"]
+    for key in counts:
+        count = run["settings"].get(key, 1)
+        if not (is_int(count) and 1 <= count <= limits.EPISODES.value):
+            raise refuse(
+                f"settings.{key} {str(count)[:40]!r} is not a whole number in [1, {limits.EPISODES.value}]"
+            )
+    if protocol == HELD_OUT and not (is_int(run.get("heldout_seed")) and 0 <= run["heldout_seed"] < 2**32):
+        raise refuse(f"heldout_seed {str(run.get('heldout_seed'))[:40]!r} is not an integer in [0, 2**32)")
     if not isinstance(run["settings"]["rescale_actions"], bool):
         raise refuse(f"settings.rescale_actions {run['settings']['rescale_actions']!r} is not true or false")
     hidden = run["hidden"]

@@ -3,8 +3,10 @@
 :func:`train` is what ``morphcomp train`` and a study's workers call. It validates everything first
 (task, algorithm, preset, ``--set`` keys, hidden sizes, the output folder, the body's placement),
 then sets torch to one thread, seeds Python's ``random``, NumPy, torch, SB3 and the environment,
-trains with Stable-Baselines3, evaluates on the preset's schedule and at the end, and writes every
-output into a temporary sibling folder that is renamed to ``out_dir`` once complete:
+trains with Stable-Baselines3, evaluates on the preset's schedule and at the end, measures the
+best policy's fitness on held-out episodes (``held-out`` protocol, :mod:`morphcomp.control.presets`),
+and writes every output into a temporary sibling folder that is renamed to ``out_dir`` once
+complete:
 
 - ``policy_best.zip``: the policy at its best evaluation; ``policy_final.zip``: at the end;
 - ``run.json``: everything :class:`RunResult` holds (body, task, algorithm, hyperparameters, seeds,
@@ -18,6 +20,7 @@ the run with status ``failed`` and a reason; the outputs up to that point are st
 
 from __future__ import annotations
 
+import copy
 import math
 import random
 import time
@@ -26,9 +29,10 @@ from typing import Any
 
 from morphcomp.body import Body
 from morphcomp.control.episodes import NonFiniteObservation, evaluate_policy, wrap_env
-from morphcomp.control.presets import TrainConfig, algo_class, resolve_config
+from morphcomp.control.presets import HELD_OUT, TrainConfig, algo_class, for_task, resolve_config
 from morphcomp.control.run_folder import (
     EVAL_SEED_OFFSET,
+    HELDOUT_SEED_OFFSET,
     SB3_POLICY_FILES,
     EvalPoint,
     RunRecord,
@@ -65,6 +69,7 @@ def _make_callback(
             # reset), and close() must still work.
             self.next_eval = settings.eval_interval
             self.shown = 0
+            self.best_state: dict[str, Any] | None = None
             self.bar = tqdm(
                 total=_expected_timesteps(config),
                 unit="step",
@@ -83,6 +88,7 @@ def _make_callback(
             point = EvalPoint.of(self.model.num_timesteps, played)
             if record.add_evaluation(point):
                 self.model.save(work_dir / SB3_POLICY_FILES["best"])
+                self.best_state = copy.deepcopy(self.model.policy.state_dict())
             self.bar.set_postfix(last=f"{point.mean_return:.3f}", best=f"{record.best:.3f}", refresh=False)
 
         def _on_step(self) -> bool:
@@ -115,6 +121,28 @@ def _make_callback(
             self.bar.close()
 
     return TrainingCallback()
+
+
+def _heldout_evaluation(
+    model: Any, best_state: dict[str, Any] | None, eval_env: Any, config: TrainConfig, seed: int
+) -> tuple[EvalPoint | None, str | None]:
+    """The best policy's held-out episodes (the fitness), or the reason they could not be played.
+
+    The model ends with the best policy's weights (the final one is saved before this).
+    """
+    if best_state is None:
+        return None, "no evaluation finished, so there is no policy to measure on held-out episodes"
+    model.policy.load_state_dict(best_state)
+    try:
+        played = evaluate_policy(
+            model,
+            eval_env,
+            episodes=config.settings.heldout_episodes,
+            eval_seed=seed + HELDOUT_SEED_OFFSET,
+        )
+    except NonFiniteObservation as err:
+        return None, f"{err} (held-out evaluation of the best policy)"
+    return EvalPoint.of(model.num_timesteps, played), None
 
 
 def _expected_timesteps(config: TrainConfig) -> int:
@@ -190,6 +218,7 @@ def train(
         raise MorphcompError(f"train needs a morphcomp Body, got {type(body).__name__}: use Body.parse")
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
+    config = for_task(config, task)
     spec = ControllerSpec(hidden=tuple(hidden))
     out_dir = Path(out_dir)
     check_out_dir(out_dir)
@@ -249,6 +278,10 @@ def train(
                 callback.close()
             learn_time = time.perf_counter() - learn_start
             model.save(work_dir / SB3_POLICY_FILES["final"])
+            heldout = None
+            if status == "done" and config.settings.fitness_protocol == HELD_OUT:
+                heldout, error = _heldout_evaluation(model, callback.best_state, eval_env, config, seed)
+                status = "failed" if error else status
             result = build_result(
                 record=record,
                 status=status,
@@ -268,6 +301,7 @@ def train(
                 backend=BACKEND,
                 squash_output=config.algo != "ppo",
                 versions=package_versions(),
+                heldout=heldout,
             )
             write_run_outputs(work_dir, result, record)
     finally:
