@@ -38,6 +38,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 STUDIES = ("reproduction", "reproduction-paper-preset", "reproduction-seeds", "control-sweep")
 """The specs in studies/ that make up the published results, in the order ``run`` runs them."""
+RUNNING_STUDIES = (
+    "seeds-other-tasks",
+    "control-sweep-obstacle",
+    "control-sweep-bidirectional",
+    "paper-budget-walker",
+)
+"""Issue 28's studies (held-out fitness), which ``run`` runs after :data:`STUDIES`; they join the
+published set once they are done."""
 REPORT_STUDIES = ("reproduction", "control-sweep")
 """The studies whose report (Markdown and PNG figures) is published: the issue's two studies. The
 other two are read through the README's analyses; their reports, like the reports' SVG copies and
@@ -80,12 +88,12 @@ def _log_segment(studies_dir: Path, record: dict[str, object]) -> None:
 
 def run_studies(studies_dir: Path, names: tuple[str, ...] = STUDIES) -> int:
     """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`), in the order of
-    :data:`STUDIES`; returns the first non-zero exit status."""
+    :data:`STUDIES` then :data:`RUNNING_STUDIES`; returns the first non-zero exit status."""
     studies_dir.mkdir(parents=True, exist_ok=True)
     # A shell that starts a command in the background without job control makes it ignore SIGINT,
     # and its children with it; SIGINT is how this driver and its studies stop cleanly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    for name in (n for n in STUDIES if n in names):
+    for name in (n for n in (*STUDIES, *RUNNING_STUDIES) if n in names):
         spec = REPO / "studies" / f"{name}.toml"
         start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
         _log_segment(studies_dir, {**start, "event": "start"})
@@ -441,8 +449,8 @@ def main() -> int:
     parser.add_argument(
         "--study",
         action="append",
-        choices=STUDIES,
-        help="run only this study (repeatable), and publish nothing; default: all four, then publish",
+        choices=(*STUDIES, *RUNNING_STUDIES),
+        help="run only this study (repeatable), and publish nothing; default: the published four, then publish",
     )
     args = parser.parse_args()
     if args.action == "run":

@@ -203,19 +203,27 @@ def test_a_held_out_result_exports_its_protocol_and_its_selection_score(tmp_path
     with _store(tmp_path) as store:
         store.complete_run("r0", result, _tar({}))
         [record] = dataset_records(store)
-    assert (record["fitness"], record["best_eval_return"], record["fitness_protocol"]) == (0.25, 0.75, "held-out")
+    assert (record["fitness"], record["best_eval_return"], record["fitness_protocol"]) == (
+        0.25,
+        0.75,
+        "held-out",
+    )
 
 
 def test_a_store_keeps_the_fitness_protocol_it_was_made_with(tmp_path) -> None:
     with StudyStore(tmp_path / "new", create=True) as store:
-        made = store.init_spec(spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out")
+        made = store.init_spec(
+            spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out"
+        )
         assert made == store.fitness_protocol() == "held-out"
     with StudyStore(tmp_path / "old", create=True) as store:
         # A store of the code before protocols: its spec is recorded, its protocol is not.
         with store.transaction() as db:
             db.execute("INSERT INTO meta (key, value) VALUES ('spec_hash', 'h')")
         assert store.fitness_protocol() == "best-eval"
-        resumed = store.init_spec(spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out")
+        resumed = store.init_spec(
+            spec_hash="h", spec_text="", spec_json="{}", version="0", fitness_protocol="held-out"
+        )
         assert resumed == "best-eval"
         assert store.get_meta("fitness_protocol") == "best-eval"
 

@@ -1023,5 +1023,33 @@ def run_cli(args: argparse.Namespace) -> int:
         comparisons = design_comparison(dataset, confounded, x2=args.x2)
         text += ["", *format_designs(comparisons, confounded.source)]
         document["design_comparison"] = {task: _json_object(c) for task, c in comparisons.items()}
+    if args.sweep_figure is not None:
+        from morphcomp.plots import save_figure
+        from morphcomp.plots.sweep import control_sweep_figure, controller_means
+
+        figure = control_sweep_figure(dataset.frame, args.outcome)
+        written = save_figure(figure, args.sweep_figure, formats=("png", "svg"))
+        means = controller_means(dataset.frame, args.outcome)
+        text += [
+            "",
+            *format_sweep_means(means, args.outcome),
+            f"figure: {', '.join(str(p) for p in written)}",
+        ]
+        document["sweep_means"] = _records(means)
     print(json.dumps(document, indent=2, allow_nan=False) if args.json else "\n".join(text))
     return 0
+
+
+def format_sweep_means(means: pd.DataFrame, outcome: str) -> list[str]:
+    """The control sweep's mean outcome over bodies per controller, with its 95 % t-interval."""
+    lines = [
+        f"control sweep: mean {outcome} over bodies per controller (95 % t-interval, bodies as replicates)"
+    ]
+    for task, rows in means.groupby("task", sort=False):
+        lines.append(f"  {task}")
+        for _, row in rows.iterrows():
+            lines.append(
+                f"    {row['controller']:>9}  log2 FLOPs {row['log2_flops']:6.2f}  n {row['n']:3d}  "
+                f"mean {row['mean']:.4g}  {_interval(row['ci_low'], row['ci_high'])}"
+            )
+    return lines

@@ -71,6 +71,13 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
         help="fit the paper's model and the composite·x2 interaction model side by side",
     )
     extra.add_argument(
+        "--sweep-figure",
+        type=Path,
+        metavar="PATH",
+        help="write the control sweep's figure (png, svg): the outcome against log2 FLOPs, a line per body "
+        "and the mean over bodies with its 95 %% CI, per task",
+    )
+    extra.add_argument(
         "--paired",
         type=Path,
         metavar="DATA",
@@ -88,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.analysis import analyze, format_text, load_dataset
     from morphcomp.fileio import check_writable_parent
 
-    if args.figure is not None:
-        check_writable_parent(args.figure, "--figure")
+    for flag, path in (("--figure", args.figure), ("--sweep-figure", args.sweep_figure)):
+        if path is not None:
+            check_writable_parent(path, flag)
 
     if (
         args.budget_sensitivity
@@ -98,11 +106,12 @@ def run(args: argparse.Namespace) -> int:
         or args.interaction_comparison
         or args.confounded is not None
         or args.paired is not None
+        or args.sweep_figure is not None
     ):
         from morphcomp.analysis_budget import run_cli
         from morphcomp.errors import MorphcompError
 
-        if args.outcome != "fitness" or args.interaction:
+        if (args.outcome != "fitness" and args.sweep_figure is None) or args.interaction:
             raise MorphcompError(
                 "--outcome and --interaction shape the regression table only; the budget, noise-ceiling, "
                 "transfer, interaction-comparison, --confounded and --paired analyses use fitness and their own "
