@@ -23,6 +23,7 @@ from morphcomp.analysis_budget import (
     interaction_comparison,
     noise_ceiling,
     paired_comparison,
+    protocol_mismatches,
     r2_confidence_interval,
     transfer_summary,
 )
@@ -274,6 +275,54 @@ def test_noise_ceiling_without_replicates_is_one_clear_error() -> None:
     frame = _replicates([1, 2, 3], ["a", "b", "c"])
     with pytest.raises(MorphcompError, match="no task has two runs of one body and controller"):
         noise_ceiling(prepare_dataset(frame, source="constructed"))
+
+
+def _with_task(frame: pd.DataFrame, task: str, protocol: str | None) -> pd.DataFrame:
+    frame = frame.assign(task=task, run_key=[f"{task}-{key}" for key in frame["run_key"]])
+    return frame if protocol is None else frame.assign(fitness_protocol=protocol)
+
+
+def test_a_goal_task_is_not_compared_across_fitness_protocols() -> None:
+    replicates = pd.concat(
+        [
+            _with_task(_replicates([1, 3, 4, 6, 8], ["a", "a", "b", "b", "b"]), task, "held-out")
+            for task in ("BidirectionalWalker-v0", "ObstacleTraverser-v1")
+        ],
+        ignore_index=True,
+    )
+    # The reference predates protocols (no column), so its fitness is the best evaluation return.
+    reference = pd.concat(
+        [
+            _with_task(_replicates([0, 2, 4, 6, 8, 10], list("uvwxyz")), task, None)
+            for task in ("BidirectionalWalker-v0", "ObstacleTraverser-v1", "Walker-v0")
+        ],
+        ignore_index=True,
+    )
+    replicates_set = prepare_dataset(replicates, source="seeds")
+    reference_set = prepare_dataset(reference, source="reproduction")
+    refused = protocol_mismatches(replicates_set, reference_set)
+    assert list(refused) == ["BidirectionalWalker-v0"]
+    assert "held-out against the reference's best-eval" in refused["BidirectionalWalker-v0"]
+    # ObstacleTraverser-v1 is deterministic: both protocols give the same number, so it is compared;
+    # Walker-v0 has no replicates and is left out.
+    result = noise_ceiling(replicates_set, reference=reference_set)
+    assert list(result) == ["ObstacleTraverser-v1"]
+    assert result["ObstacleTraverser-v1"].ceiling == pytest.approx(1 - (10 / 3) / 14, abs=1e-12)
+    only_goals = prepare_dataset(replicates[replicates["task"] == "BidirectionalWalker-v0"], source="seeds")
+    with pytest.raises(MorphcompError, match="fitness protocols differ"):
+        noise_ceiling(only_goals, reference=reference_set)
+    held_out_reference = prepare_dataset(reference.assign(fitness_protocol="held-out"), source="rerun")
+    assert protocol_mismatches(only_goals, held_out_reference) == {}
+    assert list(noise_ceiling(only_goals, reference=held_out_reference)) == ["BidirectionalWalker-v0"]
+
+
+def test_replicates_that_share_no_task_with_the_reference_are_one_clear_error() -> None:
+    replicates = prepare_dataset(_replicates([1, 3, 4, 6], ["a", "a", "b", "b"]), source="seeds")
+    reference = prepare_dataset(
+        _with_task(_replicates([0, 2, 4], list("uvw")), "Climber-v0", None), source="ref"
+    )
+    with pytest.raises(MorphcompError, match="share no task"):
+        noise_ceiling(replicates, reference=reference)
 
 
 @settings(max_examples=60, deadline=None)

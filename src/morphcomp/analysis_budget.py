@@ -394,6 +394,41 @@ def _group_columns(frame: pd.DataFrame) -> list[str]:
     return [c for c in GROUP_COLUMNS if c in frame]
 
 
+def _protocols(frame: pd.DataFrame) -> set[str]:
+    """The fitness protocols of these rows; a dataset from before protocols were recorded (no
+    ``fitness_protocol`` column) measured the best evaluation return."""
+    from morphcomp.control.presets import LEGACY_FITNESS_PROTOCOL
+
+    if "fitness_protocol" not in frame:
+        return {LEGACY_FITNESS_PROTOCOL} if len(frame) else set()
+    return set(frame["fitness_protocol"].fillna(LEGACY_FITNESS_PROTOCOL).astype(str))
+
+
+def protocol_mismatches(replicates: Dataset, reference: Dataset | None = None) -> dict[str, str]:
+    """The tasks whose fitness means different things in the runs a noise ceiling would compare,
+    each with the reason: a task that draws random goals (BidirectionalWalker-v0) whose replicates,
+    or replicates and reference, mix fitness protocols (held-out goal sequences against the one
+    sequence that selected the policy, docs/controllers.md). On a deterministic task every episode
+    is the same, so both protocols give the same number and nothing is refused."""
+    from morphcomp.tasks import has_random_goals
+
+    out = {}
+    for task in replicates.tasks:
+        if not has_random_goals(task):
+            continue
+        ours = _protocols(replicates.task_frame(task))
+        theirs = _protocols(reference.task_frame(task)) if reference is not None else set()
+        if len(ours | theirs) > 1:
+            where = " and ".join(sorted(ours)) + (
+                f" against the reference's {' and '.join(sorted(theirs))}" if theirs else ""
+            )
+            out[task] = (
+                f"{task}: fitness protocols differ ({where}); compare studies of one protocol, e.g. "
+                "studies/seeds-other-tasks.toml with studies/reproduction-bidirectional.toml (both held-out)"
+            )
+    return out
+
+
 def noise_ceiling(
     replicates: Dataset, *, reference: Dataset | None = None, fitness: str = "fitness"
 ) -> dict[str, NoiseCeiling]:
@@ -420,7 +455,8 @@ def noise_ceiling(
         fitness: the response column (e.g. a column of EvoGym re-evaluated fitness merged in).
 
     Returns:
-        Per task with at least one replicate group, in dataset order.
+        Per task with at least one replicate group (and, with ``reference``, runs there), in
+        dataset order; a task of :func:`protocol_mismatches` is left out.
 
     Raises:
         MorphcompError: no task has two runs of one body × controller, or a column is missing.
@@ -431,8 +467,14 @@ def noise_ceiling(
     if fitness not in frame:
         raise MorphcompError(f"{replicates.source}: no column {fitness!r}")
     keys = _group_columns(frame)
+    refused = protocol_mismatches(replicates, reference)
+    compared = [
+        task
+        for task in replicates.tasks
+        if task not in refused and (reference is None or task in reference.tasks)
+    ]
     out = {}
-    for task in replicates.tasks:
+    for task in compared:
         rows = frame[(frame["task"] == task) & frame[fitness].notna()]
         sizes = rows.groupby(keys, dropna=False)[fitness].transform("size")
         rows = rows[sizes >= 2]
@@ -469,6 +511,12 @@ def noise_ceiling(
             ceiling_ci=(1.0 - sigma_high / total_variance, 1.0 - sigma_low / total_variance),
             r2_cell_means=1.0 - ss_within / ss_total if ss_total > 0 else math.nan,
             reference=reference is not None,
+        )
+    if not out and refused:
+        raise MorphcompError(next(iter(refused.values())))
+    if not out and reference is not None and not set(replicates.tasks) & set(reference.tasks):
+        raise MorphcompError(
+            f"{replicates.source} and {reference.source} share no task; give the replicates of the analysed study's tasks"
         )
     if not out:
         raise MorphcompError(
@@ -1000,11 +1048,15 @@ def run_cli(args: argparse.Namespace) -> int:
         ceilings = noise_ceiling(replicates, reference=dataset)
         fits = regress(dataset, x2=args.x2)
         r2 = {task: fits[task].r2 if task in fits else None for task in ceilings}
+        refused = protocol_mismatches(replicates, dataset)
         text += ["", f"replicates: {replicates.source}", *format_noise(ceilings, r2)]
+        text += [f"  no ceiling: {reason}" for reason in refused.values()]
         document["noise_ceiling"] = {
             task: {**asdict(c), "between_seed_sd": c.between_seed_sd, "r2": r2[task]}
             for task, c in ceilings.items()
         }
+        if refused:
+            document["noise_ceiling_refused"] = refused
     if args.transfer:
         summaries = transfer_summary(dataset)
         text += ["", *format_transfer(summaries)]

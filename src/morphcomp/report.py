@@ -600,6 +600,9 @@ def _beyond_section(page: _Page, inputs: ReportInputs, analysis: Analysis, out: 
                     for task, c in ceilings.items()
                 ],
             )  # fmt: skip
+            refused = extra.protocol_mismatches(inputs.replicates, dataset)
+            if refused:
+                page.bullets([f"No ceiling for {reason}." for reason in refused.values()])
     page.heading(3, "Transfer to EvoGym")
     if "evogym_fitness" not in dataset.frame:
         page.paragraph(
