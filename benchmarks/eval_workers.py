@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.run_folder import BatchRun
+from morphcomp.training.fast import train_fast
+from morphcomp.training.run_folder import BatchRun
 
 
 def _batch(bodies: list, task: str, root: Path, workers: int | None) -> tuple[float, float, list[float]]:

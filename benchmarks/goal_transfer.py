@@ -22,12 +22,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from morphcomp.body import Body
-from morphcomp.control.backends import BACKENDS
-from morphcomp.control.episodes import run_episode, wrap_env
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import load_run
+from morphcomp.bodies.body import Body
 from morphcomp.tasks import make_env
+from morphcomp.training.backends import BACKENDS
+from morphcomp.training.episodes import run_episode, wrap_env
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.run_folder import load_run
 
 TASK = "BidirectionalWalker-v0"
 

@@ -9,7 +9,7 @@ ratio; then the full default run (100 × 1000 offspring) with its coverage, agai
 body by body (extrapolated from a slice). The baselines:
 
 * validity: EvoGym's ``is_connected`` + ``has_actuator`` per grid, and ``scipy.ndimage.label`` per grid
-  (as :mod:`morphcomp.body` validates one body), and a batched numpy flood fill (the other batched
+  (as :mod:`morphcomp.bodies.body` validates one body), and a batched numpy flood fill (the other batched
   method considered);
 * sampling: EvoGym's ``sample_robot`` per body (Python's ``random``);
 * a generation: per child, EvoGym-style mutation with retries, ``Body`` validation and
@@ -28,19 +28,10 @@ from evogym.utils import has_actuator, sample_robot
 from evogym.utils import is_connected as evogym_is_connected
 from scipy import ndimage
 
-from morphcomp.body import Body, InvalidBodyError
-from morphcomp.map_elites import (
-    SAMPLE_PD,
-    MapElitesConfig,
-    _streams,
-    cells_of,
-    compute_edges,
-    is_valid,
-    mutate,
-    run_map_elites,
-    sample_bodies,
-)
-from morphcomp.metrics import METRIC_NAMES, compute_metrics, normalized_matrix
+from morphcomp.bodies.body import Body, InvalidBodyError
+from morphcomp.bodies.map_elites import MapElitesConfig, _streams, cells_of, compute_edges, run_map_elites
+from morphcomp.bodies.metrics import METRIC_NAMES, compute_metrics, normalized_matrix
+from morphcomp.bodies.variation import SAMPLE_PD, is_valid, mutate, sample_bodies
 
 
 def best_of(repeats: int, function: Callable[[], object]) -> float:

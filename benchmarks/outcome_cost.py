@@ -6,7 +6,7 @@ Run: .venv/bin/python benchmarks/outcome_cost.py [--episodes 100] [--body 33333/
 One small fast-backend run (16×16, a few thousand steps, Walker-v0) is trained into a temporary
 folder first; its best policy is then played in ``--episodes`` episodes with Gaussian action noise
 (σ = 0.1), plus its unperturbed evaluation episode, by
-:func:`morphcomp.control.outcomes.robustness_outcomes` in each simulator. The fast figure is given
+:func:`morphcomp.evaluation.outcomes.robustness_outcomes` in each simulator. The fast figure is given
 with and without its first call's compilation (a study's outcome stage compiles once per task and
 controller size, then reuses it for every run). Both play full episodes of the task's length unless
 the robot finishes or goes unstable, so the two sides do the same number of env steps up to the
@@ -21,10 +21,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from morphcomp.body import Body
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.outcomes import Perturbations, robustness_outcomes
-from morphcomp.control.run_folder import BatchRun
+from morphcomp.bodies.body import Body
+from morphcomp.evaluation.outcomes import Perturbations, robustness_outcomes
+from morphcomp.training.fast import train_fast
+from morphcomp.training.run_folder import BatchRun
 
 TASK = "Walker-v0"
 

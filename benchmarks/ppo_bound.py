@@ -75,11 +75,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from morphcomp.body import Body
-from morphcomp.control.ppo_config import PPOConfig
-from morphcomp.control.ppo_jax import lane_keys, make_lane_functions, make_train
-from morphcomp.control.presets import resolve_config
+from morphcomp.bodies.body import Body
 from morphcomp.sim.env import BatchedTask
+from morphcomp.training.ppo_config import PPOConfig
+from morphcomp.training.ppo_jax import lane_keys, make_lane_functions, make_train
+from morphcomp.training.presets import resolve_config
 
 TASK = "Walker-v0"
 PAPER_SCALE_STEPS = 81 * 3 * 1_000_000
@@ -129,9 +129,9 @@ def machine_description() -> str:
 @functools.cache
 def _sorted_elites() -> tuple[Any, ...]:
     """The default MAP-Elites archive's elites, sorted by composite score (run once per process)."""
-    from morphcomp.map_elites import MapElitesConfig, run_map_elites
-    from morphcomp.metrics import compute_metrics
-    from morphcomp.study import StudyBody
+    from morphcomp.bodies.map_elites import MapElitesConfig, run_map_elites
+    from morphcomp.bodies.metrics import compute_metrics
+    from morphcomp.studies.driver import StudyBody
 
     archive = run_map_elites(MapElitesConfig(), progress=False)
     elites = [StudyBody(elite.body, tuple(elite.cell)) for elite in archive.elites]
@@ -140,7 +140,7 @@ def _sorted_elites() -> tuple[Any, ...]:
 
 def archive_bodies(n: int) -> list[Body]:
     """``n`` bodies of the default MAP-Elites archive spread by composite score, as ``--fast`` picks them."""
-    from morphcomp.study import spread_subset
+    from morphcomp.studies.driver import spread_subset
 
     return [b.body for b in spread_subset(list(_sorted_elites()), n)]
 

@@ -22,7 +22,7 @@ import numpy as np
 
 
 def random_valid_bodies(count: int, seed: int) -> list[np.ndarray]:
-    from morphcomp.body import Body, InvalidBodyError
+    from morphcomp.bodies.body import Body, InvalidBodyError
 
     rng = np.random.default_rng(seed)
     out: list[np.ndarray] = []

@@ -13,9 +13,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from morphcomp.body import Body
-from morphcomp.study import run_study
-from morphcomp.study_spec import ExecutorSpec, StudySpec
+from morphcomp.bodies.body import Body
+from morphcomp.studies.driver import run_study
+from morphcomp.studies.spec import ExecutorSpec, StudySpec
 
 BODIES = ["33333/33333/33333", "44444/40004/40004", "34343/30003/33333", "33433/33033/33033"]
 

@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from morphcomp.body import Body
-from morphcomp.control import train
+from morphcomp.bodies.body import Body
 from morphcomp.tasks import make_env
+from morphcomp.training import train
 
 TASK = "Walker-v0"
 
@@ -75,8 +75,8 @@ def _fast_rate(
     args: argparse.Namespace, bodies: list[Body], preset: str, hidden: tuple[int, ...]
 ) -> tuple[float, float]:
     """The fast backend's aggregate training rate (excluding compilation and evaluations) and wall time."""
-    from morphcomp.control.fast_training import train_fast
-    from morphcomp.control.run_folder import BatchRun
+    from morphcomp.training.fast import train_fast
+    from morphcomp.training.run_folder import BatchRun
 
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()

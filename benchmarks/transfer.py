@@ -26,14 +26,14 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from morphcomp.body import Body
-from morphcomp.control import train
-from morphcomp.control.evaluation import evaluate_run
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.run_folder import BatchRun
-from morphcomp.map_elites import MapElitesConfig, run_map_elites
-from morphcomp.metrics import compute_metrics
-from morphcomp.study import StudyBody, spread_subset
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.map_elites import MapElitesConfig, run_map_elites
+from morphcomp.bodies.metrics import compute_metrics
+from morphcomp.evaluation.replay import evaluate_run
+from morphcomp.studies.driver import StudyBody, spread_subset
+from morphcomp.training import train
+from morphcomp.training.fast import train_fast
+from morphcomp.training.run_folder import BatchRun
 
 TASK = "Walker-v0"
 

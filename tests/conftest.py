@@ -76,7 +76,7 @@ TINY_STUDY_SPEC = tiny_spec()
 def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A one-run study on real EvoGym (Walker-v0, 8 hidden units, 256 steps), made by the CLI; copy
     it before changing it."""
-    from morphcomp.body import Body
+    from morphcomp.bodies.body import Body
     from tests.cli_helpers import morphcomp
 
     root = tmp_path_factory.mktemp("tiny-study")

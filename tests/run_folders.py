@@ -20,9 +20,9 @@ from typing import Any
 import pandas as pd
 import torch
 
-from morphcomp.analysis import prepare_dataset
-from morphcomp.metrics import METRIC_NAMES, compute_metrics
-from morphcomp.report import ReportInputs
+from morphcomp.analysis.dataset import prepare_dataset
+from morphcomp.bodies.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.report.inputs import ReportInputs
 
 
 class _RunsShell:
@@ -73,7 +73,7 @@ def replace_sb3_weights(zip_path: Path, state_dict: dict[str, torch.Tensor]) -> 
 
 def one_run_report_inputs(result: Any, *, run_key: str, study_dir: Path) -> ReportInputs:
     """Report inputs of a dataset holding the one run ``result`` (a RunResult) of ``study_dir``."""
-    from morphcomp.body import Body
+    from morphcomp.bodies.body import Body
 
     metrics = compute_metrics(Body.from_text(result.body_text))
     row = {
@@ -232,11 +232,11 @@ def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Pa
     ``root/fast`` has no run.json yet: what fitness it records is the caller's to measure. Returns the
     SB3 run's RunResult and the two folders.
     """
-    from morphcomp.body import Body
-    from morphcomp.control import train
-    from morphcomp.control.evaluation import load_policy
-    from morphcomp.control.portable import PortablePolicy
-    from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
+    from morphcomp.bodies.body import Body
+    from morphcomp.evaluation.replay import load_policy
+    from morphcomp.training import train
+    from morphcomp.training.portable import PortablePolicy
+    from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, load_run
 
     sb3, fast = root / "sb3", root / "fast"
     result = train(
@@ -261,7 +261,7 @@ def episode_by_hand(
     import gymnasium as gym
     import numpy as np
 
-    from morphcomp.body import Body
+    from morphcomp.bodies.body import Body
     from morphcomp.tasks import make_env
 
     grid = Body.from_text(body)

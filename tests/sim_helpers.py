@@ -9,7 +9,7 @@ import evogym.simulator_cpp as evogym_cpp
 import gymnasium as gym
 import numpy as np
 
-from morphcomp.body import Body, InvalidBodyError
+from morphcomp.bodies.body import Body, InvalidBodyError
 
 TASK_IDS = ("Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1")
 

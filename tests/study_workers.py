@@ -7,7 +7,7 @@ import signal
 import time
 from pathlib import Path
 
-from morphcomp.workers import BatchOutcome, BatchTask, execute
+from morphcomp.studies.workers import BatchOutcome, BatchTask, execute
 
 
 def crash_for_width_8(batch: BatchTask) -> BatchOutcome:
@@ -31,8 +31,8 @@ def record_pids_then_sleep(batch: BatchTask) -> BatchOutcome:
 def _study_run_dying_after(method: str, argv: list[str]) -> None:
     """``morphcomp study run ARGV`` whose driver SIGKILLs itself right after its first call of
     ``StudyStore.<method>`` returns."""
-    from morphcomp import store
     from morphcomp.cli import main
+    from morphcomp.studies import store
 
     original = getattr(store.StudyStore, method)
 

@@ -22,22 +22,12 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from morphcomp import cli
-from morphcomp.analysis import (
-    LEVEL_COLUMNS,
-    NORM_COLUMNS,
-    PAPER_REGRESSION,
-    analyze,
-    fit_ols,
-    format_fit,
-    format_text,
-    load_csv_dataset,
-    paper_row,
-    paper_verdicts,
-    prepare_dataset,
-)
-from morphcomp.body import ACTUATORS, Body, InvalidBodyError
+from morphcomp.analysis.dataset import LEVEL_COLUMNS, NORM_COLUMNS, load_csv_dataset, prepare_dataset
+from morphcomp.analysis.regression import PAPER_REGRESSION, analyze, fit_ols, paper_row
+from morphcomp.analysis.tables import format_fit, format_text, paper_verdicts
+from morphcomp.bodies.body import ACTUATORS, Body, InvalidBodyError
+from morphcomp.bodies.metrics import METRIC_NAMES, normalized_matrix, raw_metrics
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import METRIC_NAMES, normalized_matrix, raw_metrics
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import _grow_connected
 
@@ -776,7 +766,7 @@ def test_raw_flops_coefficients_keep_their_digits_and_the_paper_row_is_flagged()
 def test_the_x2_choices_are_defined_once_and_match_the_analysis_type() -> None:
     from typing import get_args
 
-    from morphcomp.analysis import X2Column
+    from morphcomp.analysis.dataset import X2Column
     from morphcomp.commands import analyze as analyze_command
     from morphcomp.commands import report as report_command
 

@@ -1,4 +1,4 @@
-"""morphcomp.analysis_budget: budget sensitivity, noise ceiling and the interaction model, on
+"""morphcomp.analysis.budget: budget sensitivity, noise ceiling and the interaction model, on
 constructed data whose answers are known exactly or computed by hand."""
 
 from __future__ import annotations
@@ -13,20 +13,23 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from morphcomp.analysis import Dataset, fit_ols, prepare_dataset
-from morphcomp.analysis_budget import (
+from morphcomp.analysis.budget import (
     budget_sensitivity,
     conclusion,
-    design_comparison,
     fitness_at_checkpoints,
     half_budget_conclusions,
-    interaction_comparison,
     noise_ceiling,
-    paired_comparison,
     protocol_mismatches,
     r2_confidence_interval,
+)
+from morphcomp.analysis.comparisons import (
+    design_comparison,
+    interaction_comparison,
+    paired_comparison,
     transfer_summary,
 )
+from morphcomp.analysis.dataset import Dataset, prepare_dataset
+from morphcomp.analysis.regression import fit_ols
 from morphcomp.errors import MorphcompError
 from morphcomp.plots.budget import budget_sensitivity_figure
 from tests.cli_helpers import assert_one_line_error, morphcomp

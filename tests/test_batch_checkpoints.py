@@ -20,24 +20,23 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.control import fast_training
-from morphcomp.control.backends import get_backend
-from morphcomp.control.batch_checkpoint import (
+from morphcomp.bodies.body import Body
+from morphcomp.studies.driver import CHECKPOINTS_DIR, BatchTicker, batch_runs, open_study, run_study
+from morphcomp.studies.spec import StudySpec, plan_runs
+from morphcomp.studies.workers import WORKER_LOG, BatchTask, execute
+from morphcomp.training import fast as fast_training
+from morphcomp.training.backends import get_backend
+from morphcomp.training.batch_checkpoint import (
     CHECKPOINT_FILE,
     Checkpoint,
     CheckpointError,
     load_checkpoint,
-    read_progress,
     save_checkpoint,
-    write_progress,
 )
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import BatchRun, EvalPoint, RunRecord
-from morphcomp.study import CHECKPOINTS_DIR, BatchTicker, batch_runs, open_study, run_study
-from morphcomp.study_spec import StudySpec, plan_runs
-from morphcomp.workers import WORKER_LOG, BatchTask, execute
+from morphcomp.training.batch_progress import read_progress, write_progress
+from morphcomp.training.fast import train_fast
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.run_folder import BatchRun, EvalPoint, RunRecord
 from tests.cli_helpers import morphcomp
 from tests.run_folders import run_folder_fingerprint
 

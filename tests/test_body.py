@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 
-from morphcomp.body import Body, InvalidBodyError
+from morphcomp.bodies.body import Body, InvalidBodyError
 from tests.conftest import valid_grids
 
 INVALID = {

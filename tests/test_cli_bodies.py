@@ -8,11 +8,11 @@ import re
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.map_elites import MapElitesConfig, run_map_elites
+from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.commands.bodies import parse_edges
 from morphcomp.errors import MorphcompError
-from morphcomp.map_elites import MapElitesConfig, run_map_elites
-from morphcomp.metrics import METRIC_NAMES
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.test_map_elites import FIXED, cell_by_definition, check_archive, count_edges_below
 

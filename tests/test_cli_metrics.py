@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import valid_grids
 from tests.test_metrics import reference_metrics

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from morphcomp.commands.demo import DEMO_SPECS, add_evogym_fitness, best_run_lines
-from morphcomp.study_spec import StudySpec
+from morphcomp.studies.spec import StudySpec
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
 

@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.control import RunResult, evaluate_run
-from morphcomp.control.evaluation import build_env, load_policy
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
+from morphcomp.evaluation import evaluate_run
+from morphcomp.evaluation.replay import build_env, load_policy
+from morphcomp.training import RunResult
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, load_run
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import episode_by_hand, sb3_run_with_fast_copy
 
@@ -236,7 +237,7 @@ def test_render_draws_a_fast_run_in_evogym(runs, tmp_path) -> None:
     # render_gif takes its environment and policy from run_env and load_policy: a fast run's
     # portable policy is drawn by EvoGym's renderer, and the episode is its EvoGym evaluation.
     # (Here rather than in tests/test_render.py because it needs this module's fast run.)
-    from morphcomp.control.render import render_gif
+    from morphcomp.evaluation.render import render_gif
 
     rendered = render_gif(runs.fast, tmp_path / "fast.gif", every=50, width=64, height=32)
     assert (rendered.steps, rendered.frames) == (500, 11)

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 
 # Observation = constant + 2n, n the robot's point masses (walk.py, multi_goal.py, traverse.py).
 OBS_CONSTANT = {"Walker-v0": 2, "BidirectionalWalker-v0": 5, "ObstacleTraverser-v1": 14}

@@ -11,18 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.control import train
-from morphcomp.control.evaluation import evaluate_run
-from morphcomp.control.fast_training import portable_policy, train_fast
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.ppo_jax import PPOConfig, make_train
-from morphcomp.control.run_folder import BatchRun
-from morphcomp.control.spec import env_dims, flops
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
+from morphcomp.evaluation.replay import evaluate_run
 from morphcomp.sim.env import BatchedTask
-from morphcomp.study import run_study, study_status
-from morphcomp.study_spec import SpecError, StudySpec
+from morphcomp.studies.driver import run_study, study_status
+from morphcomp.studies.spec import SpecError, StudySpec
+from morphcomp.training import train
+from morphcomp.training.fast import train_fast
+from morphcomp.training.fast_evaluation import portable_policy
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.ppo_jax import PPOConfig, make_train
+from morphcomp.training.run_folder import BatchRun
+from morphcomp.training.spec import env_dims, flops
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import run_folder_fingerprint
 from tests.study_workers import crash_for_width_8

@@ -17,12 +17,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch.utils.flop_counter import FlopCounterMode
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from morphcomp.cli import main
-from morphcomp.control import ControllerSpec, env_dims, flops, flops_detailed, log2_flops, parse_hidden
-from morphcomp.control.spec import actor_network, module_flops
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import make_env
+from morphcomp.training import ControllerSpec, env_dims, flops, flops_detailed, log2_flops, parse_hidden
+from morphcomp.training.spec import actor_network, module_flops
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import valid_grids
 

@@ -13,9 +13,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from morphcomp.control.batch_checkpoint import PROGRESS_FILE, BatchProgress, CheckpointError, read_progress
 from morphcomp.errors import MorphcompError
-from morphcomp.store import StudyStore, dataset_records, outcome_records
+from morphcomp.studies.dataset import dataset_records, outcome_records
+from morphcomp.studies.store import StudyStore
+from morphcomp.training.batch_checkpoint import CheckpointError
+from morphcomp.training.batch_progress import PROGRESS_FILE, BatchProgress, read_progress
 
 FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

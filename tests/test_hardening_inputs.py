@@ -22,13 +22,13 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from morphcomp.analysis import load_dataset
-from morphcomp.body import Body
-from morphcomp.control.presets import MAX_TIMESTEPS, resolve_config
-from morphcomp.control.render import check_render_options
-from morphcomp.control.spec import MAX_LAYER_SIZE, validate_hidden
+from morphcomp.analysis.dataset import load_dataset
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.study_spec import TOP_LEVEL_KEYS, StudySpec
+from morphcomp.evaluation.render import check_render_options
+from morphcomp.studies.spec import TOP_LEVEL_KEYS, StudySpec
+from morphcomp.training.presets import MAX_TIMESTEPS, resolve_config
+from morphcomp.training.spec import MAX_LAYER_SIZE, validate_hidden
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -504,7 +504,7 @@ def test_study_spec_load_on_random_text(text: str) -> None:
 
 
 def test_an_unknown_map_elites_key_with_a_line_break_is_one_line_when_read_directly() -> None:
-    from morphcomp.map_elites import MapElitesConfig
+    from morphcomp.bodies.map_elites import MapElitesConfig
 
     with pytest.raises(MorphcompError, match=r"map-elites 'grid\\nx': unknown setting") as err:
         MapElitesConfig.from_dict({"grid\nx": 1})

@@ -14,15 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.control import evaluate_run, train
-from morphcomp.control.backends import get_backend
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.presets import GOAL_TASK_EPISODES, for_task, resolve_config
-from morphcomp.control.run_folder import BatchRun, fitness_episodes, load_run, selection_episodes
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.study_spec import StudySpec, plan_runs
+from morphcomp.evaluation import evaluate_run
+from morphcomp.studies.spec import StudySpec, plan_runs
+from morphcomp.training import train
+from morphcomp.training.backends import get_backend
+from morphcomp.training.fast import train_fast
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.presets import GOAL_TASK_EPISODES, for_task, resolve_config
+from morphcomp.training.run_folder import BatchRun, fitness_episodes, load_run, selection_episodes
 from tests.conftest import tiny_spec
 from tests.run_folders import episode_by_hand
 

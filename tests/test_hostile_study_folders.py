@@ -22,10 +22,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from morphcomp.control.batch_checkpoint import PROGRESS_FILE, CheckpointError, read_progress
 from morphcomp.errors import MorphcompError
 from morphcomp.sim.padding import checked_padding
-from morphcomp.store import is_run_key
+from morphcomp.studies.schema import is_run_key
+from morphcomp.training.batch_checkpoint import CheckpointError
+from morphcomp.training.batch_progress import PROGRESS_FILE, read_progress
 from tests.bombs import npy_header, zip_of_zeros
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import TINY_STUDY_SPEC
@@ -53,7 +54,7 @@ def _only_run(study: Path) -> Path:
 
 
 def _planted_spec(root: Path, bodies: tuple[str, ...] = ("333/303",), outcomes: str = "") -> Path:
-    from morphcomp.body import Body
+    from morphcomp.bodies.body import Body
 
     (root / "bodies").mkdir(parents=True, exist_ok=True)
     for i, text in enumerate(bodies):
@@ -165,8 +166,8 @@ def test_row_6_a_checkpoint_with_a_huge_clock_or_array_header_is_refused_not_rai
 def test_row_6_a_refused_checkpoint_is_set_aside_with_one_warning(tmp_path, capfd) -> None:
     from types import SimpleNamespace
 
-    from morphcomp.control.batch_checkpoint import CHECKPOINT_FILE, CheckpointSchedule
-    from morphcomp.control.fast_training import _resume
+    from morphcomp.training.batch_checkpoint import CHECKPOINT_FILE, CheckpointSchedule
+    from morphcomp.training.fast import _resume
 
     schedule = CheckpointSchedule(folder=tmp_path, every_s=60)
     (tmp_path / CHECKPOINT_FILE).write_bytes(b"not a checkpoint")

@@ -1,11 +1,20 @@
-"""The package's layers import one way: no module imports, at module level, a module that imports it
-back (directly or through others). Imports inside functions are how heavy packages are deferred and
-are not counted; ``TYPE_CHECKING`` blocks are not imports at run time either. An import names the
-module it depends on (``from a.b import c`` depends on ``a.b.c``, a module, or on ``a.b``)."""
+"""The package's layers import one way, as docs/architecture.md states them.
+
+- No module imports, at module level, a module that imports it back (directly or through others).
+- No module imports, at module level or inside a function, a module of a later stage: the stages
+  are :data:`LAYERS`, in the order data flows through them. Imports inside functions are how heavy
+  packages are deferred, so they count here as much as any.
+- A command module imports only the standard library and the foundation at module level, so that
+  ``morphcomp --help`` stays fast and a bad argument is refused before torch, JAX or EvoGym load.
+
+``TYPE_CHECKING`` blocks are not imports at run time. An import names the module it depends on
+(``from a.b import c`` depends on ``a.b.c``, a module, or on ``a.b``)."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import morphcomp
@@ -22,17 +31,59 @@ def _is_type_checking(node: ast.If) -> bool:
     return isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
 
 
-def _top_level_imports(path: Path, modules: set[str]) -> set[str]:
-    """The package modules ``path`` imports at module level (a package counts as its __init__)."""
+# The stages, in the order data flows through them (docs/architecture.md); a module belongs to the
+# longest prefix that names it. plots is one package whose modules draw at the level of what they
+# draw: its __init__ (colours, save_figure) is foundation, the archive's figures are a body stage's,
+# the analyses' figures are the report's.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    (
+        "foundation",
+        ("morphcomp.errors", "morphcomp.limits", "morphcomp.fileio", "morphcomp.children", "morphcomp.plots"),
+    ),
+    ("bodies", ("morphcomp.bodies", "morphcomp.plots.archive")),
+    ("tasks", ("morphcomp.tasks", "morphcomp.sim")),
+    ("training", ("morphcomp.training",)),
+    ("evaluation", ("morphcomp.evaluation",)),
+    ("studies", ("morphcomp.studies",)),
+    ("analysis", ("morphcomp.analysis",)),
+    (
+        "report",
+        ("morphcomp.report", "morphcomp.plots.analysis", "morphcomp.plots.budget", "morphcomp.plots.sweep"),
+    ),
+    ("commands", ("morphcomp.commands", "morphcomp.cli", "morphcomp.__main__")),
+)
+# The package's own __init__ is its public face (Body, the metrics, __version__): above every
+# stage as an importer, and importable from anywhere for __version__.
+FACADE = "morphcomp"
+
+
+def layer_of(module: str) -> int:
+    """The index in :data:`LAYERS` of the stage ``module`` belongs to."""
+    best, index = "", -1
+    for position, (_, prefixes) in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best):
+                best, index = prefix, position
+    assert index >= 0, f"{module} is in no layer of LAYERS: add it"
+    return index
+
+
+def _imports(path: Path, modules: set[str], *, lazy: bool = False) -> set[str]:
+    """The package modules ``path`` imports at module level, or anywhere with ``lazy`` (a package
+    counts as its __init__)."""
     tree = ast.parse(path.read_text())
     found: set[str] = set()
     pending = list(tree.body)
     while pending:
         node = pending.pop()
-        if isinstance(node, ast.If) and not _is_type_checking(node):
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            continue
+        if isinstance(node, ast.If):
             pending += node.body + node.orelse
         elif isinstance(node, ast.Try):
-            pending += node.body + node.orelse + node.finalbody
+            pending += node.body + node.orelse + node.finalbody + [h for h in node.handlers]
+        elif lazy and not isinstance(node, (ast.Import, ast.ImportFrom)):
+            pending += list(ast.iter_child_nodes(node))
         elif isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -47,7 +98,7 @@ def _top_level_imports(path: Path, modules: set[str]) -> set[str]:
 def _graph() -> dict[str, set[str]]:
     paths = sorted(PACKAGE.rglob("*.py"))
     modules = {_module_name(p) for p in paths}
-    return {_module_name(p): _top_level_imports(p, modules) - {_module_name(p)} for p in paths}
+    return {_module_name(p): _imports(p, modules) - {_module_name(p)} for p in paths}
 
 
 def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -74,7 +125,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_module_level_import_circle_in_the_package() -> None:
     graph = _graph()
-    assert "morphcomp.control.run_folder" in graph and "morphcomp.map_elites" in graph
+    assert "morphcomp.training.run_folder" in graph and "morphcomp.bodies.map_elites" in graph
     cycle = _cycle(graph)
     assert cycle is None, " -> ".join(cycle or [])
 
@@ -82,3 +133,49 @@ def test_no_module_level_import_circle_in_the_package() -> None:
 def test_the_cycle_finder_finds_a_circle() -> None:
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_module_imports_a_later_stage_even_inside_a_function() -> None:
+    paths = sorted(PACKAGE.rglob("*.py"))
+    modules = {_module_name(p) for p in paths}
+    upward = [
+        f"{_module_name(p)} ({LAYERS[layer_of(_module_name(p))][0]}) imports {target} ({LAYERS[layer_of(target)][0]})"
+        for p in paths
+        if _module_name(p) != FACADE
+        for target in sorted(_imports(p, modules, lazy=True) - {FACADE})
+        if layer_of(target) > layer_of(_module_name(p))
+    ]
+    assert not upward, "\n".join(upward)
+
+
+# What a command may not load to build its parser: the frameworks a run, an analysis or a report
+# needs, each of them seconds to import. A command imports them inside its run(args).
+HEAVY_PACKAGES = (
+    "torch", "jax", "evogym", "stable_baselines3", "numba", "matplotlib", "pandas", "statsmodels", "ray",
+)  # fmt: skip
+
+
+def test_building_every_commands_parser_loads_no_framework() -> None:
+    # A fresh interpreter: this test process has imported everything already.
+    probe = (
+        "import sys\n"
+        "from morphcomp import cli\n"
+        "cli.build_parser()\n"
+        f"print(','.join(name for name in {HEAVY_PACKAGES!r} if name in sys.modules))\n"
+    )
+    loaded = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=PACKAGE.parent
+    ).stdout.strip()
+    assert loaded == "", f"building the CLI parser imported {loaded}"
+
+
+def test_the_layer_check_sees_an_import_inside_a_function(tmp_path) -> None:
+    module = tmp_path / "m.py"
+    module.write_text("def f():\n    from morphcomp.report import writer\n")
+    assert _imports(module, {"morphcomp.report.writer"}, lazy=True) == {"morphcomp.report.writer"}
+    assert _imports(module, {"morphcomp.report.writer"}) == set()
+    assert (
+        layer_of("morphcomp.report.writer")
+        > layer_of("morphcomp.analysis.budget")
+        > layer_of("morphcomp.bodies")
+    )

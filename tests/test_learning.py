@@ -22,12 +22,13 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from morphcomp.body import Body
-from morphcomp.control import ControllerSpec, evaluate_run, train
-from morphcomp.control.evaluation import load_policy
-from morphcomp.control.ppo_jax import PPOConfig, lane_keys, make_train
-from morphcomp.control.run_folder import load_run
+from morphcomp.bodies.body import Body
+from morphcomp.evaluation import evaluate_run
+from morphcomp.evaluation.replay import load_policy
 from morphcomp.sim.env import BatchedTask, EnvState
+from morphcomp.training import ControllerSpec, train
+from morphcomp.training.ppo_jax import PPOConfig, lane_keys, make_train
+from morphcomp.training.run_folder import load_run
 from tests.run_folders import replace_sb3_weights
 
 BODY = "33/34"

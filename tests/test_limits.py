@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 
 from morphcomp import limits
-from morphcomp.body import Body, InvalidBodyError
+from morphcomp.bodies.body import Body, InvalidBodyError
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import UnreadableArchive, read_plain_npz
-from morphcomp.study_spec import StudySpec
+from morphcomp.studies.spec import StudySpec
 from tests.bombs import npy_header, zip_of_zeros
 from tests.cli_helpers import MORPHCOMP, assert_one_line_error
 
@@ -167,7 +167,7 @@ def test_row_12_numpys_three_line_header_message_is_one_line(tmp_path) -> None:
 
 
 def test_row_2_the_envs_bound_is_checked_before_anything_is_built() -> None:
-    from morphcomp.control.ppo_config import PPOConfig
+    from morphcomp.training.ppo_config import PPOConfig
 
     message = _timed_refusal(PPOConfig, hidden=(8,), n_envs=100_000_000, n_steps=128, batch_size=128)
     assert "n_envs is 100,000,000" in message

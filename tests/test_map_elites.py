@@ -14,22 +14,18 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from morphcomp.body import Body, InvalidBodyError, validate_grid
-from morphcomp.errors import MorphcompError
-from morphcomp.map_elites import (
-    SAMPLE_PD,
+from morphcomp.bodies.body import Body, InvalidBodyError, validate_grid
+from morphcomp.bodies.map_elites import (
     Archive,
     MapElitesConfig,
     _streams,
     bin_index,
     compute_edges,
-    is_connected,
-    is_valid,
-    mutate,
     run_map_elites,
-    sample_bodies,
 )
-from morphcomp.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.bodies.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.bodies.variation import SAMPLE_PD, is_connected, is_valid, mutate, sample_bodies
+from morphcomp.errors import MorphcompError
 
 SMALL = {"generations": 40, "reference": 2000}
 
@@ -407,9 +403,7 @@ def test_the_domain_layer_does_not_import_the_figures() -> None:
     import subprocess
     import sys
 
-    code = (
-        "import sys, morphcomp.map_elites; print(any(m.startswith('morphcomp.plots') for m in sys.modules))"
-    )
+    code = "import sys, morphcomp.bodies.map_elites; print(any(m.startswith('morphcomp.plots') for m in sys.modules))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "False"
 

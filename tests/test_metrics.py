@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from morphcomp.body import Body
-from morphcomp.metrics import METRIC_NAMES, compute_metrics, normalized_matrix, raw_metrics
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.metrics import METRIC_NAMES, compute_metrics, normalized_matrix, raw_metrics
 from tests.conftest import valid_grids
 
 LOG4 = math.log(4)

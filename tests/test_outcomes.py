@@ -1,4 +1,4 @@
-"""Energy and robustness outcomes (morphcomp.control.outcomes) and ``evaluate --energy/--robustness``.
+"""Energy and robustness outcomes (morphcomp.evaluation.outcomes) and ``evaluate --energy/--robustness``.
 
 The pure outcome functions are checked against values computed by hand; the actuators' work
 against an independent NumPy integration on the reference physics; the episode-level outcomes on
@@ -17,31 +17,33 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from morphcomp.cli import main
-from morphcomp.control import evaluate_run
-from morphcomp.control.evaluation import load_policy
-from morphcomp.control.outcomes import (
+from morphcomp.errors import MorphcompError
+from morphcomp.evaluation import evaluate_run
+from morphcomp.evaluation.measures import (
     ENERGY_COLUMNS,
     NO_WORK_IN_EVOGYM,
-    Perturbations,
     actuation_effort,
     actuator_work,
     control_energy,
     cost_of_transport,
     cost_of_transport_reason,
-    energy_outcomes,
     robot_mass,
+    robustness_ratio,
+)
+from morphcomp.evaluation.outcomes import (
+    Perturbations,
+    energy_outcomes,
     robustness_columns,
     robustness_outcomes,
-    robustness_ratio,
     transfer_outcomes,
 )
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import PORTABLE_POLICY_FILES, load_run
-from morphcomp.errors import MorphcompError
+from morphcomp.evaluation.replay import load_policy
 from morphcomp.sim import constants as c
 from morphcomp.tasks import make_env
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, load_run
 from tests.run_folders import episode_by_hand, sb3_run_with_fast_copy
 
 TASK = "Walker-v0"
@@ -154,12 +156,12 @@ def test_bodies_of_one_shape_share_the_compiled_simulator_exactly() -> None:
     import jax
     import jax.numpy as jnp
 
-    from morphcomp.control.outcomes import _fast_functions
+    from morphcomp.evaluation.players import fast_functions
     from morphcomp.sim.env import BatchedTask
     from morphcomp.sim.gym import next_reset_key
 
-    first, reset, step = _fast_functions(TASK, BODY, None)
-    other, shared_reset, shared_step = _fast_functions(TASK, "34/43", first.padding)
+    first, reset, step = fast_functions(TASK, BODY, None)
+    other, shared_reset, shared_step = fast_functions(TASK, "34/43", first.padding)
     assert (shared_reset, shared_step) == (reset, step)
     own = BatchedTask.build(TASK, [Body.from_text("34/43").grid], padding=first.padding)
     own_reset, own_step = jax.jit(jax.vmap(own.reset)), jax.jit(jax.vmap(own.step))
@@ -408,8 +410,8 @@ def _evogym_return_with_goals(policy: PortablePolicy, seed: int, goals: list[int
 def test_a_fast_runs_transfer_replays_the_fast_simulators_goals_in_evogym(tmp_path) -> None:
     # The same seed draws other goals in EvoGym (Python's random) than in the fast simulator (a JAX
     # key): the transfer check must play the goals the run's fitness was measured on.
-    from morphcomp.control.backends import BACKENDS
     from morphcomp.sim.gym import FastEnv
+    from morphcomp.training.backends import BACKENDS
 
     body = "33333/30303"
     runs = _runs(tmp_path, body=body, task="BidirectionalWalker-v0")

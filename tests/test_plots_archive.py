@@ -10,7 +10,7 @@ import pytest
 from matplotlib.colors import to_rgba
 from PIL import Image
 
-from morphcomp.map_elites import Archive, MapElitesConfig, run_map_elites
+from morphcomp.bodies.map_elites import Archive, MapElitesConfig, run_map_elites
 from morphcomp.plots import MATERIAL_COLORS
 from morphcomp.plots.archive import (
     _material_image,

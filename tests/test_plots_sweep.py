@@ -8,8 +8,9 @@ import pandas as pd
 import pytest
 from matplotlib.collections import PolyCollection
 
+from morphcomp.analysis.comparisons import controller_means
 from morphcomp.errors import MorphcompError
-from morphcomp.plots.sweep import control_sweep_figure, controller_means
+from morphcomp.plots.sweep import control_sweep_figure
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
 # Three bodies x two controllers on one task, and one body x one controller on another.

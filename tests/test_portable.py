@@ -13,12 +13,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from morphcomp.body import Body
-from morphcomp.control.evaluation import build_env
-from morphcomp.control.portable import FORMAT_VERSION, PortablePolicy
-from morphcomp.control.spec import ControllerSpec, flops
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
+from morphcomp.evaluation.replay import build_env
 from morphcomp.sim.constants import ACTION_HIGH, ACTION_LOW
+from morphcomp.training.portable import FORMAT_VERSION, PortablePolicy
+from morphcomp.training.spec import ControllerSpec, flops
 
 BODY = "33/33"  # Walker-v0: obs_dim 22, act_dim 4
 

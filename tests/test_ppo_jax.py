@@ -20,8 +20,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from morphcomp.body import Body
-from morphcomp.control.ppo_jax import (
+from morphcomp.bodies.body import Body
+from morphcomp.errors import MorphcompError
+from morphcomp.sim.env import BatchedTask
+from morphcomp.sim.gym import FastEnv
+from morphcomp.training.ppo_jax import (
     Layer,
     Params,
     PPOConfig,
@@ -31,10 +34,7 @@ from morphcomp.control.ppo_jax import (
     make_optimiser,
     make_train,
 )
-from morphcomp.control.presets import resolve_config
-from morphcomp.errors import MorphcompError
-from morphcomp.sim.env import BatchedTask
-from morphcomp.sim.gym import FastEnv
+from morphcomp.training.presets import resolve_config
 
 SMALL = "3/3"  # 2 actuators
 # SB3 trains in float32: weights agree to its rounding (~3e-8 measured), updates are ~1e-3.

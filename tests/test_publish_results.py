@@ -152,7 +152,7 @@ transfer = true
 
 
 def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
-    from morphcomp.body import Body
+    from morphcomp.bodies.body import Body
 
     (tmp_path / "bodies").mkdir()
     Body.from_text("333/303").save(tmp_path / "bodies" / "a.json")

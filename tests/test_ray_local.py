@@ -24,8 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-from morphcomp.executors import RayExecutor
-from morphcomp.workers import BatchOutcome, BatchTask, RunTask
+from morphcomp.studies.executors import RayExecutor
+from morphcomp.studies.workers import BatchOutcome, BatchTask, RunTask
 
 flags = Path(sys.argv[1])
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageSequence
 
-from morphcomp.body import Body
-from morphcomp.control import train
+from morphcomp.bodies.body import Body
+from morphcomp.training import train
 from tests.cli_helpers import MORPHCOMP, assert_one_line_error, morphcomp
 
 # EvoGym's renderer colours: horizontal actuator orange, vertical actuator blue (plots.MATERIAL_COLORS).
@@ -93,7 +93,7 @@ def _free_display() -> str:
 
 
 def test_an_unusable_display_is_detected_and_xvfb_started_instead(monkeypatch) -> None:
-    from morphcomp.control.render import display_usable, virtual_display
+    from morphcomp.evaluation.render import display_usable, virtual_display
 
     bad = _free_display()
     assert not display_usable(bad) and not display_usable("")

@@ -22,17 +22,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 from PIL import Image
 
-from morphcomp.analysis import (
-    PAPER_REGRESSION,
-    analyze,
-    format_coefficient,
-    load_csv_dataset,
-    prepare_dataset,
-)
-from morphcomp.body import Body
+from morphcomp.analysis.dataset import load_csv_dataset, prepare_dataset
+from morphcomp.analysis.regression import PAPER_REGRESSION, analyze
+from morphcomp.analysis.tables import format_coefficient
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import METRIC_NAMES
-from morphcomp.report import MARKER, ReportInputs, write_report
+from morphcomp.report.inputs import MARKER, ReportInputs
+from morphcomp.report.writer import write_report
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import one_run_report_inputs
 from tests.test_analysis import PAPER_COEFFICIENTS, synthetic_study
@@ -227,13 +224,9 @@ def test_markdown_links_resolve_and_every_section_is_there(csv_report) -> None:
 
 
 def test_the_verdicts_budget_noise_ceiling_and_transfer_are_the_analyses_own(tmp_path) -> None:
-    from morphcomp.analysis import paper_verdicts
-    from morphcomp.analysis_budget import (
-        budget_sensitivity,
-        half_budget_conclusions,
-        noise_ceiling,
-        transfer_summary,
-    )
+    from morphcomp.analysis.budget import budget_sensitivity, half_budget_conclusions, noise_ceiling
+    from morphcomp.analysis.comparisons import transfer_summary
+    from morphcomp.analysis.tables import paper_verdicts
 
     runs, curves = synthetic_study(n_bodies=27, tasks=("Walker-v0",), eval_every=250_000)
     runs = runs.assign(evogym_fitness=runs["fitness"] * 0.9)
@@ -388,7 +381,7 @@ def test_study_folder_figures_degenerate_fits_and_replacing_a_report(tmp_path) -
 
 @pytest.mark.slow
 def test_a_real_run_gets_its_gif_in_the_report(tmp_path) -> None:
-    from morphcomp.control import train
+    from morphcomp.training import train
 
     study = tmp_path / "study"
     body = Body.from_text("33333/33333")
@@ -416,10 +409,10 @@ def test_a_real_run_gets_its_gif_in_the_report(tmp_path) -> None:
 
 
 def test_task_file_names_are_distinct_for_distinct_tasks(tmp_path) -> None:
-    from morphcomp.report import _slug
+    from morphcomp.report.sections import task_slug
 
-    assert _slug("Walker-v0") == "Walker-v0"
-    assert _slug("a.b") == "a_2eb" and _slug("a_b") == "a_5fb"
+    assert task_slug("Walker-v0") == "Walker-v0"
+    assert task_slug("a.b") == "a_2eb" and task_slug("a_b") == "a_5fb"
     runs, _ = synthetic_study(n_bodies=12, tasks=("Walker-v0",))
     runs = pd.concat([runs.assign(task="a.b"), runs.assign(task="a_b")], ignore_index=True)
     files = write_report(
@@ -431,10 +424,10 @@ def test_task_file_names_are_distinct_for_distinct_tasks(tmp_path) -> None:
 
 @given(st.text(max_size=12), st.text(max_size=12))
 def test_slug_is_injective_and_file_name_safe(first: str, second: str) -> None:
-    from morphcomp.report import _slug
+    from morphcomp.report.sections import task_slug
 
-    assert (_slug(first) == _slug(second)) == (first == second)
-    assert re.fullmatch(r"[A-Za-z0-9_-]*", _slug(first))
+    assert (task_slug(first) == task_slug(second)) == (first == second)
+    assert re.fullmatch(r"[A-Za-z0-9_-]*", task_slug(first))
 
 
 def test_a_report_stranded_by_a_kill_between_the_two_renames_is_restored(tmp_path) -> None:
@@ -490,13 +483,13 @@ def test_a_renderer_that_fails_costs_the_gif_not_the_report(tmp_path) -> None:
 
 
 def test_a_renderer_killed_by_a_signal_costs_the_gif_not_the_report(tmp_path, monkeypatch) -> None:
-    import morphcomp.report
+    import morphcomp.report.gif
 
     inputs, _ = _one_task_study(tmp_path)
     # A stand-in for a native crash in the renderer (EvoGym's viewer segfaults on a broken display):
     # the child process really dies of SIGSEGV; the report's handling of that is what is tested.
     monkeypatch.setattr(
-        morphcomp.report, "_GIF_CHILD", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
+        morphcomp.report.gif, "_GIF_CHILD", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
     )
     files = write_report(inputs, tmp_path / "report")
     assert "Walker-v0: no GIF: rendering failed (worker died from signal SIGSEGV)" in files.notes

@@ -21,10 +21,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.control import train
-from morphcomp.control.fast_training import train_fast
-from morphcomp.control.run_folder import BatchRun
+from morphcomp.bodies.body import Body
+from morphcomp.training import train
+from morphcomp.training.fast import train_fast
+from morphcomp.training.run_folder import BatchRun
 from tests.run_folders import assert_matches_golden, golden_fingerprint, golden_path, machine_class
 
 pytestmark = pytest.mark.slow

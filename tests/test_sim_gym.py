@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import morphcomp.sim  # noqa: F401  (registers morphcomp/<task>)
-from morphcomp.body import InvalidBodyError
+from morphcomp.bodies.body import InvalidBodyError
 from morphcomp.sim.gym import FastVectorEnv
 from tests.sim_helpers import action_sequence, grid_of, make_evogym
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from morphcomp.body import Body, InvalidBodyError
+from morphcomp.bodies.body import Body, InvalidBodyError
 from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
 from morphcomp.sim.model import WorldError, build_world, full_connectivity, load_terrain

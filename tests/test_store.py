@@ -9,10 +9,12 @@ from io import BytesIO
 
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import compute_metrics
-from morphcomp.store import MAX_INTERRUPTIONS, StudyStore, dataset_columns, dataset_records, pack_run_dir
+from morphcomp.studies.dataset import dataset_columns, dataset_records
+from morphcomp.studies.store import MAX_INTERRUPTIONS, StudyStore
+from morphcomp.training.run_folder import pack_run_dir
 
 
 def _store(tmp_path, **spec) -> StudyStore:

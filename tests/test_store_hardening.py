@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import compute_metrics
-from morphcomp.store import DB_NAME, StudyStore
+from morphcomp.studies.store import DB_NAME, StudyStore
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.test_analysis import synthetic_study
 

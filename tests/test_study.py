@@ -6,9 +6,9 @@ import textwrap
 
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.study import spread_subset
-from morphcomp.study_spec import SpecError, StudySpec, plan_runs
+from morphcomp.bodies.body import Body
+from morphcomp.studies.driver import spread_subset
+from morphcomp.studies.spec import SpecError, StudySpec, plan_runs
 
 VALID = """
 name = "t"
@@ -144,7 +144,7 @@ def test_spread_subset_is_evenly_spaced(n: int, limit: int | None, expected: lis
 def test_both_executors_satisfy_the_executor_protocol() -> None:
     import inspect
 
-    from morphcomp.executors import Executor, LocalExecutor, RayExecutor
+    from morphcomp.studies.executors import Executor, LocalExecutor, RayExecutor
 
     wanted = inspect.signature(Executor.run)
     for executor in (LocalExecutor, RayExecutor):

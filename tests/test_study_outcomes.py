@@ -15,18 +15,19 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from morphcomp.analysis import analyze, pareto_front, prepare_dataset
-from morphcomp.body import Body
+from morphcomp.analysis.dataset import prepare_dataset
+from morphcomp.analysis.regression import analyze, pareto_front
+from morphcomp.bodies.body import Body
+from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.cli import main
-from morphcomp.control.outcomes import (
-    ENERGY_COLUMNS,
-    energy_outcomes,
-    robustness_columns,
-)
-from morphcomp.metrics import compute_metrics
-from morphcomp.report import ReportInputs, write_report
-from morphcomp.store import StudyStore, dataset_columns, pack_run_dir
-from morphcomp.study_spec import SpecError, StudySpec
+from morphcomp.evaluation.measures import ENERGY_COLUMNS
+from morphcomp.evaluation.outcomes import energy_outcomes, robustness_columns
+from morphcomp.report.inputs import ReportInputs
+from morphcomp.report.writer import write_report
+from morphcomp.studies.dataset import dataset_columns
+from morphcomp.studies.spec import SpecError, StudySpec
+from morphcomp.studies.store import StudyStore
+from morphcomp.training.run_folder import pack_run_dir
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import tiny_spec
 from tests.run_folders import study_fingerprints

@@ -13,10 +13,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from morphcomp.body import Body
-from morphcomp.store import dataset_columns
-from morphcomp.study import run_study
-from morphcomp.study_spec import ExecutorSpec, StudySpec
+from morphcomp.bodies.body import Body
+from morphcomp.studies.dataset import dataset_columns
+from morphcomp.studies.driver import run_study
+from morphcomp.studies.spec import ExecutorSpec, StudySpec
 from tests.cli_helpers import MORPHCOMP, morphcomp
 from tests.conftest import tiny_spec
 from tests.run_folders import study_fingerprints
@@ -240,8 +240,8 @@ def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_pa
 
 
 LOCAL_DRIVER = """
-from morphcomp.executors import LocalExecutor
-from morphcomp.workers import BatchTask
+from morphcomp.studies.executors import LocalExecutor
+from morphcomp.studies.workers import BatchTask
 from tests.study_workers import record_pids_then_sleep
 
 LocalExecutor(workers=1, worker=record_pids_then_sleep).run(

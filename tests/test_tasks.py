@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.tasks import TASKS, make_env, resolve_task
 
@@ -142,7 +142,7 @@ def test_simulator_instability_is_flagged_and_evogyms_penalty_stands() -> None:
 
 def test_evogyms_console_output_stays_off_stdout() -> None:
     code = (
-        "from morphcomp.body import Body\n"
+        "from morphcomp.bodies.body import Body\n"
         "from morphcomp.tasks import make_env\n"
         "env = make_env('Walker-v0', Body.from_text('33'), seed=0)\n"
         "env.reset(seed=0)\n"

@@ -15,13 +15,14 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from morphcomp.body import Body
-from morphcomp.control import RunResult, evaluate_run, flops, train
-from morphcomp.control.evaluation import load_policy
-from morphcomp.control.run_folder import load_run
-from morphcomp.control.spec import actor_network
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
+from morphcomp.evaluation import evaluate_run
+from morphcomp.evaluation.replay import load_policy
 from morphcomp.tasks import EvoGymTaskWrapper
+from morphcomp.training import RunResult, flops, train
+from morphcomp.training.run_folder import load_run
+from morphcomp.training.spec import actor_network
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import replace_sb3_weights
 
@@ -355,9 +356,9 @@ class SquareWave:
 
 
 def test_an_evaluation_episode_counts_the_last_steps_reward_and_the_instability() -> None:
-    from morphcomp.control.episodes import run_episode
-    from morphcomp.control.evaluation import build_env
+    from morphcomp.evaluation.replay import build_env
     from morphcomp.tasks import make_env
+    from morphcomp.training.episodes import run_episode
 
     # This body and controller make EvoGym's simulator go unstable at step 449 (see test_tasks.py).
     body = Body.from_text("4/4/4/4/4")

@@ -22,13 +22,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from stable_baselines3 import PPO
 
-from morphcomp.body import Body
-from morphcomp.control import train
-from morphcomp.control.evaluation import load_policy, run_env
-from morphcomp.control.portable import PortablePolicy
-from morphcomp.control.run_folder import load_run
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.report import write_report
+from morphcomp.evaluation.replay import load_policy, run_env
+from morphcomp.report.writer import write_report
+from morphcomp.training import train
+from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.run_folder import load_run
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import one_run_report_inputs, plant_pickle_payload, replace_sb3_weights
 

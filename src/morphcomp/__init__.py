@@ -1,8 +1,8 @@
 """morphcomp: morphological vs. control complexity of EvoGym soft robots."""
 
-from morphcomp.body import Body, InvalidBodyError
+from morphcomp.bodies.body import Body, InvalidBodyError
+from morphcomp.bodies.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics
 from morphcomp.errors import MorphcompError
-from morphcomp.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics
 
 __version__ = "0.1.0"
 

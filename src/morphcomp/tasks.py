@@ -2,7 +2,7 @@
 
 :func:`make_env` is the one way the rest of morphcomp builds an EvoGym environment. It
 
-- takes a :class:`~morphcomp.body.Body`, which is validated on construction (connected, with an
+- takes a :class:`~morphcomp.bodies.body.Body`, which is validated on construction (connected, with an
   actuator), so a body that would segfault EvoGym never reaches the simulator;
 - turns EvoGym's own placement errors (a robot overlapping the terrain) into a one-line
   :class:`~morphcomp.errors.MorphcompError`;
@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 
 

@@ -8,8 +8,8 @@ import argparse
 import json
 from pathlib import Path
 
-# The one list of --x2 choices (equal to morphcomp.analysis.X2Column); kept here, not in
-# morphcomp.analysis, so that building the CLI parser does not import pandas and statsmodels.
+# The one list of --x2 choices (equal to morphcomp.analysis.regression.X2Column); kept here, not in
+# morphcomp.analysis.regression, so that building the CLI parser does not import pandas and statsmodels.
 X2_CHOICES = ("log2_flops", "flops")
 
 
@@ -43,8 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
-    """The analyses of morphcomp.analysis_budget (docs/analysis.md); any of them replaces the table."""
-    extra = parser.add_argument_group("analyses beyond the paper's (morphcomp.analysis_budget)")
+    """The analyses of morphcomp.analysis.budget (docs/analysis.md); any of them replaces the table."""
+    extra = parser.add_argument_group("analyses beyond the paper's (morphcomp.analysis.budget)")
     extra.add_argument(
         "--budget-sensitivity",
         action="store_true",
@@ -92,7 +92,9 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from morphcomp.analysis import analyze, format_text, load_dataset
+    from morphcomp.analysis.dataset import load_dataset
+    from morphcomp.analysis.regression import analyze
+    from morphcomp.analysis.tables import format_text
     from morphcomp.fileio import check_writable_parent
 
     for flag, path in (("--figure", args.figure), ("--sweep-figure", args.sweep_figure)):
@@ -108,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
         or args.paired is not None
         or args.sweep_figure is not None
     ):
-        from morphcomp.analysis_budget import run_cli
         from morphcomp.errors import MorphcompError
 
         if (args.outcome != "fitness" and args.sweep_figure is None) or args.interaction:
@@ -117,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
                 "transfer, interaction-comparison, --confounded and --paired analyses use fitness and their own "
                 "models: drop one or the other"
             )
-        return run_cli(args)
+        return _run_analyses(args)
     analysis = analyze(
         load_dataset(args.data), x2=args.x2, interaction=args.interaction, outcome=args.outcome
     )
@@ -125,4 +126,82 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(analysis.to_json(), indent=2, allow_nan=False))
     else:
         print(format_text(analysis))
+    return 0
+
+
+def _run_analyses(args: argparse.Namespace) -> int:
+    """``morphcomp analyze`` with ``--budget-sensitivity``, ``--noise-ceiling``, ``--transfer`` or
+    ``--interaction-comparison``: prints those analyses (text, or one JSON object with ``--json``)."""
+    from dataclasses import asdict
+
+    from morphcomp.analysis import budget, comparisons, tables
+    from morphcomp.analysis.dataset import load_dataset
+    from morphcomp.analysis.regression import regress
+
+    dataset = load_dataset(args.data)
+    text: list[str] = [
+        f"dataset: {dataset.source} ({len(dataset.frame)} runs, {len(dataset.tasks)} tasks)",
+        *(f"note: {note}" for note in dataset.notes),
+    ]
+    document: dict[str, object] = {"dataset": {"source": dataset.source, "n": len(dataset.frame)}}
+    if args.budget_sensitivity:
+        frame = budget.budget_sensitivity(tables.load_curves(args.data, args.curves), dataset, x2=args.x2)
+        checks = budget.half_budget_conclusions(frame)
+        text += ["", *tables.format_budget(frame, checks, args.x2)]
+        document["budget_sensitivity"] = {
+            "rows": tables.records(frame),
+            "half_budget": [asdict(c) for c in checks],
+        }
+        if args.figure is not None:
+            from morphcomp.plots import save_figure
+            from morphcomp.plots.budget import budget_sensitivity_figure
+
+            written = save_figure(budget_sensitivity_figure(frame), args.figure, formats=("png", "svg"))
+            text.append(f"figure: {', '.join(str(p) for p in written)}")
+    if args.noise_ceiling is not None:
+        replicates = load_dataset(args.noise_ceiling)
+        ceilings = budget.noise_ceiling(replicates, reference=dataset)
+        fits = regress(dataset, x2=args.x2)
+        r2 = {task: fits[task].r2 if task in fits else None for task in ceilings}
+        refused = budget.protocol_mismatches(replicates, dataset)
+        text += ["", f"replicates: {replicates.source}", *tables.format_noise(ceilings, r2)]
+        text += [f"  no ceiling: {reason}" for reason in refused.values()]
+        document["noise_ceiling"] = {
+            task: {**asdict(c), "between_seed_sd": c.between_seed_sd, "r2": r2[task]}
+            for task, c in ceilings.items()
+        }
+        if refused:
+            document["noise_ceiling_refused"] = refused
+    if args.transfer:
+        summaries = comparisons.transfer_summary(dataset)
+        text += ["", *tables.format_transfer(summaries)]
+        document["transfer"] = {task: comparisons.json_object(t) for task, t in summaries.items()}
+    if args.interaction_comparison:
+        frame = comparisons.interaction_comparison(dataset, x2=args.x2)
+        text += ["", *tables.format_interaction(frame)]
+        document["interaction_comparison"] = tables.records(frame)
+    if args.paired is not None:
+        other = load_dataset(args.paired)
+        pairs = comparisons.paired_comparison(dataset, other)
+        text += ["", *tables.format_paired(pairs, dataset, other)]
+        document["paired"] = {task: comparisons.json_object(c) for task, c in pairs.items()}
+    if args.confounded is not None:
+        confounded = load_dataset(args.confounded)
+        designs = comparisons.design_comparison(dataset, confounded, x2=args.x2)
+        text += ["", *tables.format_designs(designs, confounded.source)]
+        document["design_comparison"] = {task: comparisons.json_object(c) for task, c in designs.items()}
+    if args.sweep_figure is not None:
+        from morphcomp.plots import save_figure
+        from morphcomp.plots.sweep import control_sweep_figure
+
+        figure = control_sweep_figure(dataset.frame, args.outcome)
+        written = save_figure(figure, args.sweep_figure, formats=("png", "svg"))
+        means = comparisons.controller_means(dataset.frame, args.outcome)
+        text += [
+            "",
+            *tables.format_sweep_means(means, args.outcome),
+            f"figure: {', '.join(str(p) for p in written)}",
+        ]
+        document["sweep_means"] = tables.records(means)
+    print(json.dumps(document, indent=2, allow_nan=False) if args.json else "\n".join(text))
     return 0

@@ -126,8 +126,8 @@ def check_out_folder(out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from morphcomp.bodies.map_elites import MapElitesConfig, run_map_elites
     from morphcomp.errors import MorphcompError
-    from morphcomp.map_elites import MapElitesConfig, run_map_elites
     from morphcomp.plots.archive import draw_archive_figures
 
     config = MapElitesConfig.from_dict(

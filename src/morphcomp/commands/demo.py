@@ -57,13 +57,14 @@ def run(args: argparse.Namespace) -> int:
     import time
     from dataclasses import replace
 
-    from morphcomp.control.backends import EVOGYM
     from morphcomp.errors import MorphcompError
     from morphcomp.fileio import atomic_write_text
-    from morphcomp.report import ReportInputs, default_out_dir, write_report
-    from morphcomp.store import load_dataset
-    from morphcomp.study import run_study
-    from morphcomp.study_spec import StudySpec
+    from morphcomp.report.inputs import ReportInputs, default_out_dir
+    from morphcomp.report.writer import write_report
+    from morphcomp.studies.dataset import load_dataset
+    from morphcomp.studies.driver import run_study
+    from morphcomp.studies.spec import StudySpec
+    from morphcomp.training.backends import EVOGYM
 
     if args.workers is not None and args.workers <= 0:
         raise MorphcompError(f"--workers must be a positive integer, got {args.workers}")

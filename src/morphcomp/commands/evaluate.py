@@ -5,7 +5,7 @@ was trained on (the default), the mean return is compared with run.json for bitw
 the other one it is a transfer check, and the line says how large a fraction of the recorded
 fitness the policy keeps there.
 
-``--energy`` and ``--robustness`` print the run's outcomes of :mod:`morphcomp.control.outcomes`
+``--energy`` and ``--robustness`` print the run's outcomes of :mod:`morphcomp.evaluation.outcomes`
 instead, as a small table each (docs/outcomes.md defines them). ``--episodes`` is then the energy
 outcomes' episodes (default: the run's evaluation episodes) and the perturbed episodes per
 perturbation (default 10).
@@ -18,8 +18,8 @@ import json
 import math
 from typing import Any
 
-from morphcomp.control.backends import BACKENDS
 from morphcomp.errors import MorphcompError
+from morphcomp.training.backends import BACKENDS
 
 ROBUSTNESS_EPISODES = 10
 """Perturbed episodes per perturbation when ``--robustness`` is given without ``--episodes``."""
@@ -79,8 +79,8 @@ def _whole_number(flag: str, text: str | None, *, default: int, minimum: int) ->
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from morphcomp.control.evaluation import evaluate_run, trained_on
-    from morphcomp.control.run_folder import load_run
+    from morphcomp.evaluation.replay import evaluate_run, trained_on
+    from morphcomp.training.run_folder import load_run
 
     if args.energy or args.robustness:
         return _outcomes(args)
@@ -147,7 +147,7 @@ def _outcomes(args: argparse.Namespace) -> int:
     """``--energy`` and/or ``--robustness``: their tables, or one JSON object with both groups."""
     from pathlib import Path
 
-    from morphcomp.control.outcomes import energy_outcomes, robustness_outcomes
+    from morphcomp.evaluation.outcomes import energy_outcomes, robustness_outcomes
 
     run_dir = Path(args.run_dir)
     data: dict[str, Any] = {"run_dir": args.run_dir, "which": args.which}

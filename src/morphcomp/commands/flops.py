@@ -24,8 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from morphcomp.body import Body
-    from morphcomp.control.spec import env_dims, flops, flops_detailed, log2_flops, parse_hidden
+    from morphcomp.bodies.body import Body
+    from morphcomp.training.spec import env_dims, flops, flops_detailed, log2_flops, parse_hidden
 
     hidden = parse_hidden(args.hidden)
     body = Body.parse(args.body)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from morphcomp.metrics import METRIC_NAMES, SYMMETRY_AXES
+from morphcomp.bodies.metrics import METRIC_NAMES, SYMMETRY_AXES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,8 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from morphcomp.body import Body
-    from morphcomp.metrics import compute_metrics
+    from morphcomp.bodies.body import Body
+    from morphcomp.bodies.metrics import compute_metrics
 
     results = []
     for spec in args.bodies:

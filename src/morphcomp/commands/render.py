@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from morphcomp.control.render import render_gif
+    from morphcomp.evaluation.render import render_gif
     from morphcomp.fileio import check_writable_parent
 
     check_writable_parent(Path(args.out))

@@ -40,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None:
         check_writable_parent(args.out)
-    from morphcomp.report import ReportInputs, default_out_dir, write_report
+    from morphcomp.report.inputs import ReportInputs, default_out_dir
+    from morphcomp.report.writer import write_report
 
     if args.data.is_dir():
         if args.curves is not None:
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if args.replicates is not None:
         from dataclasses import replace
 
-        from morphcomp.analysis import load_dataset
+        from morphcomp.analysis.dataset import load_dataset
 
         inputs = replace(inputs, replicates=load_dataset(args.replicates))
     files = write_report(

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from morphcomp.control.batch_checkpoint import BatchProgress
+    from morphcomp.training.batch_progress import BatchProgress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,9 +49,9 @@ def run_study_command(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from morphcomp.errors import MorphcompError
-    from morphcomp.executors import check_ray_address
-    from morphcomp.study import run_study
-    from morphcomp.study_spec import StudySpec
+    from morphcomp.studies.driver import run_study
+    from morphcomp.studies.executors import check_ray_address
+    from morphcomp.studies.spec import StudySpec
 
     spec = StudySpec.load(args.spec)
     for name in ("workers", "max_attempts"):
@@ -100,7 +100,7 @@ def _duration(seconds: float) -> str:
 
 
 def status_command(args: argparse.Namespace) -> int:
-    from morphcomp.study import study_status
+    from morphcomp.studies.driver import study_status
 
     status = study_status(args.study_dir)
     total = sum(status.counts.values())
@@ -146,7 +146,7 @@ def _batch_line(batch: BatchProgress) -> str:
 
 
 def export_command(args: argparse.Namespace) -> int:
-    from morphcomp.study import export_curves, export_dataset
+    from morphcomp.studies.driver import export_curves, export_dataset
 
     rows = export_dataset(args.study_dir, args.out)
     print(f"wrote {rows} rows to {args.out}")

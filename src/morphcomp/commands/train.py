@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from morphcomp.control.backends import BACKENDS, EVOGYM
+from morphcomp.training.backends import BACKENDS, EVOGYM
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -63,13 +63,13 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from morphcomp import limits
-    from morphcomp.body import Body
-    from morphcomp.control.backends import BatchRequest, get_backend
-    from morphcomp.control.presets import MAX_TIMESTEPS
-    from morphcomp.control.run_folder import BatchRun
-    from morphcomp.control.spec import parse_hidden
+    from morphcomp.bodies.body import Body
     from morphcomp.errors import MorphcompError
     from morphcomp.fileio import check_writable_parent
+    from morphcomp.training.backends import BatchRequest, get_backend
+    from morphcomp.training.presets import MAX_TIMESTEPS
+    from morphcomp.training.run_folder import BatchRun
+    from morphcomp.training.spec import parse_hidden
 
     check_writable_parent(Path(args.out))
     # Before the trainer's imports (JAX, torch): a refused size costs no start-up.

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from morphcomp.body import Body, InvalidBodyError
+    from morphcomp.bodies.body import Body, InvalidBodyError
 
     failures = 0
     for spec in args.bodies:

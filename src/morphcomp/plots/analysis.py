@@ -19,8 +19,9 @@ from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from morphcomp.analysis import LEVEL_COLUMNS, OlsFit, pareto_front
-from morphcomp.metrics import METRIC_NAMES
+from morphcomp.analysis.dataset import LEVEL_COLUMNS
+from morphcomp.analysis.regression import OlsFit, pareto_front
+from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.plots import MATERIAL_COLORS
 
 STYLE = {
@@ -72,7 +73,7 @@ def tradeoff_figure(frame: pd.DataFrame, fit: OlsFit, *, task: str, x2: str = "l
 
     Args:
         frame: the task's runs (``composite``, ``x2`` and ``fitness`` columns).
-        fit: the task's regression (:func:`morphcomp.analysis.regress`).
+        fit: the task's regression (:func:`morphcomp.analysis.regression.regress`).
         task: the task name, for the title.
         x2: the control-complexity column the fit used.
     """
@@ -299,7 +300,7 @@ COMPLEXITY_LABELS = {"composite": X1_LABEL, "log2_flops": X2_LABELS["log2_flops"
 
 def pareto_figure(frame: pd.DataFrame, *, task: str, costs: list[str]) -> Figure:
     """Fitness against each cost, one panel per cost, every run a point coloured by its controller,
-    and the fitness-cost Pareto front (:func:`morphcomp.analysis.pareto_front`) as a step line.
+    and the fitness-cost Pareto front (:func:`morphcomp.analysis.regression.pareto_front`) as a step line.
 
     Args:
         frame: the task's runs (``fitness``, ``controller`` and the ``costs`` columns).

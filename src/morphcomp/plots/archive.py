@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from morphcomp.map_elites import ARCHIVE_FIGURES, Archive
-from morphcomp.metrics import METRIC_NAMES
+from morphcomp.bodies.map_elites import ARCHIVE_FIGURES, Archive
+from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.plots import MATERIAL_COLORS, MATERIAL_LABELS, save_figure
 
 OUTER_ROW, OUTER_COL, INNER_ROW, INNER_COL = METRIC_NAMES

@@ -11,7 +11,7 @@ import pandas as pd
 from matplotlib import rc_context
 from matplotlib.figure import Figure
 
-from morphcomp.analysis_budget import QUANTITIES
+from morphcomp.analysis.budget import QUANTITIES
 from morphcomp.plots.analysis import STYLE
 
 ROW_LABELS = {
@@ -29,7 +29,7 @@ def budget_sensitivity_figure(frame: pd.DataFrame) -> Figure:
     Checkpoints whose fit was refused (NaN estimate) leave a gap.
 
     Args:
-        frame: :func:`morphcomp.analysis_budget.budget_sensitivity`'s output.
+        frame: :func:`morphcomp.analysis.budget.budget_sensitivity`'s output.
     """
     tasks = list(dict.fromkeys(frame["task"]))
     with rc_context(STYLE):

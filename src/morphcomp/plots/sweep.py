@@ -7,50 +7,16 @@ fitness against control complexity with the body fixed. Built without pyplot, li
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import pandas as pd
 from matplotlib import rc_context
 from matplotlib.figure import Figure
-from scipy import stats
 
+from morphcomp.analysis.comparisons import controller_means
 from morphcomp.errors import MorphcompError
 from morphcomp.plots.analysis import STYLE
 
 MEAN_COLOR = "#0072B2"
 BODY_COLOR = "0.65"
-
-
-def controller_means(frame: pd.DataFrame, outcome: str = "fitness") -> pd.DataFrame:
-    """Per task and controller: the mean log2 FLOPs, the mean ``outcome`` over bodies, and its 95 %
-    t-interval (bodies as the replicates; one run per body and controller, NaN outcomes left out).
-
-    Columns: task, controller, n, log2_flops, mean, ci_low, ci_high.
-    """
-    if outcome not in frame.columns:
-        raise MorphcompError(f"the dataset has no column {outcome!r}; pick one with --outcome")
-    rows = []
-    for (task, controller), group in frame.dropna(subset=[outcome]).groupby(
-        ["task", "controller"], sort=False
-    ):
-        values = group[outcome].to_numpy(float)
-        n = len(values)
-        mean = float(values.mean())
-        # One body gives no spread to estimate, so no interval.
-        half = float(stats.t.ppf(0.975, n - 1) * values.std(ddof=1) / np.sqrt(n)) if n > 1 else math.nan
-        rows.append(
-            {
-                "task": task,
-                "controller": controller,
-                "n": n,
-                "log2_flops": float(group["log2_flops"].mean()),
-                "mean": mean,
-                "ci_low": mean - half,
-                "ci_high": mean + half,
-            }
-        )
-    return pd.DataFrame(rows).sort_values(["task", "log2_flops"], kind="stable").reset_index(drop=True)
 
 
 def control_sweep_figure(frame: pd.DataFrame, outcome: str = "fitness") -> Figure:

@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-from morphcomp.body import Body
+from morphcomp.bodies.body import Body
 from morphcomp.sim import constants as c
 from morphcomp.sim.env import BatchedTask
 from morphcomp.sim.padding import Padding
@@ -53,7 +53,7 @@ class FastEnv(gym.Env):
 
     Args:
         task: EvoGym id (Walker-v0, BidirectionalWalker-v0, ObstacleTraverser-v1).
-        body: the robot (a :class:`~morphcomp.body.Body` or anything ``Body.from_grid`` accepts).
+        body: the robot (a :class:`~morphcomp.bodies.body.Body` or anything ``Body.from_grid`` accepts).
         padding: the simulator's array sizes (see :meth:`BatchedTask.build`); None fits the body.
     """
 

@@ -1,0 +1,91 @@
+"""The outcome stage of a study: the outcomes beyond fitness of each done run (docs/outcomes.md).
+
+It runs after a study's runs are trained, when the spec's ``[outcomes]`` table enables a group.
+Its unit of work (:class:`~morphcomp.studies.workers.OutcomeTask`: committed run folders as tars, and the
+groups still to compute) is one done run, or for a batched backend the runs of a task and
+controller (a training batch, whose simulator shapes they share, so that its worker compiles the
+simulator once); the study's executor schedules it on :func:`~morphcomp.studies.workers.compute_outcomes`.
+Each group's result is committed to the store's ``outcomes`` table in its own transaction, so a
+study killed during the stage resumes with every committed group kept and only the others
+computed; a group that failed is tried again while it has attempts left (``max_attempts``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from morphcomp.errors import MorphcompError, first_line
+from morphcomp.studies.spec import OutcomesSpec
+from morphcomp.studies.store import StudyStore
+from morphcomp.studies.workers import GroupOutcome, OutcomeResults, OutcomeRun, OutcomeTask
+from morphcomp.training.run_folder import pack_run_dir
+
+Schedule = Callable[..., None]
+"""An executor's ``run(tasks, *, on_start, on_outcome)``."""
+
+
+def run_outcome_stage(
+    store: StudyStore,
+    outcomes: OutcomesSpec,
+    *,
+    schedule: Schedule,
+    max_attempts: int,
+    batched: bool,
+    write: Callable[[str], None] = print,
+) -> None:
+    """Computes every enabled outcome group not yet done for the store's done runs.
+
+    Args:
+        store: the study's store, opened by its driver.
+        outcomes: the spec's ``[outcomes]``.
+        schedule: the study executor's ``run``, with :func:`~morphcomp.studies.workers.compute_outcomes`
+            as its worker.
+        max_attempts: how often a group may be computed before it stays failed.
+        batched: group the runs of a task and controller into one task (a batched backend's).
+        write: where a failure's line goes (the driver's progress bar).
+    """
+    groups = outcomes.groups
+    while todo := store.outcomes_to_compute(groups, max_attempts):
+        by_run: dict[str, list[str]] = {}
+        for run_key, group in todo:
+            by_run.setdefault(run_key, []).append(group)
+        tasks, refused = _tasks(store, by_run, outcomes, batched=batched)
+
+        def on_outcome(results: OutcomeResults) -> None:
+            for result in results.groups:
+                store.record_outcome(
+                    result.run_key,
+                    result.group,
+                    values=result.values,
+                    error=result.error,
+                    wall_time_s=result.wall_time_s,
+                )
+                if result.error is not None:
+                    write(f"{result.group} outcomes of run {result.run_key} failed: {result.error}")
+
+        on_outcome(refused)
+        schedule(tasks, on_start=lambda _task: None, on_outcome=on_outcome)
+
+
+def _tasks(
+    store: StudyStore, by_run: dict[str, list[str]], outcomes: OutcomesSpec, *, batched: bool
+) -> tuple[list[OutcomeTask], OutcomeResults]:
+    """The tasks of the runs ``by_run`` (run key: its groups still to do), in run order, and the
+    failed groups of the runs whose folders cannot be sent (a key that is a path, a symbolic link
+    inside): their damage fails those runs' outcomes only, never their batch-mates'."""
+    rows = {row.run_key: row for row in store.runs("done")}
+    tasks: dict[tuple[str, ...], list[OutcomeRun]] = {}
+    refused = []
+    for run_key, groups in by_run.items():
+        key = (rows[run_key].task, rows[run_key].controller) if batched else (run_key,)
+        try:
+            folder = pack_run_dir(store.run_dir(run_key))
+        except (MorphcompError, OSError) as err:
+            refused += [GroupOutcome(run_key, group, None, first_line(err), None) for group in groups]
+            continue
+        tasks.setdefault(key, []).append(OutcomeRun(run_key=run_key, groups=tuple(groups), artefacts=folder))
+    work = [
+        OutcomeTask(runs=tuple(runs), episodes=outcomes.episodes, seed=outcomes.seed)
+        for runs in tasks.values()
+    ]
+    return work, OutcomeResults(tuple(refused))
