@@ -45,6 +45,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("training", ("morphcomp.training",)),
     ("evaluation", ("morphcomp.evaluation",)),
     ("studies", ("morphcomp.studies",)),
+    ("codesign", ("morphcomp.codesign",)),
     ("analysis", ("morphcomp.analysis",)),
     (
         "report",

@@ -16,7 +16,6 @@ import itertools
 import json
 import math
 import os
-import reprlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,7 @@ import numpy as np
 from morphcomp import __version__, limits
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import METRIC_NAMES, MorphologyMetrics, compute_metrics, normalized_matrix
-from morphcomp.bodies.variation import mutate, sample_bodies
+from morphcomp.bodies.variation import config_error, mutate, parse_grid, positive_int, sample_bodies
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import atomic_write_text, staged_folder
 
@@ -46,54 +45,17 @@ ARCHIVE_FIGURES = ("archive.png", "gallery.png")
 # --------------------------------------------------------------------------------------------------
 
 
-def _config_error(name: str, message: str) -> MorphcompError:
-    # A key from a user's file may hold a line break; its repr keeps the message on one line.
-    shown = name if name.isidentifier() else repr(name)
-    return MorphcompError(f"map-elites {shown}: {message}")
-
-
-def _positive_int(name: str, value: Any, minimum: int = 1, limit: limits.Limit | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise _config_error(name, f"expected an integer >= {minimum}, got {_shown(value)}")
-    if value < minimum:
-        raise _config_error(name, f"must be >= {minimum}, got {value}")
-    if limit is not None:
-        try:
-            limit.check(value, name)
-        except MorphcompError as err:
-            raise _config_error(name, str(err)) from None
-    return int(value)
-
-
-def _shown(value: Any) -> str:
-    return reprlib.repr(value)
-
-
-def parse_grid(value: Any) -> tuple[int, int]:
-    """Reads a body shape given as ``"5x5"`` or a pair ``(5, 5)``; raises MorphcompError otherwise."""
-    fix = "expected HxW with two positive integers, e.g. 5x5"
-    if isinstance(value, str):
-        parts = value.lower().replace("×", "x").split("x")
-        if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
-            raise _config_error("grid", f"cannot read {_shown(value)}: {fix}")
-        value = tuple(int(part) for part in parts)
-    if not isinstance(value, list | tuple) or len(value) != 2:
-        raise _config_error("grid", f"cannot read {_shown(value)}: {fix}")
-    height, width = (_positive_int("grid", side, limit=limits.BODY_SIDE) for side in value)
-    return height, width
-
-
 def _parse_edges(edges: Any, levels: int) -> dict[str, list[float]]:
     if not isinstance(edges, Mapping):
-        raise _config_error("edges", f"expected a table of metric name -> edge list, got {edges!r}")
+        raise config_error("edges", f"expected a table of metric name -> edge list, got {edges!r}")
     unknown = sorted(set(edges) - set(METRIC_NAMES))
     if unknown:
-        raise _config_error(
+        raise config_error(
             "edges", f"unknown metric {unknown[0]!r}: the metrics are {', '.join(METRIC_NAMES)}"
         )
     missing = [name for name in METRIC_NAMES if name not in edges]
     if missing:
-        raise _config_error("edges", f"no edges for {', '.join(missing)}: fixed bins need all four metrics")
+        raise config_error("edges", f"no edges for {', '.join(missing)}: fixed bins need all four metrics")
     parsed = {}
     for name in METRIC_NAMES:
         values = edges[name]
@@ -102,16 +64,16 @@ def _parse_edges(edges: Any, levels: int) -> dict[str, list[float]]:
         if not isinstance(values, list | tuple) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in values
         ):
-            raise _config_error("edges", f"{name}: expected a list of numbers, got {values!r}")
+            raise config_error("edges", f"{name}: expected a list of numbers, got {values!r}")
         floats = [float(v) for v in values]
         if len(floats) != levels - 1:
-            raise _config_error(
+            raise config_error(
                 "edges", f"{name}: {levels} levels need {levels - 1} edges, got {len(floats)} ({floats})"
             )
         if not all(math.isfinite(v) for v in floats):
-            raise _config_error("edges", f"{name}: edges must be finite numbers, got {floats}")
+            raise config_error("edges", f"{name}: edges must be finite numbers, got {floats}")
         if any(b <= a for a, b in itertools.pairwise(floats)):
-            raise _config_error("edges", f"{name}: edges must be strictly increasing, got {floats}")
+            raise config_error("edges", f"{name}: edges must be strictly increasing, got {floats}")
         parsed[name] = floats
     return parsed
 
@@ -148,35 +110,35 @@ class MapElitesConfig:
     def __post_init__(self) -> None:
         set_field = object.__setattr__
         set_field(self, "grid", parse_grid(self.grid))
-        set_field(self, "levels", _positive_int("levels", self.levels, limit=limits.LEVELS))
+        set_field(self, "levels", positive_int("levels", self.levels, limit=limits.LEVELS))
         if self.bins not in BIN_MODES:
-            raise _config_error("bins", f"unknown mode {self.bins!r}: choose one of {', '.join(BIN_MODES)}")
+            raise config_error("bins", f"unknown mode {self.bins!r}: choose one of {', '.join(BIN_MODES)}")
         if self.bins == "fixed":
             if self.edges is None:
-                raise _config_error("edges", "bins 'fixed' needs edges for all four metrics")
+                raise config_error("edges", "bins 'fixed' needs edges for all four metrics")
             set_field(self, "edges", _parse_edges(self.edges, self.levels))
         elif self.edges is not None:
-            raise _config_error(
+            raise config_error(
                 "edges", f"edges are given but bins is {self.bins!r}: set bins to 'fixed' to use them"
             )
-        set_field(self, "population", _positive_int("population", self.population, limit=limits.POPULATION))
+        set_field(self, "population", positive_int("population", self.population, limit=limits.POPULATION))
         set_field(
             self,
             "generations",
-            _positive_int("generations", self.generations, minimum=0, limit=limits.GENERATIONS),
+            positive_int("generations", self.generations, minimum=0, limit=limits.GENERATIONS),
         )
         rate = self.mutation_rate
         if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate <= 1:
-            raise _config_error("mutation_rate", f"must be a probability in (0, 1], got {rate!r}")
+            raise config_error("mutation_rate", f"must be a probability in (0, 1], got {rate!r}")
         set_field(self, "mutation_rate", float(rate))
-        set_field(self, "per_cell", _positive_int("per_cell", self.per_cell, limit=limits.PER_CELL))
+        set_field(self, "per_cell", positive_int("per_cell", self.per_cell, limit=limits.PER_CELL))
         minimum_reference = 0 if self.bins == "fixed" else 2
         set_field(
             self,
             "reference",
-            _positive_int("reference", self.reference, minimum=minimum_reference, limit=limits.REFERENCE),
+            positive_int("reference", self.reference, minimum=minimum_reference, limit=limits.REFERENCE),
         )
-        set_field(self, "seed", _positive_int("seed", self.seed, minimum=0))
+        set_field(self, "seed", positive_int("seed", self.seed, minimum=0))
 
     @property
     def n_cells(self) -> int:
@@ -195,7 +157,7 @@ class MapElitesConfig:
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(data) - known)
         if unknown:
-            raise _config_error(unknown[0], f"unknown setting; the settings are {', '.join(sorted(known))}")
+            raise config_error(unknown[0], f"unknown setting; the settings are {', '.join(sorted(known))}")
         return cls(**dict(data))
 
     def to_dict(self) -> dict[str, Any]:

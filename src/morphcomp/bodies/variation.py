@@ -1,15 +1,19 @@
 """Drawing and mutating bodies as EvoGym does: voxels drawn from its distribution
 (:data:`SAMPLE_PD`), kept when valid (:func:`is_valid`: connected, with an actuator), vectorised
 over (B, H, W) stacks: :func:`sample_bodies` and :func:`mutate`, the variation operators of
-:func:`morphcomp.bodies.map_elites.run_map_elites`."""
+:func:`morphcomp.bodies.map_elites.run_map_elites` and of a co-design; and reading a body shape
+(:func:`parse_grid`)."""
 
 from __future__ import annotations
+
+import reprlib
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
+from morphcomp import limits
 from morphcomp.bodies.body import ACTUATORS
-from morphcomp.bodies.map_elites import parse_grid
 from morphcomp.errors import MorphcompError
 
 # EvoGym's sample_robot and GA mutation distribution: pd [0.6, .2, .2, .2, .2] (empty, rigid, soft,
@@ -34,6 +38,43 @@ MAX_SAMPLED_VOXELS = 5_000_000_000
 _PLANE_FOUR_NEIGHBOURS = np.pad(
     np.array([[[0, 1, 0], [1, 1, 1], [0, 1, 0]]], dtype=bool), ((1, 1), (0, 0), (0, 0))
 )
+
+
+def config_error(name: str, message: str) -> MorphcompError:
+    # A key from a user's file may hold a line break; its repr keeps the message on one line.
+    shown = name if name.isidentifier() else repr(name)
+    return MorphcompError(f"map-elites {shown}: {message}")
+
+
+def positive_int(name: str, value: Any, minimum: int = 1, limit: limits.Limit | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise config_error(name, f"expected an integer >= {minimum}, got {_shown(value)}")
+    if value < minimum:
+        raise config_error(name, f"must be >= {minimum}, got {value}")
+    if limit is not None:
+        try:
+            limit.check(value, name)
+        except MorphcompError as err:
+            raise config_error(name, str(err)) from None
+    return int(value)
+
+
+def _shown(value: Any) -> str:
+    return reprlib.repr(value)
+
+
+def parse_grid(value: Any) -> tuple[int, int]:
+    """Reads a body shape given as ``"5x5"`` or a pair ``(5, 5)``; raises MorphcompError otherwise."""
+    fix = "expected HxW with two positive integers, e.g. 5x5"
+    if isinstance(value, str):
+        parts = value.lower().replace("×", "x").split("x")
+        if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
+            raise config_error("grid", f"cannot read {_shown(value)}: {fix}")
+        value = tuple(int(part) for part in parts)
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise config_error("grid", f"cannot read {_shown(value)}: {fix}")
+    height, width = (positive_int("grid", side, limit=limits.BODY_SIDE) for side in value)
+    return height, width
 
 
 def is_connected(grids: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import os
 import shutil
 import threading
 import tomllib
+from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -211,6 +212,64 @@ def make_executor(spec: ExecutorSpec, worker: Worker = execute) -> Executor:
     return LocalExecutor(workers=spec.workers, worker=worker)
 
 
+def train_runs(
+    store: StudyStore,
+    planned: list[RunTask],
+    *,
+    backend: TrainingBackend,
+    executor: ExecutorSpec,
+    study_dir: Path,
+    worker: Worker = execute,
+    on_change: Callable[[], None] = lambda: None,
+    on_run: Callable[[RunOutcome], None] = lambda outcome: None,
+) -> None:
+    """Trains the runs of ``planned`` that the store has still to start (pending, or failed with
+    attempts left), batch by batch, committing each run's outcome as it arrives, until none is left.
+
+    A batched backend's batch checkpoints into ``study_dir``'s checkpoint folder and resumes from it
+    after a kill; the checkpoint is removed once all of the batch's runs are committed. ``on_change``
+    is called when a batch starts or ends, ``on_run`` with each run's outcome once committed.
+    """
+    by_key = {t.run_key: t for t in planned}
+    # Absolute: a worker may run in another working folder (Ray's start in a neutral one).
+    checkpoints_dir = Path(os.path.abspath(study_dir)) / CHECKPOINTS_DIR
+
+    def on_start(batch: BatchTask) -> None:
+        for task in batch.runs:
+            store.mark_running(task.run_key)
+        on_change()
+
+    def on_outcome(outcome: BatchOutcome) -> None:
+        for run in outcome.outcomes:
+            if run.result is not None:
+                store.complete_run(run.run_key, run.result, run.artefacts)
+            else:
+                store.mark_failed(run.run_key, run.error or "unknown failure")
+            on_run(run)
+        # Every run trained to its end and is committed: the batch's checkpoint has served. (A
+        # batch whose worker died keeps it, for its retry to resume from.)
+        if all(run.result is not None for run in outcome.outcomes):
+            shutil.rmtree(checkpoints_dir / outcome.run_key, ignore_errors=True)
+            with suppress(OSError):  # not empty while other batches train
+                checkpoints_dir.rmdir()
+        on_change()
+
+    while True:
+        todo = [
+            by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts) if row.run_key in by_key
+        ]
+        if not todo:
+            return
+        batches = batch_runs(
+            backend,
+            todo,
+            planned,
+            checkpoints_dir=checkpoints_dir,
+            checkpoint_every_s=executor.checkpoint_every_s,
+        )
+        make_executor(executor, worker).run(batches, on_start=on_start, on_outcome=on_outcome)
+
+
 def run_study(
     spec: StudySpec,
     spec_text: str,
@@ -245,7 +304,6 @@ def run_study(
     opened = open_study(spec, spec_text, study_dir, progress=progress)
     with opened.store as store:
         store.recover_interrupted()
-        by_key = {t.run_key: t for t in opened.planned}
         counts = store.counts()
         bar = tqdm(
             total=sum(counts.values()),
@@ -256,51 +314,28 @@ def run_study(
             dynamic_ncols=True,
         )
 
-        # Absolute: a worker may run in another working folder (Ray's start in a neutral one).
-        checkpoints_dir = Path(os.path.abspath(study_dir)) / CHECKPOINTS_DIR
         ticker = BatchTicker(bar, study_dir)
 
-        def on_start(batch: BatchTask) -> None:
-            for task in batch.runs:
-                store.mark_running(task.run_key)
-            ticker.show(_postfix(store))
-
-        def on_run_outcome(outcome: RunOutcome) -> None:
-            if outcome.result is not None:
-                store.complete_run(outcome.run_key, outcome.result, outcome.artefacts)
-            else:
-                store.mark_failed(outcome.run_key, outcome.error or "unknown failure")
+        def on_run(outcome: RunOutcome) -> None:
             if outcome.result is not None and outcome.result.get("status") == "done":
                 bar.update(1)
             else:
                 bar.write(f"run {outcome.run_key} failed: {outcome.error}")
 
-        def on_outcome(outcome: BatchOutcome) -> None:
-            for run in outcome.outcomes:
-                on_run_outcome(run)
-            # Every run trained to its end and is committed: the batch's checkpoint has served. (A
-            # batch whose worker died keeps it, for its retry to resume from.)
-            if all(run.result is not None for run in outcome.outcomes):
-                shutil.rmtree(checkpoints_dir / outcome.run_key, ignore_errors=True)
-                with suppress(OSError):  # not empty while other batches train
-                    checkpoints_dir.rmdir()
-            ticker.show(_postfix(store))
-
         try:
             if progress:
                 ticker.start()
-            while train:
-                todo = [by_key[row.run_key] for row in store.runs_to_start(executor.max_attempts)]
-                if not todo:
-                    break
-                batches = batch_runs(
-                    backend,
-                    todo,
+            if train:
+                train_runs(
+                    store,
                     opened.planned,
-                    checkpoints_dir=checkpoints_dir,
-                    checkpoint_every_s=executor.checkpoint_every_s,
+                    backend=backend,
+                    executor=executor,
+                    study_dir=study_dir,
+                    worker=worker,
+                    on_change=lambda: ticker.show(_postfix(store)),
+                    on_run=on_run,
                 )
-                make_executor(executor, worker).run(batches, on_start=on_start, on_outcome=on_outcome)
             if spec.outcomes.groups:
                 bar.set_description_str(f"study {spec.name}: outcomes")
                 run_outcome_stage(

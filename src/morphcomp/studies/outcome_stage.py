@@ -12,7 +12,7 @@ computed; a group that failed is tried again while it has attempts left (``max_a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 from morphcomp.errors import MorphcompError, first_line
 from morphcomp.studies.spec import OutcomesSpec
@@ -32,8 +32,10 @@ def run_outcome_stage(
     max_attempts: int,
     batched: bool,
     write: Callable[[str], None] = print,
+    run_keys: Collection[str] | None = None,
 ) -> None:
-    """Computes every enabled outcome group not yet done for the store's done runs.
+    """Computes every enabled outcome group not yet done for the store's done runs (or for those
+    of them in ``run_keys``: a co-design measures only its retrained elites).
 
     Args:
         store: the study's store, opened by its driver.
@@ -45,7 +47,11 @@ def run_outcome_stage(
         write: where a failure's line goes (the driver's progress bar).
     """
     groups = outcomes.groups
-    while todo := store.outcomes_to_compute(groups, max_attempts):
+    while todo := [
+        (key, group)
+        for key, group in store.outcomes_to_compute(groups, max_attempts)
+        if run_keys is None or key in run_keys
+    ]:
         by_run: dict[str, list[str]] = {}
         for run_key, group in todo:
             by_run.setdefault(run_key, []).append(group)

@@ -182,19 +182,7 @@ class StudySpec:
     def load(cls, path: str | os.PathLike[str]) -> StudySpec:
         """Reads and validates a TOML spec file."""
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise SpecError(f"{path}: no such spec file") from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise SpecError(f"{path}: cannot read spec ({err})") from None
-        except tomllib.TOMLDecodeError as err:
-            raise SpecError(f"{path}: not valid TOML ({err})") from None
-        except RecursionError:
-            raise SpecError(f"{path}: not valid TOML (arrays or tables nested too deeply)") from None
-        except ValueError as err:
-            # tomllib lets int() refuse an integer of over 4,300 digits with a plain ValueError.
-            raise SpecError(f"{path}: not valid TOML ({err})") from None
+        data = read_spec_file(path)
         try:
             return cls.from_dict(data, base_dir=path.parent)
         except SpecError as err:
@@ -268,6 +256,23 @@ class StudySpec:
         """SHA-256 of :meth:`identity` as canonical JSON: a reformatted file keeps its hash."""
         canonical = json.dumps(self.identity(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def read_spec_file(path: Path) -> dict[str, Any]:
+    """A spec file's TOML as a table; every way it can fail to read is one :class:`SpecError` line."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such spec file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise SpecError(f"{path}: cannot read spec ({err})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError(f"{path}: not valid TOML ({err})") from None
+    except RecursionError:
+        raise SpecError(f"{path}: not valid TOML (arrays or tables nested too deeply)") from None
+    except ValueError as err:
+        # tomllib lets int() refuse an integer of over 4,300 digits with a plain ValueError.
+        raise SpecError(f"{path}: not valid TOML ({err})") from None
 
 
 def controller_name(hidden: tuple[int, ...]) -> str:

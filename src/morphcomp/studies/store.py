@@ -544,6 +544,11 @@ class StudyStore:
     # --- reading ---------------------------------------------------------------------------
 
     @_reading
+    def query(self, sql: str, parameters: Sequence[Any] = ()) -> list[dict[str, Any]]:
+        """The rows of a read of a study kind's own tables (a co-design's), as dicts."""
+        return [dict(row) for row in self._db.execute(sql, parameters)]
+
+    @_reading
     def done_rows(self) -> list[dict[str, Any]]:
         """One joined dict per done run: run, body and result columns."""
         query = (
