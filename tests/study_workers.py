@@ -60,3 +60,25 @@ def study_run_dying_after_the_first_done_run(argv: list[str]) -> None:
     """Dies right after the store commits its first done run: a study stopped part-way through
     training, before its outcome stage."""
     _study_run_dying_after("complete_run", argv)
+
+
+def codesign_dying_after_done_runs(argv: list[str]) -> None:
+    """``morphcomp codesign ARGV`` whose driver SIGKILLs itself right after the store commits its
+    ``$MORPHCOMP_TEST_KILL_AFTER``-th done run: with that one past the first generation, the second
+    is cut mid-way, some of its children committed and the others in flight."""
+    from morphcomp.cli import main
+    from morphcomp.studies import store
+
+    original = store.StudyStore.complete_run
+    limit = int(os.environ["MORPHCOMP_TEST_KILL_AFTER"])
+    done = 0
+
+    def complete_then_maybe_die(self: store.StudyStore, *args: object, **kwargs: object) -> None:
+        nonlocal done
+        original(self, *args, **kwargs)
+        done += 1
+        if done == limit:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    store.StudyStore.complete_run = complete_then_maybe_die  # type: ignore[method-assign]
+    main(["codesign", *argv])

@@ -49,7 +49,13 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("analysis", ("morphcomp.analysis",)),
     (
         "report",
-        ("morphcomp.report", "morphcomp.plots.analysis", "morphcomp.plots.budget", "morphcomp.plots.sweep"),
+        (
+            "morphcomp.report",
+            "morphcomp.plots.analysis",
+            "morphcomp.plots.budget",
+            "morphcomp.plots.sweep",
+            "morphcomp.plots.codesign",
+        ),
     ),
     ("commands", ("morphcomp.commands", "morphcomp.cli", "morphcomp.__main__")),
 )

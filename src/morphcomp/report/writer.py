@@ -87,7 +87,7 @@ def _recover_stranded(out_dir: Path) -> list[str]:
     return notes
 
 
-def _prepare_out_dir(out_dir: Path) -> list[str]:
+def prepare_out_dir(out_dir: Path) -> list[str]:
     if out_dir.is_symlink():
         raise LinkRefused(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -102,7 +102,7 @@ def _prepare_out_dir(out_dir: Path) -> list[str]:
     return notes
 
 
-def _write_pages(page: Page, title: str) -> None:
+def write_pages(page: Page, title: str) -> None:
     """Writes ``report.md``, ``report.html`` and the marker that lets a later report replace the folder."""
     markdown = "\n".join(page.md).rstrip() + "\n"
     document = (
@@ -138,7 +138,7 @@ def write_report(
         MorphcompError: ``out_dir`` exists and is not a report folder.
     """
     out_dir = Path(out_dir)
-    recovered = _prepare_out_dir(out_dir)
+    recovered = prepare_out_dir(out_dir)
     analysis = analyze(inputs.dataset, x2=x2, interaction=interaction)
     out = Outputs(notes=recovered)
     with staged_folder(out_dir, "report") as tmp:
@@ -155,7 +155,7 @@ def write_report(
         best_section(page, inputs, render_gifs, out)
         caveats_section(page, analysis)
         versions_section(page)
-        _write_pages(page, inputs.title)
+        write_pages(page, inputs.title)
     moved = [out_dir / p.relative_to(tmp) for p in out.files]
     return ReportFiles(
         directory=out_dir,
