@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import morphcomp.sim  # noqa: F401  (registers morphcomp/<task>)
-from morphcomp.bodies.body import InvalidBodyError
-from morphcomp.sim.gym import FastVectorEnv
+from morphcomp.bodies.body import Body, InvalidBodyError
+from morphcomp.sim.gym import FastEnv, FastVectorEnv
 from tests.sim_helpers import action_sequence, grid_of, make_evogym
 
 BODY = grid_of("30403/34343/31113")
@@ -70,3 +70,16 @@ def test_the_fast_env_passes_gymnasiums_check_env() -> None:
         check_env(env.unwrapped, skip_render_check=True)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1"])
+def test_fast_env_passes_gymnasiums_env_checker(task: str) -> None:
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(FastEnv(task, Body.from_text("33333/30303/30303")), skip_render_check=True)
+    # The one remark is about EvoGym's own action space, [0.6, 1.6], which FastEnv keeps on purpose.
+    assert [str(w.message) for w in caught if "symmetric and normalized" not in str(w.message)] == []
