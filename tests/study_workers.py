@@ -7,10 +7,10 @@ import signal
 import time
 from pathlib import Path
 
-from morphcomp.studies.workers import BatchOutcome, BatchTask, execute
+from morphcomp.studies.workers import BatchJob, BatchOutcome, execute
 
 
-def crash_for_width_8(batch: BatchTask) -> BatchOutcome:
+def crash_for_width_8(batch: BatchJob) -> BatchOutcome:
     """Kills its own process, as a segfaulting simulator would, for every batch of the 8-wide
     controller (a single run on the EvoGym backend, a task's whole batch on the fast one)."""
     if batch.runs[0].hidden == (8,):
@@ -18,7 +18,7 @@ def crash_for_width_8(batch: BatchTask) -> BatchOutcome:
     return execute(batch)
 
 
-def record_pids_then_sleep(batch: BatchTask) -> BatchOutcome:
+def record_pids_then_sleep(batch: BatchJob) -> BatchOutcome:
     """Writes "PID PARENT_PID" to $MORPHCOMP_TEST_PID_FILE, then sleeps: a batch still training
     when its driver is killed."""
     path = Path(os.environ["MORPHCOMP_TEST_PID_FILE"])

@@ -23,7 +23,7 @@ import pytest
 from morphcomp.bodies.body import Body
 from morphcomp.studies.driver import CHECKPOINTS_DIR, BatchTicker, batch_runs, open_study, run_study
 from morphcomp.studies.spec import StudySpec, plan_runs
-from morphcomp.studies.workers import WORKER_LOG, BatchTask, execute
+from morphcomp.studies.workers import WORKER_LOG, BatchJob, execute
 from morphcomp.training import fast as fast_training
 from morphcomp.training.backends import get_backend
 from morphcomp.training.batch_checkpoint import (
@@ -76,7 +76,7 @@ def _spec(root: Path) -> StudySpec:
     return StudySpec.load(root / "spec.toml")
 
 
-def _batch(spec: StudySpec, study: Path) -> BatchTask:
+def _batch(spec: StudySpec, study: Path) -> BatchJob:
     """The study's one batch (as its driver forms it), checkpointing every 2 updates."""
     opened = open_study(spec, SPEC, study, progress=False)
     opened.store.close()
@@ -113,7 +113,7 @@ def train_then_die_mid_batch(root: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def killed(tmp_path_factory) -> tuple[Path, BatchTask]:
+def killed(tmp_path_factory) -> tuple[Path, BatchJob]:
     """The folder of :func:`train_then_die_mid_batch` after its process died, and the batch."""
     root = tmp_path_factory.mktemp("batch")
     (root / "tmp").mkdir()  # the worker's temporary folder, which a SIGKILL leaves behind

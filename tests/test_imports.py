@@ -186,3 +186,15 @@ def test_the_layer_check_sees_an_import_inside_a_function(tmp_path) -> None:
         > layer_of("morphcomp.analysis.budget")
         > layer_of("morphcomp.bodies")
     )
+
+
+MAX_MODULE_LINES = 600
+
+
+def test_no_module_is_over_600_lines() -> None:
+    long = {
+        str(path.relative_to(PACKAGE)): n
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert long == {}, f"split these modules by what they do: {long}"

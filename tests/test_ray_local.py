@@ -25,7 +25,8 @@ import time
 from pathlib import Path
 
 from morphcomp.studies.executors import RayExecutor
-from morphcomp.studies.workers import BatchOutcome, BatchTask, RunTask
+from morphcomp.studies.workers import BatchOutcome, BatchJob
+from morphcomp.studies.spec import RunPlan
 
 flags = Path(sys.argv[1])
 
@@ -37,9 +38,9 @@ def hold(batch):
     return BatchOutcome(batch.run_key, ())
 
 
-run = RunTask(run_key="held", grid=[[3]], task="Walker-v0", algo="ppo", preset="sane", hidden=(8,),
+run = RunPlan(run_key="held", grid=[[3]], task="Walker-v0", algo="ppo", preset="sane", hidden=(8,),
               timesteps=1, seed=0)
-batch = BatchTask(run_key="held", backend="evogym", runs=(run,))
+batch = BatchJob(run_key="held", backend="evogym", runs=(run,))
 RayExecutor(workers=1, worker=hold).run([batch], on_start=lambda _: None, on_outcome=lambda _: None)
 """
 

@@ -241,11 +241,11 @@ def test_the_study_completes_on_ray_and_a_dying_worker_fails_only_its_run(tmp_pa
 
 LOCAL_DRIVER = """
 from morphcomp.studies.executors import LocalExecutor
-from morphcomp.studies.workers import BatchTask
+from morphcomp.studies.workers import BatchJob
 from tests.study_workers import record_pids_then_sleep
 
 LocalExecutor(workers=1, worker=record_pids_then_sleep).run(
-    [BatchTask(run_key="batch", backend="fast", runs=())], on_start=print, on_outcome=print
+    [BatchJob(run_key="batch", backend="fast", runs=())], on_start=print, on_outcome=print
 )
 """
 

@@ -33,9 +33,9 @@ from morphcomp.codesign.spec import CodesignSpec
 from morphcomp.errors import MorphcompError
 from morphcomp.studies.driver import make_executor, train_runs
 from morphcomp.studies.outcome_stage import run_outcome_stage
-from morphcomp.studies.spec import ExecutorSpec, controller_name, run_key
+from morphcomp.studies.spec import ExecutorSpec, RunPlan, controller_name, run_key
 from morphcomp.studies.store import StudyStore
-from morphcomp.studies.workers import RunTask, Worker, compute_outcomes, execute
+from morphcomp.studies.workers import Worker, compute_outcomes, execute
 from morphcomp.training.backends import get_backend
 
 TABLES = """
@@ -93,13 +93,13 @@ class CodesignResult:
     retrained: list[tuple[int, str]]
 
 
-def _child_task(spec: CodesignSpec, child: Child, child_id: int, protocol: str, *, retrain: bool) -> RunTask:
+def _child_task(spec: CodesignSpec, child: Child, child_id: int, protocol: str, *, retrain: bool) -> RunPlan:
     body = Body.from_grid(child.grid)
     hidden = spec.sizes[child.size]
     seed = child_id + (RETRAIN_SEED_OFFSET if retrain else 0)
     overrides = dict(spec.study.overrides)
     overrides.setdefault("fitness_protocol", protocol)
-    return RunTask(
+    return RunPlan(
         run_key=run_key(body, spec.task, spec.study.algo, hidden, seed),
         grid=body.grid.tolist(),
         task=spec.task,
@@ -146,7 +146,7 @@ class _Codesign:
 
     # --- the store ---------------------------------------------------------------------------
 
-    def _fitness(self, tasks: list[RunTask]) -> tuple[np.ndarray, int]:
+    def _fitness(self, tasks: list[RunPlan]) -> tuple[np.ndarray, int]:
         """Each run's fitness (NaN where it failed) and the env steps the done ones trained."""
         rows = {row["run_key"]: row for row in self.store.done_rows()}
         fitness = np.array(
@@ -154,7 +154,7 @@ class _Codesign:
         )
         return fitness, sum(int(rows[t.run_key]["timesteps"]) for t in tasks if t.run_key in rows)
 
-    def record_children(self, generation: int, tasks: list[RunTask], children: list[Child]) -> None:
+    def record_children(self, generation: int, tasks: list[RunPlan], children: list[Child]) -> None:
         """Adds a generation's bodies, runs and children to the store, or checks them against those
         stored (a resumed generation must ask for the same children)."""
         first_id = self.search.evaluated
@@ -204,7 +204,7 @@ class _Codesign:
 
     # --- the loop ----------------------------------------------------------------------------
 
-    def plan(self, generation: int) -> tuple[list[Child], list[RunTask]]:
+    def plan(self, generation: int) -> tuple[list[Child], list[RunPlan]]:
         children = self.search.ask(generation, self.archive)
         if not children:
             raise MorphcompError(
@@ -216,7 +216,7 @@ class _Codesign:
         ]
         return children, tasks
 
-    def tell(self, generation: int, children: list[Child], tasks: list[RunTask]) -> Generation:
+    def tell(self, generation: int, children: list[Child], tasks: list[RunPlan]) -> Generation:
         fitness, steps = self._fitness(tasks)
         first = self.search.evaluated
         self.archive.tell(children, fitness, np.arange(first, first + len(children)))

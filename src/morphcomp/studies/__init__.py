@@ -1,6 +1,6 @@
 """Studies: a study spec and its runs, from the TOML file to the SQLite store.
 
-It owns the spec and its plan (``spec``: :class:`StudySpec`, ``plan_runs``, ``RunTask``), the
+It owns the spec and its plan (``spec``: :class:`StudySpec`, ``plan_runs``, ``RunPlan``), the
 store (``store``: :class:`StudyStore`, one SQLite file per study, with its tables in ``schema``),
 the store's rows as a dataset and its learning curves (``dataset``: what ``study export``
 writes), the worker that trains a batch

@@ -39,6 +39,7 @@ from morphcomp.studies.outcome_stage import run_outcome_stage
 from morphcomp.studies.schema import stored_json
 from morphcomp.studies.spec import (
     ExecutorSpec,
+    RunPlan,
     SpecError,
     StudySpec,
     controller_name,
@@ -46,15 +47,7 @@ from morphcomp.studies.spec import (
     plan_runs,
 )
 from morphcomp.studies.store import StudyStore
-from morphcomp.studies.workers import (
-    BatchOutcome,
-    BatchTask,
-    RunOutcome,
-    RunTask,
-    Worker,
-    compute_outcomes,
-    execute,
-)
+from morphcomp.studies.workers import BatchJob, BatchOutcome, RunOutcome, Worker, compute_outcomes, execute
 from morphcomp.training.backends import EVOGYM, TrainingBackend, get_backend
 from morphcomp.training.batch_checkpoint import DEFAULT_EVERY_S, CheckpointSchedule
 from morphcomp.training.batch_progress import BatchProgress, read_progress
@@ -120,7 +113,7 @@ class OpenStudy:
     """A study's store, opened by its driver, and the runs its spec plans (in a stable order)."""
 
     store: StudyStore
-    planned: list[RunTask]
+    planned: list[RunPlan]
 
 
 def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bool = True) -> OpenStudy:
@@ -154,12 +147,12 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
 
 def batch_runs(
     backend: TrainingBackend,
-    tasks: list[RunTask],
-    planned: list[RunTask],
+    tasks: list[RunPlan],
+    planned: list[RunPlan],
     *,
     checkpoints_dir: Path | None = None,
     checkpoint_every_s: float = DEFAULT_EVERY_S,
-) -> list[BatchTask]:
+) -> list[BatchJob]:
     """The batches ``backend`` trains ``tasks`` in (see :meth:`TrainingBackend.batch_key`).
 
     A batch's simulator is padded for every planned run of its group, not only for the runs still
@@ -169,7 +162,7 @@ def batch_runs(
     it and a batch of other runs never sees it.
     """
 
-    def key(task: RunTask) -> tuple[str, ...]:
+    def key(task: RunPlan) -> tuple[str, ...]:
         return backend.batch_key(
             run_key=task.run_key, task=task.task, controller=controller_name(task.hidden)
         )
@@ -177,7 +170,7 @@ def batch_runs(
     planned_grids: dict[tuple[str, ...], list[np.ndarray]] = {}
     for task in planned:
         planned_grids.setdefault(key(task), []).append(np.asarray(task.grid))
-    groups: dict[tuple[str, ...], list[RunTask]] = {}
+    groups: dict[tuple[str, ...], list[RunPlan]] = {}
     for task in tasks:
         groups.setdefault(key(task), []).append(task)
     batches = []
@@ -194,7 +187,7 @@ def batch_runs(
         if backend.batched and checkpoints_dir is not None:
             checkpoints = CheckpointSchedule(folder=checkpoints_dir / batch_key, every_s=checkpoint_every_s)
         batches.append(
-            BatchTask(
+            BatchJob(
                 run_key=batch_key,
                 backend=backend.name,
                 runs=tuple(runs),
@@ -214,7 +207,7 @@ def make_executor(spec: ExecutorSpec, worker: Worker = execute) -> Executor:
 
 def train_runs(
     store: StudyStore,
-    planned: list[RunTask],
+    planned: list[RunPlan],
     *,
     backend: TrainingBackend,
     executor: ExecutorSpec,
@@ -234,7 +227,7 @@ def train_runs(
     # Absolute: a worker may run in another working folder (Ray's start in a neutral one).
     checkpoints_dir = Path(os.path.abspath(study_dir)) / CHECKPOINTS_DIR
 
-    def on_start(batch: BatchTask) -> None:
+    def on_start(batch: BatchJob) -> None:
         for task in batch.runs:
             store.mark_running(task.run_key)
         on_change()

@@ -32,7 +32,7 @@ from typing import Any, Protocol
 from morphcomp.children import python_command, safe_path_environment, working_folder
 from morphcomp.errors import MorphcompError, describe_exit, first_line
 from morphcomp.fileio import process_alive
-from morphcomp.studies.workers import PRELOAD_MODULES, BatchOutcome, BatchTask, Worker, execute
+from morphcomp.studies.workers import PRELOAD_MODULES, BatchJob, BatchOutcome, Worker, execute
 
 
 def _exit_with_driver(lifeline: multiprocessing.connection.Connection) -> None:
@@ -54,7 +54,7 @@ def _exit_with_driver(lifeline: multiprocessing.connection.Connection) -> None:
 
 def _local_child(
     worker: Worker,
-    task: BatchTask,
+    task: BatchJob,
     conn: multiprocessing.connection.Connection,
     lifeline: multiprocessing.connection.Connection,
 ) -> None:
@@ -69,9 +69,9 @@ class Executor(Protocol):
 
     def run(
         self,
-        tasks: Iterable[BatchTask],
+        tasks: Iterable[BatchJob],
         *,
-        on_start: Callable[[BatchTask], None],
+        on_start: Callable[[BatchJob], None],
         on_outcome: Callable[[BatchOutcome], None],
     ) -> None: ...
 
@@ -98,9 +98,9 @@ class LocalExecutor:
 
     def run(
         self,
-        tasks: Iterable[BatchTask],
+        tasks: Iterable[BatchJob],
         *,
-        on_start: Callable[[BatchTask], None],
+        on_start: Callable[[BatchJob], None],
         on_outcome: Callable[[BatchOutcome], None],
     ) -> None:
         """Runs every task; calls ``on_start`` before and ``on_outcome`` after each, in the driver."""
@@ -111,7 +111,7 @@ class LocalExecutor:
             with safe_path_environment():
                 multiprocessing.forkserver.ensure_running()
         # Per process: the task, the process, its result pipe and the driver's end of its lifeline.
-        active: dict[Any, tuple[BatchTask, Any, multiprocessing.connection.Connection, Any]] = {}
+        active: dict[Any, tuple[BatchJob, Any, multiprocessing.connection.Connection, Any]] = {}
         try:
             while queue or active:
                 while queue and len(active) < self.workers:
@@ -147,7 +147,7 @@ class LocalExecutor:
 
     @staticmethod
     def _collect(
-        task: BatchTask, process: Any, receiver: multiprocessing.connection.Connection
+        task: BatchJob, process: Any, receiver: multiprocessing.connection.Connection
     ) -> BatchOutcome | None:
         """The outcome of a finished process, or None while it is still sending."""
         if receiver.poll():
@@ -220,9 +220,9 @@ class RayExecutor:
 
     def run(
         self,
-        tasks: Iterable[BatchTask],
+        tasks: Iterable[BatchJob],
         *,
-        on_start: Callable[[BatchTask], None],
+        on_start: Callable[[BatchJob], None],
         on_outcome: Callable[[BatchOutcome], None],
     ) -> None:
         """Runs every task; calls ``on_start`` when a task is handed to Ray and ``on_outcome`` as
@@ -403,7 +403,7 @@ def _signal(pids: set[int], signum: signal.Signals) -> None:
             os.kill(pid, signum)
 
 
-def _ray_entry(worker: Worker, task: BatchTask) -> BatchOutcome:
+def _ray_entry(worker: Worker, task: BatchJob) -> BatchOutcome:
     import torch
 
     torch.set_num_threads(1)

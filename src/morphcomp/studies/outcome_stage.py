@@ -1,7 +1,7 @@
 """The outcome stage of a study: the outcomes beyond fitness of each done run (docs/outcomes.md).
 
 It runs after a study's runs are trained, when the spec's ``[outcomes]`` table enables a group.
-Its unit of work (:class:`~morphcomp.studies.workers.OutcomeTask`: committed run folders as tars, and the
+Its unit of work (:class:`~morphcomp.studies.workers.OutcomeJob`: committed run folders as tars, and the
 groups still to compute) is one done run, or for a batched backend the runs of a task and
 controller (a training batch, whose simulator shapes they share, so that its worker compiles the
 simulator once); the study's executor schedules it on :func:`~morphcomp.studies.workers.compute_outcomes`.
@@ -17,7 +17,7 @@ from collections.abc import Callable, Collection
 from morphcomp.errors import MorphcompError, first_line
 from morphcomp.studies.spec import OutcomesSpec
 from morphcomp.studies.store import StudyStore
-from morphcomp.studies.workers import GroupOutcome, OutcomeResults, OutcomeRun, OutcomeTask
+from morphcomp.studies.workers import GroupOutcome, OutcomeJob, OutcomeResults, OutcomeRun
 from morphcomp.training.run_folder import pack_run_dir
 
 Schedule = Callable[..., None]
@@ -75,7 +75,7 @@ def run_outcome_stage(
 
 def _tasks(
     store: StudyStore, by_run: dict[str, list[str]], outcomes: OutcomesSpec, *, batched: bool
-) -> tuple[list[OutcomeTask], OutcomeResults]:
+) -> tuple[list[OutcomeJob], OutcomeResults]:
     """The tasks of the runs ``by_run`` (run key: its groups still to do), in run order, and the
     failed groups of the runs whose folders cannot be sent (a key that is a path, a symbolic link
     inside): their damage fails those runs' outcomes only, never their batch-mates'."""
@@ -91,7 +91,7 @@ def _tasks(
             continue
         tasks.setdefault(key, []).append(OutcomeRun(run_key=run_key, groups=tuple(groups), artefacts=folder))
     work = [
-        OutcomeTask(runs=tuple(runs), episodes=outcomes.episodes, seed=outcomes.seed)
+        OutcomeJob(runs=tuple(runs), episodes=outcomes.episodes, seed=outcomes.seed)
         for runs in tasks.values()
     ]
     return work, OutcomeResults(tuple(refused))

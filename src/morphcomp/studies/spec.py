@@ -57,7 +57,6 @@ from typing import Any, Literal
 from morphcomp import limits
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.workers import RunTask
 from morphcomp.training.backends import BACKENDS, EVOGYM, get_backend
 
 ExecutorKind = Literal["local", "ray"]
@@ -508,12 +507,38 @@ def _check_training_fields(spec: StudySpec) -> None:
         raise SpecError(str(err)) from None
 
 
+@dataclass(frozen=True, kw_only=True)
+class RunPlan:
+    """Everything a worker needs to train one run; picklable and small.
+
+    Args:
+        run_key: the run's id in the store.
+        grid: the body's material codes.
+        task: EvoGym task id.
+        algo, preset: training algorithm and hyperparameter preset.
+        hidden: the controller's hidden sizes.
+        timesteps: training budget; None for the preset's.
+        seed: the run's seed.
+        overrides: hyperparameter overrides.
+    """
+
+    run_key: str
+    grid: list[list[int]]
+    task: str
+    algo: str
+    preset: str
+    hidden: tuple[int, ...]
+    timesteps: int | None
+    seed: int
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
 def run_key(body: Body, task: str, algo: str, hidden: tuple[int, ...], seed: int) -> str:
     """The run's id and folder name, e.g. ``7c858ec13f1d-Walker-v0-ppo-256x256-s0``."""
     return f"{body.key}-{task}-{algo}-{controller_name(hidden)}-s{seed}"
 
 
-def plan_runs(spec: StudySpec, bodies: list[Body], *, fitness_protocol: str | None = None) -> list[RunTask]:
+def plan_runs(spec: StudySpec, bodies: list[Body], *, fitness_protocol: str | None = None) -> list[RunPlan]:
     """Every run of the study: bodies × tasks × controllers × seeds, in a stable order.
 
     ``fitness_protocol`` is the store's (:meth:`morphcomp.studies.store.StudyStore.init_spec`), given to
@@ -531,7 +556,7 @@ def plan_runs(spec: StudySpec, bodies: list[Body], *, fitness_protocol: str | No
     if fitness_protocol is not None:
         overrides.setdefault("fitness_protocol", fitness_protocol)
     return [
-        RunTask(
+        RunPlan(
             run_key=run_key(body, task, spec.algo, hidden, seed),
             grid=body.grid.tolist(),
             task=task,

@@ -1,6 +1,6 @@
 """The one worker of a study: it trains a batch of runs and hands back their outcomes.
 
-A study's unit of work is a :class:`BatchTask`: the runs of one task, algorithm, preset,
+A study's unit of work is a :class:`BatchJob`: the runs of one task, algorithm, preset,
 architecture and budget that its backend (:mod:`morphcomp.training.backends`) trains together. For
 the ``evogym`` backend a batch is a single run; for ``fast`` it is every body and seed of a task
 and architecture. :func:`execute` trains a batch into a private temporary folder and returns each
@@ -12,7 +12,7 @@ a worker's checkpoints land on its own disk, and a retry resumes from them only 
 (:mod:`morphcomp.studies.executors`) only schedule batches.
 
 The outcome stage (:mod:`morphcomp.studies.outcome_stage`) uses the same executors with another task:
-:func:`compute_outcomes` gets an :class:`OutcomeTask` (committed run folders, as tars, and the
+:func:`compute_outcomes` gets an :class:`OutcomeJob` (committed run folders, as tars, and the
 outcome groups to compute) and returns an :class:`OutcomeResults`; it writes nothing in the study.
 """
 
@@ -27,10 +27,12 @@ import time
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from morphcomp.studies.spec import RunPlan
 
 if TYPE_CHECKING:
     from morphcomp.training.batch_checkpoint import CheckpointSchedule
@@ -39,32 +41,6 @@ WORKER_LOG = "worker.log"
 
 # What every batch imports; a worker process forked from a server that has them loaded skips that.
 PRELOAD_MODULES = ("torch", "stable_baselines3", "evogym.envs", "morphcomp.training", "morphcomp.evaluation")
-
-
-@dataclass(frozen=True, kw_only=True)
-class RunTask:
-    """Everything a worker needs to train one run; picklable and small.
-
-    Args:
-        run_key: the run's id in the store.
-        grid: the body's material codes.
-        task: EvoGym task id.
-        algo, preset: training algorithm and hyperparameter preset.
-        hidden: the controller's hidden sizes.
-        timesteps: training budget; None for the preset's.
-        seed: the run's seed.
-        overrides: hyperparameter overrides.
-    """
-
-    run_key: str
-    grid: list[list[int]]
-    task: str
-    algo: str
-    preset: str
-    hidden: tuple[int, ...]
-    timesteps: int | None
-    seed: int
-    overrides: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -79,7 +55,7 @@ class RunOutcome:
 
 
 @dataclass(frozen=True, kw_only=True)
-class BatchTask:
+class BatchJob:
     """Runs that one worker trains together; they share task, algorithm, preset, architecture and budget.
 
     Args:
@@ -94,7 +70,7 @@ class BatchTask:
 
     run_key: str
     backend: str
-    runs: tuple[RunTask, ...]
+    runs: tuple[RunPlan, ...]
     padding: dict[str, int] | None = None
     checkpoints: CheckpointSchedule | None = None
 
@@ -113,7 +89,7 @@ class BatchOutcome:
 
 @dataclass(frozen=True, kw_only=True)
 class OutcomeRun:
-    """One done run of an :class:`OutcomeTask`.
+    """One done run of an :class:`OutcomeJob`.
 
     Args:
         run_key: the run's id in the store.
@@ -127,7 +103,7 @@ class OutcomeRun:
 
 
 @dataclass(frozen=True, kw_only=True)
-class OutcomeTask:
+class OutcomeJob:
     """Done runs whose outcome groups (docs/outcomes.md) one worker computes; picklable.
 
     Args:
@@ -166,7 +142,7 @@ class OutcomeResults:
     groups: tuple[GroupOutcome, ...]
 
 
-Worker = Callable[[BatchTask], BatchOutcome] | Callable[[OutcomeTask], OutcomeResults]
+Worker = Callable[[BatchJob], BatchOutcome] | Callable[[OutcomeJob], OutcomeResults]
 
 
 @contextmanager
@@ -199,7 +175,7 @@ def failure_reason(err: Exception) -> str:
     return f"{type(err).__name__}: {err} at {Path(last.filename).name}:{last.lineno}"
 
 
-def execute(batch: BatchTask) -> BatchOutcome:
+def execute(batch: BatchJob) -> BatchOutcome:
     """Trains a batch in this process and packs each run's folder, the batch's output in every run's
     ``worker.log``. Never raises: a failure of the whole batch fails each of its runs with its reason."""
     from morphcomp.bodies.body import Body
@@ -242,7 +218,7 @@ def execute(batch: BatchTask) -> BatchOutcome:
         return BatchOutcome(batch.run_key, tuple(outcomes))
 
 
-def compute_outcomes(task: OutcomeTask) -> OutcomeResults:
+def compute_outcomes(task: OutcomeJob) -> OutcomeResults:
     """Computes each run's outcome groups in this process, each in the simulator the run was trained
     on. Never raises: a group that fails (a diverged baseline, an unreadable run folder) fails alone."""
     from morphcomp.evaluation import outcomes
