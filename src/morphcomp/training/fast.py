@@ -115,7 +115,7 @@ def train_fast(
     runs: list[BatchRun],
     task: str,
     algo: str = "ppo",
-    preset: str = "sane",
+    preset: str = "paper",
     hidden: tuple[int, ...] = (256, 256),
     timesteps: int | None = None,
     overrides: dict[str, object] | None = None,
@@ -131,7 +131,7 @@ def train_fast(
         runs: the batch: each a body, a seed and a run folder (which must not exist or be empty).
         task: Walker-v0, BidirectionalWalker-v0 or ObstacleTraverser-v1.
         algo: ``ppo`` (the fast backend trains PPO only).
-        preset: ``paper`` or ``sane``.
+        preset: ``paper`` (the default, as for every trainer) or ``sane``.
         hidden: hidden sizes of the actor and the critic.
         timesteps: the budget of each run; None keeps the preset's (1e6).
         overrides: ``--set`` values, as for :func:`morphcomp.training.train`.
