@@ -409,7 +409,7 @@ def _beta2_and_se(frame: pd.DataFrame) -> tuple[float, float]:
 
 
 def test_design_comparison_by_hand(tmp_path) -> None:
-    from tests.test_analysis import _cluster_robust_by_hand, synthetic_study
+    from tests.analysis_helpers import cluster_robust_by_hand, synthetic_study
 
     sizes = ((16, 16), (32, 32), (64, 64), (128, 128), (256, 256))
     free_runs, _ = synthetic_study(n_bodies=27, tasks=("Walker-v0",), controllers=sizes, rng_seed=11)
@@ -428,7 +428,7 @@ def test_design_comparison_by_hand(tmp_path) -> None:
     # The free design repeats each body over 5 controllers: its SE is clustered by body (CR1).
     design = np.column_stack([np.ones(len(free_runs)), free_runs["composite"], free_runs["log2_flops"]])
     codes = pd.factorize(free_runs["body_key"])[0]
-    se_free = float(_cluster_robust_by_hand(design, free_runs["fitness"].to_numpy(), codes)[2])
+    se_free = float(cluster_robust_by_hand(design, free_runs["fitness"].to_numpy(), codes)[2])
     assert (c.free_se_kind, c.confounded_se_kind) == ("clustered by body (27 bodies)", "OLS")
     assert (c.free_beta2, c.free_se) == pytest.approx((b_free, se_free), rel=1e-9)
     assert (c.confounded_beta2, c.confounded_se) == pytest.approx((b_conf, se_conf), rel=1e-9)

@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -28,15 +27,12 @@ from morphcomp.training import fast as fast_training
 from morphcomp.training.backends import get_backend
 from morphcomp.training.batch_checkpoint import (
     CHECKPOINT_FILE,
-    Checkpoint,
     CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
 )
 from morphcomp.training.batch_progress import read_progress, write_progress
 from morphcomp.training.fast import train_fast
-from morphcomp.training.portable import PortablePolicy
-from morphcomp.training.run_folder import BatchRun, EvalPoint, RunRecord
+from morphcomp.training.run_folder import BatchRun
+from tests.checkpoint_helpers import IDENTITY, UPDATES, load_synthetic, save_synthetic, synthetic_batch
 from tests.cli_helpers import morphcomp
 from tests.run_folders import run_folder_fingerprint
 
@@ -45,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # updates 2 and 4 and at the end, a checkpoint every 2 updates. The kill comes as update 4 is being
 # recorded, just before its checkpoint: the worst moment, which loses the 2 updates since update 2's.
 BODIES = ("34", "33/34")
-UPDATES, EVERY, KILL_AT = 5, 2, 4
+EVERY, KILL_AT = 2, 4
 SPEC = f"""
 name = "checkpoints"
 tasks = ["Walker-v0"]
@@ -64,7 +60,6 @@ n_steps = 32
 n_epochs = 1
 eval_interval = 64
 """
-IDENTITY = {"task": "Walker-v0", "lanes": [["abc", 0], ["abc", 1]]}
 GARBAGE = b"PK\x03\x04 not a checkpoint"
 
 
@@ -218,54 +213,13 @@ def _log(run_dir: Path) -> list[list[str]]:
     return [row[:clock] + row[clock + 1 :] for row in rows]
 
 
-def _synthetic_batch() -> tuple[dict, list[SimpleNamespace]]:
-    """Two lanes' states as a small pytree (an RNG key among them) and their bookkeeping: an
-    evaluation, episodes, training-log rows with integers, floats, empty cells and a NaN, a best
-    policy for one lane, a failure for the other."""
-    import jax
-    import jax.numpy as jnp
-
-    states = {
-        "w": jnp.arange(12, dtype=jnp.float32).reshape(2, 3, 2),
-        "key": jax.random.split(jax.random.key(3), 2),
-        "t": jnp.array([64, 64]),
-    }
-    row = {"time/total_timesteps": 32, "rollout/ep_rew_mean": "", "train/explained_variance": float("nan")}
-    healthy = RunRecord(episodes=[(32, 0.25, 32, False)], progress=[row, {**row, "rollout/ep_rew_mean": 0.1}])
-    healthy.add_evaluation(EvalPoint(timestep=64, returns=(0.5,), lengths=(500,), unstable=0))
-    policy = PortablePolicy(
-        kernels=(np.ones((4, 8)), np.full((8, 2), 0.5)), biases=(np.zeros(8), np.ones(2)),
-        log_std=np.array([-0.1, 0.2]), rescale_actions=True,
-    )  # fmt: skip
-    lanes = [
-        SimpleNamespace(record=healthy, best_policy=policy, error=None, failed_at=None),
-        SimpleNamespace(record=RunRecord(progress=[row]), best_policy=None, error="diverged", failed_at=40),
-    ]
-    return states, lanes
-
-
-def _save(path: Path, states: dict, lanes: list, identity: dict = IDENTITY) -> None:
-    checkpoint = Checkpoint(
-        update=2, next_eval=128, states=states, lanes=lanes,
-        clocks={"wall_s": 1.5, "learn_s": 1.0, "eval_s": 0.25}, started_at="2025-01-01T00:00:00+00:00",
-    )  # fmt: skip
-    save_checkpoint(path, checkpoint, identity=identity, n_updates=UPDATES)
-
-
-def _load(path: Path, template: dict) -> Checkpoint | None:
-    return load_checkpoint(
-        path, identity=IDENTITY, n_updates=UPDATES, template=template, policy_sizes=[(4, 2), (4, 2)],
-        hidden=(8,), rescale_actions=True,
-    )  # fmt: skip
-
-
 def test_a_checkpoint_gives_back_every_array_and_record_exactly(tmp_path) -> None:
     import jax
 
-    states, lanes = _synthetic_batch()
+    states, lanes = synthetic_batch()
     path = tmp_path / CHECKPOINT_FILE
-    _save(path, states, lanes)
-    loaded = _load(path, states)
+    save_synthetic(path, states, lanes)
+    loaded = load_synthetic(path, states)
     assert (loaded.update, loaded.next_eval, loaded.clocks["eval_s"]) == (2, 128, 0.25)
     np.testing.assert_array_equal(loaded.states["w"], states["w"])
     assert loaded.states["t"].dtype == states["t"].dtype
@@ -284,7 +238,7 @@ def test_a_checkpoint_gives_back_every_array_and_record_exactly(tmp_path) -> Non
     ):
         np.testing.assert_array_equal(a, b)
     assert loaded.lanes[1].best_policy is None
-    assert _load(tmp_path / "absent.npz", states) is None
+    assert load_synthetic(tmp_path / "absent.npz", states) is None
 
 
 def _with_array(path: Path, name: str, value: np.ndarray) -> None:
@@ -295,18 +249,18 @@ def _with_array(path: Path, name: str, value: np.ndarray) -> None:
 
 
 def test_an_unusable_checkpoint_is_refused_in_one_line_naming_the_file(tmp_path) -> None:
-    states, lanes = _synthetic_batch()
+    states, lanes = synthetic_batch()
     good = tmp_path / "good.npz"
-    _save(good, states, lanes)
+    save_synthetic(good, states, lanes)
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     other_batch = tmp_path / "other.npz"
-    _save(other_batch, states, lanes, identity={**IDENTITY, "lanes": [["abc", 0], ["abc", 2]]})
+    save_synthetic(other_batch, states, lanes, identity={**IDENTITY, "lanes": [["abc", 0], ["abc", 2]]})
     reshaped = tmp_path / "reshaped.npz"
     shutil.copyfile(good, reshaped)
     _with_array(reshaped, "state.2", np.zeros((3, 3, 2), np.float32))  # leaves: key, t, w
     fewer_lanes = tmp_path / "fewer.npz"
-    _save(fewer_lanes, states, lanes[:1])
+    save_synthetic(fewer_lanes, states, lanes[:1])
     cases = {
         truncated: "not a readable checkpoint",
         other_batch: "the checkpoint of another batch",
@@ -315,6 +269,6 @@ def test_an_unusable_checkpoint_is_refused_in_one_line_naming_the_file(tmp_path)
     }
     for path, reason in cases.items():
         with pytest.raises(CheckpointError) as caught:
-            _load(path, states)
+            load_synthetic(path, states)
         message = str(caught.value)
         assert message.startswith(f"{path}: ") and reason in message and "\n" not in message, message

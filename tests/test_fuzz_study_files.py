@@ -82,18 +82,18 @@ def test_any_progress_file_reads_or_is_ignored(tmp_path_factory, text) -> None:
 
 @pytest.fixture(scope="module")
 def checkpoint_bytes(tmp_path_factory) -> tuple[bytes, dict]:
-    from tests.test_batch_checkpoints import _save, _synthetic_batch
+    from tests.checkpoint_helpers import save_synthetic, synthetic_batch
 
-    states, lanes = _synthetic_batch()
+    states, lanes = synthetic_batch()
     path = tmp_path_factory.mktemp("checkpoint") / "checkpoint.npz"
-    _save(path, states, lanes)
+    save_synthetic(path, states, lanes)
     return path.read_bytes(), states
 
 
 @FUZZ
 @given(data=st.data())
 def test_any_damage_to_a_checkpoint_is_refused_in_one_line(tmp_path_factory, checkpoint_bytes, data) -> None:
-    from tests.test_batch_checkpoints import _load
+    from tests.checkpoint_helpers import load_synthetic
 
     good, states = checkpoint_bytes
     damaged = bytearray(good)
@@ -104,6 +104,6 @@ def test_any_damage_to_a_checkpoint_is_refused_in_one_line(tmp_path_factory, che
     path = tmp_path_factory.mktemp("damaged") / "checkpoint.npz"
     path.write_bytes(bytes(damaged[:cut]))
     try:
-        _load(path, states)
+        load_synthetic(path, states)
     except CheckpointError as err:
         _one_line(err)

@@ -139,11 +139,11 @@ def test_row_3_a_symlinked_run_file_is_not_rendered_and_a_symlinked_report_folde
 
 
 def test_row_6_a_checkpoint_with_a_huge_clock_or_array_header_is_refused_not_raised(tmp_path) -> None:
-    from tests.test_batch_checkpoints import _load, _save, _synthetic_batch
+    from tests.checkpoint_helpers import load_synthetic, save_synthetic, synthetic_batch
 
-    states, lanes = _synthetic_batch()
+    states, lanes = synthetic_batch()
     good = tmp_path / "good.npz"
-    _save(good, states, lanes)
+    save_synthetic(good, states, lanes)
     with np.load(good, allow_pickle=False) as data:
         arrays = {key: data[key] for key in data.files}
     metadata = json.loads(str(arrays["metadata"][()]))
@@ -155,12 +155,12 @@ def test_row_6_a_checkpoint_with_a_huge_clock_or_array_header_is_refused_not_rai
     zip_of_zeros(header, "huge.npy", 64, header=npy_header((10**14,), "<f8"), mode="a")
     for path in (clock, header):
         with pytest.raises(CheckpointError) as caught:
-            _load(path, states)
+            load_synthetic(path, states)
         assert str(caught.value).startswith(f"{path}: ") and "\n" not in str(caught.value)
     link = tmp_path / "link.npz"
     link.symlink_to(good)
     with pytest.raises(CheckpointError, match="a symbolic link"):
-        _load(link, states)
+        load_synthetic(link, states)
 
 
 def test_row_6_a_refused_checkpoint_is_set_aside_with_one_warning(tmp_path, capfd) -> None:

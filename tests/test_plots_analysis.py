@@ -17,7 +17,7 @@ from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.plots import MATERIAL_COLORS, save_figure
 from morphcomp.plots.analysis import body_figure, learning_curves_figure, sensitivity_figure, tradeoff_figure
-from tests.test_analysis import synthetic_study
+from tests.analysis_helpers import synthetic_study
 
 
 @pytest.fixture(scope="module")

@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.analysis_helpers import synthetic_study
 from tests.cli_helpers import morphcomp
-from tests.test_analysis import synthetic_study
 
 ROOT = Path(__file__).resolve().parents[1]
 

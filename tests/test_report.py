@@ -30,9 +30,9 @@ from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.errors import MorphcompError
 from morphcomp.report.inputs import MARKER, ReportInputs
 from morphcomp.report.writer import write_report
+from tests.analysis_helpers import PAPER_COEFFICIENTS, synthetic_study
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.run_folders import one_run_report_inputs
-from tests.test_analysis import PAPER_COEFFICIENTS, synthetic_study
 
 CHROMIUM_FLAGS = (
     "--headless",

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from morphcomp.fileio import make_staging_dir
+from tests.analysis_helpers import synthetic_study
 from tests.cli_helpers import MORPHCOMP, morphcomp
-from tests.test_analysis import synthetic_study
 
 
 def _dead_pid() -> int:

@@ -18,8 +18,8 @@ from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.errors import MorphcompError
 from morphcomp.studies.store import DB_NAME, StudyStore
+from tests.analysis_helpers import synthetic_study
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.test_analysis import synthetic_study
 
 SPEC = """
 name = "tiny"

@@ -28,10 +28,10 @@ from morphcomp.studies.dataset import dataset_columns
 from morphcomp.studies.spec import SpecError, StudySpec
 from morphcomp.studies.store import StudyStore
 from morphcomp.training.run_folder import pack_run_dir
+from tests.analysis_helpers import synthetic_study
 from tests.cli_helpers import assert_one_line_error, morphcomp
 from tests.conftest import tiny_spec
 from tests.run_folders import study_fingerprints
-from tests.test_analysis import synthetic_study
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = tiny_spec(
