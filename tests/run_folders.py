@@ -225,7 +225,9 @@ def _check_heldout_fields(run: dict[str, Any]) -> None:
     assert run.pop("best_eval_return") == run["fitness"]
 
 
-def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Path, Path]:
+def sb3_run_with_fast_copy(
+    root: Path, *, body: str, task: str, overrides: dict[str, Any] | None = None
+) -> tuple[Any, Path, Path]:
     """A real 256-step SB3 run (preset ``sane``, 2×16) in ``root/sb3``, and ``root/fast`` holding its
     best and final policies as :class:`PortablePolicy` files, the way a fast-backend run keeps them.
 
@@ -241,7 +243,7 @@ def sb3_run_with_fast_copy(root: Path, *, body: str, task: str) -> tuple[Any, Pa
     sb3, fast = root / "sb3", root / "fast"
     result = train(
         body=Body.from_text(body), task=task, out_dir=sb3, preset="sane", hidden=(16, 16), timesteps=256,
-        progress=False,
+        overrides=overrides, progress=False,
     )  # fmt: skip
     fast.mkdir()
     run = load_run(sb3)

@@ -58,9 +58,9 @@ class Runs:
     fast_fitness: float  # the fast copy's, in the fast simulator
 
 
-def _runs(root: Path, *, body: str, task: str) -> Runs:
+def _runs(root: Path, *, body: str, task: str, overrides: dict | None = None) -> Runs:
     """An SB3 run and its fast copy, whose run.json records the fitness the fast simulator gives it."""
-    result, sb3, fast = sb3_run_with_fast_copy(root, body=body, task=task)
+    result, sb3, fast = sb3_run_with_fast_copy(root, body=body, task=task, overrides=overrides)
     copy = dataclasses.replace(result, backend="fast", run_dir=str(fast))
     (fast / "run.json").write_text(json.dumps(copy.to_json()))
     [fast_fitness] = evaluate_run(fast)
@@ -414,7 +414,10 @@ def test_a_fast_runs_transfer_replays_the_fast_simulators_goals_in_evogym(tmp_pa
     from morphcomp.training.backends import BACKENDS
 
     body = "33333/30303"
-    runs = _runs(tmp_path, body=body, task="BidirectionalWalker-v0")
+    # One goal sequence (the paper's protocol), so that one episode by hand is the whole fitness.
+    runs = _runs(
+        tmp_path, body=body, task="BidirectionalWalker-v0", overrides={"fitness_protocol": "best-eval"}
+    )
     seed = load_run(runs.fast)["eval_seed"]
     goals = BACKENDS["fast"].goal_sequence("BidirectionalWalker-v0", seed)
     fast = FastEnv("BidirectionalWalker-v0", Body.from_text(body))

@@ -556,6 +556,8 @@ def _check_replay_fields(path: Path, run: dict[str, Any]) -> None:
     counts = ["eval_episodes", "heldout_episodes"] if protocol == HELD_OUT else ["eval_episodes"]
     for key in counts:
         count = run["settings"].get(key, 1)
+        if is_int(count):  # a count over the limit gets its line, which names the variable that raises it
+            limits.EPISODES.check(count, f"{path}: run.json's settings.{key}")
         if not (is_int(count) and 1 <= count <= limits.EPISODES.value):
             raise refuse(
                 f"settings.{key} {str(count)[:40]!r} is not a whole number in [1, {limits.EPISODES.value}]"
