@@ -31,7 +31,7 @@ from typing import Any, Literal
 from morphcomp import limits
 from morphcomp.bodies.variation import parse_grid
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.spec import SpecError, StudySpec, read_spec_file
+from morphcomp.studies.spec import SpecError, StudySpec, load_spec_file
 
 Algorithm = Literal["map-elites", "ga", "random"]
 ALGORITHMS: tuple[Algorithm, ...] = ("map-elites", "ga", "random")
@@ -183,11 +183,7 @@ class CodesignSpec:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> CodesignSpec:
         """Reads and validates a co-design TOML file."""
-        path = Path(path)
-        try:
-            return cls.from_dict(read_spec_file(path), base_dir=path.parent)
-        except SpecError as err:
-            raise SpecError(f"{path}: {err}") from None
+        return load_spec_file(Path(path), cls.from_dict)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, base_dir: Path = Path(".")) -> CodesignSpec:

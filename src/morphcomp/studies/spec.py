@@ -50,15 +50,17 @@ import json
 import os
 import reprlib
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from morphcomp import limits
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.training.backends import BACKENDS, EVOGYM, get_backend
 
+_Spec = TypeVar("_Spec")
 ExecutorKind = Literal["local", "ray"]
 EXECUTOR_KINDS: tuple[ExecutorKind, ...] = ("local", "ray")
 TOP_LEVEL_KEYS = {
@@ -180,12 +182,7 @@ class StudySpec:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> StudySpec:
         """Reads and validates a TOML spec file."""
-        path = Path(path)
-        data = read_spec_file(path)
-        try:
-            return cls.from_dict(data, base_dir=path.parent)
-        except SpecError as err:
-            raise SpecError(f"{path}: {err}") from None
+        return load_spec_file(Path(path), cls.from_dict)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, base_dir: Path = Path(".")) -> StudySpec:
@@ -255,6 +252,15 @@ class StudySpec:
         """SHA-256 of :meth:`identity` as canonical JSON: a reformatted file keeps its hash."""
         canonical = json.dumps(self.identity(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def load_spec_file(path: Path, parse: Callable[..., _Spec]) -> _Spec:
+    """``parse(table, base_dir=...)`` of a spec file's TOML, every error prefixed with the file's path."""
+    data = read_spec_file(path)
+    try:
+        return parse(data, base_dir=path.parent)
+    except SpecError as err:
+        raise SpecError(f"{path}: {err}") from None
 
 
 def read_spec_file(path: Path) -> dict[str, Any]:
