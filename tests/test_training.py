@@ -19,8 +19,9 @@ from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.evaluation import evaluate_run
 from morphcomp.evaluation.replay import load_policy
-from morphcomp.tasks import EvoGymTaskWrapper
+from morphcomp.tasks import EvoGymTaskWrapper, has_random_goals
 from morphcomp.training import RunResult, flops, train
+from morphcomp.training.presets import GOAL_TASK_EPISODES
 from morphcomp.training.run_folder import load_run
 from morphcomp.training.spec import actor_network
 from tests.cli_helpers import assert_one_line_error, morphcomp
@@ -94,13 +95,20 @@ def test_paper_run_completes_and_writes_every_output(paper_runs, task) -> None:
         "paper",
     )
     assert run["hyperparameters"] == PAPER_PPO
-    assert run["settings"]["eval_interval"] == 100_000 and run["settings"]["eval_episodes"] == 1
+    # Held-out fitness: 10 goal sequences to select by and 10 others to measure on where the task
+    # draws goals, one episode each on a deterministic task (docs/controllers.md).
+    episodes = GOAL_TASK_EPISODES if has_random_goals(task) else 1
+    assert run["settings"]["eval_interval"] == 100_000 and run["settings"]["eval_episodes"] == episodes
+    assert run["settings"]["heldout_episodes"] == episodes == len(run["heldout_returns"])
     assert run["settings"]["rescale_actions"] is False
     # PPO collects whole rollouts of 128 steps: ceil(5000 / 128) = 40 rollouts.
     assert (run["timesteps_requested"], run["timesteps"]) == (5000, 5120)
     # Shorter than the evaluation interval, so the one evaluation is made at the end.
     assert len(run["evals"]) == 1 and run["evals"][0][0] == 5120
-    assert run["fitness"] == run["final_return"] == run["evals"][0][1]
+    assert run["best_eval_return"] == run["final_return"] == run["evals"][0][1]
+    assert run["fitness"] == sum(run["heldout_returns"]) / len(run["heldout_returns"])
+    if not has_random_goals(task):  # every episode of a deterministic task is the same one
+        assert run["fitness"] == run["best_eval_return"]
     assert run["best_timestep"] == 5120
     obs_dim, act_dim = _raw_dims(task, ACCEPTANCE[task])
     assert (run["obs_dim"], run["act_dim"]) == (obs_dim, act_dim)
@@ -126,8 +134,10 @@ def test_paper_run_completes_and_writes_every_output(paper_runs, task) -> None:
 @pytest.mark.parametrize("task", ACCEPTANCE)
 def test_paper_run_fitness_equals_a_reevaluation_of_the_best_policy(paper_runs, task) -> None:
     out, result = paper_runs[task]
-    assert evaluate_run(out, episodes=1, which="best") == [result.fitness]
-    assert evaluate_run(out, episodes=1, which="final") == [result.final_return]
+    # Each played on the episodes it was measured on: the fitness on the held-out ones.
+    assert evaluate_run(out, which="best") == result.heldout_returns
+    final = evaluate_run(out, which="final")
+    assert sum(final) / len(final) == result.final_return
 
 
 @pytest.mark.parametrize("task", ACCEPTANCE)
@@ -220,10 +230,10 @@ def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
         ({"preset": "fast"}, "unknown preset 'fast'"),
         ({"overrides": {"batch_sise": "32"}}, "unknown --set key 'batch_sise'"),
         ({"overrides": {"n_steps": "many"}}, "--set n_steps needs an integer"),
-        ({"overrides": {"eval_interval": "0"}}, "eval_interval must be at least 1"),
+        ({"overrides": {"eval_interval": "0"}}, "eval_interval must be a whole number of at least 1"),
         ({"overrides": {"batch_size": "1"}}, "invalid ppo hyperparameters"),
         ({"hidden": (256, 0)}, "hidden sizes must be positive"),
-        ({"timesteps": 0}, "timesteps must be at least 1"),
+        ({"timesteps": 0}, "timesteps must be a whole number of at least 1"),
         ({"seed": -1}, "seed must be a non-negative integer"),
         ({"seed": 2**32}, "seed must be a non-negative integer below 2**32"),
         ({"body": [[3, 0, 3]]}, "train needs a morphcomp Body"),
