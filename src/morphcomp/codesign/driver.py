@@ -17,8 +17,6 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,9 +29,9 @@ from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.codesign.search import SEARCHES, Child, Descriptors, ScoringArchive, Search, survivor_count
 from morphcomp.codesign.spec import CodesignSpec
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.driver import make_executor, train_runs
+from morphcomp.studies.driver import add_planned_runs, make_executor, train_runs
 from morphcomp.studies.outcome_stage import run_outcome_stage
-from morphcomp.studies.spec import ExecutorSpec, RunPlan, controller_name, run_key
+from morphcomp.studies.spec import ExecutorSpec, RunPlan, run_key
 from morphcomp.studies.store import StudyStore
 from morphcomp.studies.workers import Worker, compute_outcomes, execute
 from morphcomp.training.backends import get_backend
@@ -158,15 +156,12 @@ class _Codesign:
         """Adds a generation's bodies, runs and children to the store, or checks them against those
         stored (a resumed generation must ask for the same children)."""
         first_id = self.search.evaluated
+        bodies = [Body.from_grid(c.grid) for c in children]
         self.store.add_bodies(
-            (Body.from_grid(c.grid).key, Body.from_grid(c.grid).text, c.grid.tolist(), None,
-             compute_metrics(Body.from_grid(c.grid)).to_json())
-            for c in children
-        )  # fmt: skip
-        self.store.add_runs(
-            (t.run_key, Body.from_grid(t.grid).key, t.task, t.algo, controller_name(t.hidden), t.seed)
-            for t in tasks
+            (body.key, body.text, body.grid.tolist(), None, compute_metrics(body).to_json())
+            for body in bodies
         )
+        add_planned_runs(self.store, tasks)
         with self.store.transaction() as db:
             for i, (task, child) in enumerate(zip(tasks, children, strict=True)):
                 stored = db.execute(
@@ -249,18 +244,6 @@ class _Codesign:
         return [(child_id, child) for _, child_id, _, child in ranked[: self.spec.search.retrain_top_k]]
 
 
-@contextmanager
-def _bar(total: int, initial: int, name: str, *, progress: bool) -> Iterator[Any]:
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, initial=initial, desc=f"codesign {name}", unit="child", disable=not progress,
-               dynamic_ncols=True)  # fmt: skip
-    try:
-        yield bar
-    finally:
-        bar.close()
-
-
 def _postfix(told: Generation | None, generation: int, generations: int) -> str:
     if told is None:
         return f"generation {generation + 1}/{generations}"
@@ -310,6 +293,8 @@ def run_codesign(
     """
     if algorithm is not None:
         spec = dataclasses.replace(spec, search=dataclasses.replace(spec.search, algorithm=algorithm))
+    from tqdm import tqdm
+
     backend = get_backend(spec.study.backend)
     executor = executor or spec.study.executor
     if executor.kind == "local" and executor.workers is None and backend.local_workers is not None:
@@ -319,7 +304,8 @@ def run_codesign(
         store.recover_interrupted()
         generation = state.replay()
         total = generations_needed(spec)
-        with _bar(spec.search.evaluations, state.search.evaluated, spec.name, progress=progress) as bar:
+        with tqdm(total=spec.search.evaluations, initial=state.search.evaluated, desc=f"codesign {spec.name}",
+                  unit="child", disable=not progress, dynamic_ncols=True) as bar:  # fmt: skip
             told = state.generations[-1] if state.generations else None
             while state.search.remaining > 0:
                 bar.set_postfix_str(_postfix(told, generation, total))
@@ -348,10 +334,7 @@ def _retrain(
     if not chosen:
         return []
     tasks = [_child_task(spec, child, child_id, state.protocol, retrain=True) for child_id, child in chosen]
-    store.add_runs(
-        (t.run_key, Body.from_grid(t.grid).key, t.task, t.algo, controller_name(t.hidden), t.seed)
-        for t in tasks
-    )
+    add_planned_runs(store, tasks)
     with store.transaction() as db:
         db.executemany(
             "INSERT OR IGNORE INTO codesign_retrained (rank, child, run_key) VALUES (?, ?, ?)",

@@ -116,6 +116,14 @@ class OpenStudy:
     planned: list[RunPlan]
 
 
+def add_planned_runs(store: StudyStore, planned: list[RunPlan]) -> None:
+    """Records planned runs in the store (a run already there is kept as it is)."""
+    store.add_runs(
+        (t.run_key, Body.from_grid(t.grid).key, t.task, t.algo, controller_name(t.hidden), t.seed)
+        for t in planned
+    )
+
+
 def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bool = True) -> OpenStudy:
     """Creates or reopens the store, refusing a different spec, and records the bodies and the runs."""
     store = StudyStore(study_dir, create=True)
@@ -135,10 +143,7 @@ def open_study(spec: StudySpec, spec_text: str, study_dir: Path, *, progress: bo
             for sb in bodies
         )  # fmt: skip
         planned = plan_runs(spec, [sb.body for sb in bodies], fitness_protocol=fitness_protocol)
-        store.add_runs(
-            (t.run_key, Body.from_grid(t.grid).key, t.task, t.algo, controller_name(t.hidden), t.seed)
-            for t in planned
-        )
+        add_planned_runs(store, planned)
     except BaseException:
         store.close()
         raise
