@@ -22,7 +22,9 @@ import argparse
 import importlib.util
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -39,22 +41,40 @@ TASKS = ("Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1")
 SKINS = (1e-4, 0.002, 0.005, 0.01, 0.02, 0.05)
 
 
-@njit(cache=True)
-def _slope_loop(reps, pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, kx, kv):
+@njit(cache=True, error_model="numpy")
+def _incidence(edge_a, edge_b, edge_k, n_p):
+    """Every robot's :func:`kernel_numba._build_incidence` lists, one row per robot."""
+    n_m = edge_a.shape[1]
+    out = np.empty((edge_a.shape[0], 3 * n_p + 1 + 2 * n_m), np.int64)
+    for i in range(edge_a.shape[0]):
+        row = out[i]
+        kn._build_incidence(n_p, edge_a[i], edge_b[i], edge_k[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1],
+                            row[2 * n_p + 1 : 3 * n_p + 1], row[3 * n_p + 1 :])  # fmt: skip
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _slope_loop(
+    reps, pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, springs, incidence, kx, kv
+):
+    n_p = pos.shape[1]
     for i in range(pos.shape[0]):
+        row = incidence[i]
         for _ in range(reps):
             kn._slope(pos[i], vel[i], rest[i], contact[i], edge_a[i], edge_b[i], edge_k[i], point_mask[i],
-                      spring[i], kx[i], kv[i])  # fmt: skip
+                      springs[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1], row[3 * n_p + 1 :], kx[i], kv[i])  # fmt: skip
 
 
-@njit(cache=True)
-def _strain_loop(reps, pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, fix):
+@njit(cache=True, error_model="numpy")
+def _strain_loop(reps, pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, springs, incidence):
+    n_p = pos.shape[1]
     for i in range(pos.shape[0]):
+        row = incidence[i]
         work = pos[i].copy()
         for _ in range(reps):
             work[:] = pos[i]
             kn._strain_limits(work, edge_a[i], edge_b[i], edge_length[i], edge_k[i], waves[i], wave_mask[i],
-                              fix[i])  # fmt: skip
+                              springs[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1], row[3 * n_p + 1 :])  # fmt: skip
 
 
 def _best(fn, reps: int) -> float:
@@ -68,8 +88,10 @@ def _best(fn, reps: int) -> float:
 
 def load_kernel(path: str):
     """Another version of the kernel module, imported from its file."""
-    spec = importlib.util.spec_from_file_location("kernel_baseline", path)
+    name = Path(path).stem  # registered under its own name, which Numba's on-disk cache records
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
 
@@ -135,7 +157,8 @@ def profile(task: str, robots: int, steps: int, reps: int, baseline=None) -> Non
 
     rest = np.ascontiguousarray(body["edge_length"])
     contact = np.zeros_like(pos)
-    spring = np.zeros((robots, pad.edges, 2))
+    spring = np.zeros((robots, 6, pad.edges))
+    incidence = _incidence(body["edge_a"], body["edge_b"], body["edge_k"], pad.points)
     kx, kv = np.zeros_like(pos), np.zeros_like(pos)
     inner = 200
     slope_args = (
@@ -148,10 +171,11 @@ def profile(task: str, robots: int, steps: int, reps: int, baseline=None) -> Non
         body["edge_k"],
         body["point_mask"],
         spring,
+        incidence,
         kx,
         kv,
     )
-    strain_args = (pos, body["edge_a"], body["edge_b"], body["edge_length"], body["edge_k"], body["waves"], body["wave_mask"], spring)  # fmt: skip
+    strain_args = (pos, body["edge_a"], body["edge_b"], body["edge_length"], body["edge_k"], body["waves"], body["wave_mask"], spring, incidence)  # fmt: skip
     _slope_loop(1, *slope_args)
     _strain_loop(1, *strain_args)
     slope = _best(lambda: _slope_loop(inner, *slope_args), reps) / (robots * inner) * 1e6

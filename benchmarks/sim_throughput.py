@@ -7,8 +7,10 @@ All sides step random valid 5x5 bodies with random actions in float64. EvoGym ru
 CPU core, each stepping its own env; morphcomp.sim steps B bodies x E envs in one jitted, vmapped
 ``BatchedTask.step`` call (B = min(size, 64) distinct bodies), with the physics either in JAX
 (``backend="jax"``) or in the compiled Numba kernel called through ``jax.pure_callback``
-(``backend="numba"``). Compilation and warm-up steps are excluded. The last column is the ratio to
-EvoGym's all-core throughput on the same task, measured in the same run just before.
+(``backend="numba"``). Compilation and warm-up steps are excluded. "x EvoGym" is the ratio to
+EvoGym's all-core throughput on the same task, measured in the same run just before. For numba, the
+last two columns are the kernel called directly on the same states and actions, and the share of
+the step spent outside it (the JAX observation, reward and callback round trip).
 """
 
 from __future__ import annotations
@@ -64,8 +66,10 @@ def evogym_throughput(task: str, processes: int, steps: int) -> float:
     return sum(n for n, _ in results) / max(t for _, t in results)
 
 
-def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[float, float]:
-    """(env-steps/s, compile seconds) of morphcomp.sim on ``backend`` at B*E = size."""
+def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[float, float, float]:
+    """(env-steps/s, compile seconds, the kernel's own env-steps/s) of morphcomp.sim on ``backend``
+    at B*E = size. The third is the Numba kernel called directly on the same states and actions,
+    without the JAX step around it (observation, reward, the callback's round trip); NaN for JAX."""
     import jax
     import jax.numpy as jnp
 
@@ -88,7 +92,19 @@ def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[floa
     for t in range(steps):
         state, *_ = step(state, actions[t + 1])
     jax.block_until_ready(state)
-    return size * steps / (time.perf_counter() - start), compile_s
+    rate = size * steps / (time.perf_counter() - start)
+    if backend != "numba":
+        return rate, compile_s, float("nan")
+    from morphcomp.sim import kernel_numba
+
+    body = {name: np.asarray(getattr(params.body, name)) for name, _ in kernel_numba._BODY_FIELDS}
+    terrain = sim.host_terrain
+    host = [np.asarray(x) for x in (state.phys.pos, state.phys.vel, state.phys.vel_true)]
+    kernel_numba.env_step(body, terrain, *host, np.asarray(actions[0]))  # compiles for these arrays
+    start = time.perf_counter()
+    for t in range(steps):
+        *host, _ = kernel_numba.env_step(body, terrain, *host, np.asarray(actions[t + 1]))
+    return rate, compile_s, size * steps / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -116,13 +132,14 @@ def main() -> None:
         base = evogym_throughput(task, args.processes, args.evogym_steps)
         print(f"\nEvoGym {task}, 1 process:            {one:10.0f} env-steps/s")
         print(f"EvoGym {task}, {args.processes} processes (baseline): {base:10.0f} env-steps/s")
-        print(f"{'backend':>8} {'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9}")
+        print(f"{'backend':>8} {'B*E':>6} {'env-steps/s':>12} {'compile s':>10} {'x EvoGym':>9} "
+              f"{'kernel alone':>13} {'outside kernel':>15}")  # fmt: skip
         for backend in args.backends:
             for size in args.sizes:
-                rate, compile_s = sim_throughput(task, size, args.steps, backend)
-                print(
-                    f"{backend:>8} {size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f}", flush=True
-                )
+                rate, compile_s, kernel_rate = sim_throughput(task, size, args.steps, backend)
+                outside = 1 - rate / kernel_rate  # the step's time not spent in the kernel
+                print(f"{backend:>8} {size:>6} {rate:>12.0f} {compile_s:>10.1f} {rate / base:>9.2f} "
+                      f"{kernel_rate:>13.0f} {outside:>15.0%}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -21,7 +21,11 @@ Contact forces are summed in a fixed order: self pairs (main voxel slot, then re
 then robot-in-terrain pairs, then terrain-in-robot pairs (robot slot, then column, then the
 column's voxels), each contact adding to its point and then to the two ends of its edge. Spring
 and strain-limit sums follow the reference's order (all ``a`` ends in spring order, then all
-``b`` ends), so that part is bit-identical to it.
+``b`` ends), so that part is bit-identical to it; each point adds its own springs from a list in
+that order (:func:`_build_incidence`), in a register rather than through memory. Every spring
+pass gathers the springs' end differences into contiguous rows first, so that the square roots
+and divisions run packed (``vsqrtpd``/``vdivpd``), which changes no bit: both are correctly
+rounded.
 
 :func:`env_step` runs one env step (30 substeps) for N independent robots in parallel (``prange``
 over contiguous chunks of robots, each of which allocates its scratch and copies the terrain into
@@ -76,9 +80,12 @@ _CORNER_SIDES = bt._CORNER_SIDES.astype(np.int64)
 DEFAULT_SKIN = 0.01
 # Chunks of robots per thread: each allocates its scratch once; more than one evens out the load.
 _CHUNKS_PER_THREAD = 4
+# IEEE division (x/0 is inf or nan) instead of Python's ZeroDivisionError check, whose branch keeps
+# LLVM from packing the spring loops; no division here has a zero divisor on a valid body.
+_kernel_jit = njit(cache=True, error_model="numpy")
 
 
-@njit(cache=True)
+@_kernel_jit
 def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, corner_sides):
     """``resolve_boxel_collisions(main, ref)`` for main voxel mv and reference voxel rv, in the global
     tables (robot slots then terrain voxels; robot points then terrain points; robot springs then
@@ -188,7 +195,7 @@ def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, cor
             forces[eb, 1] += -weight * (fry / 2)
 
 
-@njit(cache=True)
+@_kernel_jit
 def _collisions(n_p, n_pairs, pairs, pts, vel, forces, glo, ghi, ga, gb, gsurf, gvp, gve, corner_sides):
     """Contact forces on the robot (into ``forces``, zeroed here) from the overlapping voxel pairs.
 
@@ -216,34 +223,76 @@ def _collisions(n_p, n_pairs, pairs, pts, vel, forces, glo, ghi, ga, gb, gsurf, 
                      corner_sides)  # fmt: skip
 
 
-@njit(cache=True)
-def _slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, kx, kv):
-    """``get_pos_vel_slope`` times dt into (kx, kv)."""
+@_kernel_jit
+def _gather_differences(pos, edge_a, edge_b, qx, qy):
+    """Each spring's end difference ``pos[a] - pos[b]`` into the contiguous rows (qx, qy).
+
+    This is the only spring pass that indexes points; the dear arithmetic then runs on contiguous
+    rows, which LLVM packs (``vsqrtpd``/``vdivpd`` on 4 springs with AVX2, 8 with AVX-512)."""
+    for e in range(edge_a.shape[0]):
+        a, b = edge_a[e], edge_b[e]
+        qx[e] = pos[a, 0] - pos[b, 0]
+        qy[e] = pos[a, 1] - pos[b, 1]
+
+
+@_kernel_jit
+def _build_incidence(n_p, edge_a, edge_b, edge_k, start, mid, cursor, incident):
+    """Each point's springs, in the order the reference sums them into it: the springs whose ``a``
+    end it is (in spring order), then those whose ``b`` end it is. Point p's are
+    ``incident[start[p]:mid[p]]`` (a ends) and ``incident[mid[p]:start[p + 1]]`` (b ends);
+    ``cursor`` is scratch.
+
+    Summing a point's springs from this list keeps the reference's order, but adds in a register:
+    a spring loop that adds into its ends' rows waits on each store before the next add to the
+    same point, and that, not the arithmetic, bounded the spring sums."""
+    start[: n_p + 1] = 0
+    mid[:n_p] = 0
+    for e in range(edge_a.shape[0]):
+        if edge_k[e] != 0:
+            start[edge_a[e] + 1] += 1
+            start[edge_b[e] + 1] += 1
+            mid[edge_a[e]] += 1
+    for q in range(n_p):
+        start[q + 1] += start[q]
+        mid[q] += start[q]
+        cursor[q] = start[q]
+    for e in range(edge_a.shape[0]):
+        if edge_k[e] != 0:
+            incident[cursor[edge_a[e]]] = e
+            cursor[edge_a[e]] += 1
+    cursor[:n_p] = mid[:n_p]
+    for e in range(edge_a.shape[0]):
+        if edge_k[e] != 0:
+            incident[cursor[edge_b[e]]] = e
+            cursor[edge_b[e]] += 1
+
+
+@_kernel_jit
+def _slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, springs, start, mid, incident, kx,
+           kv):  # fmt: skip
+    """``get_pos_vel_slope`` times dt into (kx, kv); ``springs`` is (4, springs) scratch, and
+    (start, mid, incident) is :func:`_build_incidence`'s."""
     n_p = pos.shape[0]
     n_m = edge_a.shape[0]
-    for e in range(n_m):
-        if edge_k[e] == 0:
-            continue
-        a, b = edge_a[e], edge_b[e]
-        qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
-        dist = math.sqrt(qx * qx + qy * qy)
+    qx, qy, force_x, force_y = springs[0], springs[1], springs[2], springs[3]
+    _gather_differences(pos, edge_a, edge_b, qx, qy)
+    for e in range(n_m):  # packed; padding springs (k = 0) compute garbage that is never summed
+        dist = math.sqrt(qx[e] * qx[e] + qy[e] * qy[e])
         scale = (dist - rest[e]) * edge_k[e] / dist
-        spring[e, 0], spring[e, 1] = qx * scale, qy * scale
-    kv[:] = 0.0
-    for e in range(n_m):  # all 'a' ends first, then all 'b' ends: the reference's order
-        if edge_k[e] != 0:
-            kv[edge_a[e], 0] -= spring[e, 0]
-            kv[edge_a[e], 1] -= spring[e, 1]
-    for e in range(n_m):
-        if edge_k[e] != 0:
-            kv[edge_b[e], 0] += spring[e, 0]
-            kv[edge_b[e], 1] += spring[e, 1]
+        force_x[e], force_y[e] = qx[e] * scale, qy[e] * scale
     for p in range(n_p):
         if not point_mask[p]:
             kx[p, 0] = kx[p, 1] = kv[p, 0] = kv[p, 1] = 0.0
             continue
-        fx = kv[p, 0] + vel[p, 0] * (-_DRAG)
-        fy = kv[p, 1] + vel[p, 1] * (-_DRAG)
+        spring_x = spring_y = 0.0
+        for j in range(start[p], mid[p]):
+            spring_x -= force_x[incident[j]]
+            spring_y -= force_y[incident[j]]
+        for j in range(mid[p], start[p + 1]):
+            spring_x += force_x[incident[j]]
+            spring_y += force_y[incident[j]]
+        fx = spring_x + vel[p, 0] * (-_DRAG)
+        fy = spring_y + vel[p, 1] * (-_DRAG)
         fy = fy + _MASS * (-_GRAVITY)
         fx = fx + contact[p, 0]
         fy = fy + contact[p, 1]
@@ -257,43 +306,55 @@ def _slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, spring, 
         kv[p, 0], kv[p, 1] = fx / _MASS * _DT, fy / _MASS * _DT
 
 
-@njit(cache=True)
-def _strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, fix):
-    """``resolve_edge_constraints`` in place: Jacobi on all springs, then Gauss-Seidel on rigid sides."""
+@_kernel_jit
+def _strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, springs, start, mid, incident):
+    """``resolve_edge_constraints`` in place: Jacobi on all springs, then Gauss-Seidel on rigid sides.
+
+    ``springs`` is (6, springs) scratch and (start, mid, incident) :func:`_build_incidence`'s.
+    Lengths and strains are packed over contiguous rows; a correction's divisions are done only for
+    the few springs outside their limits (the others' correction is 0 either way)."""
+    n_p = pos.shape[0]
     n_m = edge_a.shape[0]
+    qx, qy, dist, stress, fix_x, fix_y = springs[0], springs[1], springs[2], springs[3], springs[4], \
+        springs[5]  # fmt: skip
+    _gather_differences(pos, edge_a, edge_b, qx, qy)
     for e in range(n_m):
-        if edge_k[e] == 0:
-            continue
-        a, b, rest = edge_a[e], edge_b[e], edge_length[e]
-        qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
-        dist = math.sqrt(qx * qx + qy * qy)
-        over = (dist - rest * (1 + _LIMIT)) / (dist * 2)
-        under = (dist - rest * (1 - _LIMIT)) / (dist * 2)
-        stress = dist / rest
-        ox, oy = (qx * over, qy * over) if stress > (1 + _LIMIT) else (0.0, 0.0)
-        ux, uy = (qx * under, qy * under) if stress < (1 - _LIMIT) else (0.0, 0.0)
-        fix[e, 0], fix[e, 1] = (ox + ux) * _RELAX, (oy + uy) * _RELAX
+        dist[e] = math.sqrt(qx[e] * qx[e] + qy[e] * qy[e])
+        stress[e] = dist[e] / edge_length[e]
     for e in range(n_m):
-        if edge_k[e] != 0:
-            pos[edge_a[e], 0] -= fix[e, 0]
-            pos[edge_a[e], 1] -= fix[e, 1]
-    for e in range(n_m):
-        if edge_k[e] != 0:
-            pos[edge_b[e], 0] += fix[e, 0]
-            pos[edge_b[e], 1] += fix[e, 1]
+        ox = oy = ux = uy = 0.0
+        if stress[e] > (1 + _LIMIT):
+            over = (dist[e] - edge_length[e] * (1 + _LIMIT)) / (dist[e] * 2)
+            ox, oy = qx[e] * over, qy[e] * over
+        if stress[e] < (1 - _LIMIT):
+            under = (dist[e] - edge_length[e] * (1 - _LIMIT)) / (dist[e] * 2)
+            ux, uy = qx[e] * under, qy[e] * under
+        fix_x[e], fix_y[e] = (ox + ux) * _RELAX, (oy + uy) * _RELAX
+    for p in range(n_p):  # a ends subtract, then b ends add, each in spring order: the reference's
+        px, py = pos[p, 0], pos[p, 1]
+        for j in range(start[p], mid[p]):
+            px -= fix_x[incident[j]]
+            py -= fix_y[incident[j]]
+        for j in range(mid[p], start[p + 1]):
+            px += fix_x[incident[j]]
+            py += fix_y[incident[j]]
+        pos[p, 0], pos[p, 1] = px, py
     for w in range(waves.shape[0]):  # entries of a wave share no point: sequential = EvoGym's order
         for j in range(waves.shape[1]):
             if not wave_mask[w, j]:
                 continue
             e = waves[w, j]
             a, b, rest = edge_a[e], edge_b[e], edge_length[e]
-            qx, qy = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
-            dist = math.sqrt(qx * qx + qy * qy)
-            over = (dist - rest * (1 + _LIMIT_RIGID)) / (dist * 2)
-            under = (dist - rest * (1 - _LIMIT_RIGID)) / (dist * 2)
-            stress = dist / rest
-            ox, oy = (0.0, 0.0) if stress < (1 + _LIMIT_RIGID) else (qx * over, qy * over)
-            ux, uy = (0.0, 0.0) if stress > (1 - _LIMIT_RIGID) else (qx * under, qy * under)
+            side_x, side_y = pos[a, 0] - pos[b, 0], pos[a, 1] - pos[b, 1]
+            length = math.sqrt(side_x * side_x + side_y * side_y)
+            strain = length / rest
+            ox = oy = ux = uy = 0.0
+            if not strain < (1 + _LIMIT_RIGID):
+                over = (length - rest * (1 + _LIMIT_RIGID)) / (length * 2)
+                ox, oy = side_x * over, side_y * over
+            if not strain > (1 - _LIMIT_RIGID):
+                under = (length - rest * (1 - _LIMIT_RIGID)) / (length * 2)
+                ux, uy = side_x * under, side_y * under
             fx, fy = (ox + ux) * _RELAX_RIGID, (oy + uy) * _RELAX_RIGID
             pos[a, 0] -= fx
             pos[a, 1] -= fy
@@ -301,11 +362,11 @@ def _strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, f
             pos[b, 1] += fy
 
 
-@njit(cache=True)
+@_kernel_jit
 def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
                   drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
                   wave_mask, columns, first_column, corner_sides, skin, pts, vel_all, ga, gb, gsurf, gvp,
-                  gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars, self_pairs, self_far,
+                  gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars, incidence, self_pairs, self_far,
                   terrain_start, terrain_slots, pairs, out_pos, out_vel, out_vel_true):  # fmt: skip
     """One env step of one robot into the out arrays; returns EvoGym's instability flag.
 
@@ -321,6 +382,9 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
     v, x0, xs, vs, contact, built_at = point_work[0], point_work[1], point_work[2], point_work[3], \
         point_work[4], point_work[5]  # fmt: skip
     goal, rest = spring_scalars[0], spring_scalars[1]
+    start, mid, cursor, incident = incidence[: n_p + 1], incidence[n_p + 1 : 2 * n_p + 1], \
+        incidence[2 * n_p + 1 : 3 * n_p + 1], incidence[3 * n_p + 1 :]  # fmt: skip
+    _build_incidence(n_p, edge_a, edge_b, edge_k, start, mid, cursor, incident)
     for e in range(n_m):
         total = 0.0
         for j in range(drive.shape[1]):
@@ -356,14 +420,12 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
         _collisions(
             n_p, n_pairs, pairs, pts, vel_all, contact, glo, ghi, ga, gb, gsurf, gvp, gve, corner_sides
         )
+        qx, qy = spring_vectors[0], spring_vectors[1]
+        _gather_differences(x, edge_a, edge_b, qx, qy)
         for e in range(n_m):
-            if edge_k[e] == 0:
-                rest[e] = edge_length[e]
-                continue
-            a, b = edge_a[e], edge_b[e]
-            qx, qy = x[a, 0] - x[b, 0], x[a, 1] - x[b, 1]
-            dist = math.sqrt(qx * qx + qy * qy)
-            rest[e] = dist + (goal[e] - dist) * _CONVERGENCE
+            dist = math.sqrt(qx[e] * qx[e] + qy[e] * qy[e])
+            moved = dist + (goal[e] - dist) * _CONVERGENCE
+            rest[e] = moved if edge_k[e] != 0 else edge_length[e]
         x0[:] = x
         for stage in range(4):
             if stage == 0:
@@ -379,13 +441,14 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
                         else:
                             xs[p, k] = x0[p, k] + kx[stage - 1, p, k] * 0.5
                             vs[p, k] = v[p, k] + kv[stage - 1, p, k] * 0.5
-            _slope(xs, vs, rest, contact, edge_a, edge_b, edge_k, point_mask, spring_vectors, kx[stage],
+            _slope(xs, vs, rest, contact, edge_a, edge_b, edge_k, point_mask, spring_vectors, start, mid, incident, kx[stage],
                    kv[stage])  # fmt: skip
         for p in range(n_p):
             for k in range(2):
                 x[p, k] = x0[p, k] + (kx[0, p, k] + 2 * kx[1, p, k] + 2 * kx[2, p, k] + kx[3, p, k]) / 6
                 v[p, k] = v[p, k] + (kv[0, p, k] + 2 * kv[1, p, k] + 2 * kv[2, p, k] + kv[3, p, k]) / 6
-        _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring_vectors)
+        _strain_limits(x, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, spring_vectors, start, mid,
+                       incident)  # fmt: skip
         for p in range(n_p):
             for k in range(2):
                 v_true[p, k] = (x[p, k] - x0[p, k]) / _DT
@@ -395,7 +458,7 @@ def _env_step_one(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_l
     return False
 
 
-@njit(cache=True)
+@_kernel_jit
 def _robot_scratch(n_p, n_m, n_v, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
                    t_hi, n_slots):  # fmt: skip
     """The scratch of :func:`_env_step_one` for robots padded to (n_p points, n_m springs, n_v voxels),
@@ -418,18 +481,19 @@ def _robot_scratch(n_p, n_m, n_v, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vo
     point_work = np.empty((6, n_p, 2))
     kx = np.empty((4, n_p, 2))
     kv = np.empty((4, n_p, 2))
-    spring_vectors = np.empty((n_m, 2))
+    spring_vectors = np.empty((6, n_m))
     spring_scalars = np.empty((2, n_m))
+    incidence = np.empty(3 * n_p + 1 + 2 * n_m, np.int64)
     self_pairs = np.empty((n_v * n_v, 3), np.int64)
     self_far = np.empty(n_v * n_v, np.int64)
     terrain_start = np.empty(n_v + 1, np.int64)
     terrain_slots = np.empty(n_v * n_slots, np.int64)
     pairs = np.empty((n_v * n_v + 2 * n_v * n_slots, 4), np.int64)
-    return (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars,
+    return (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars, incidence,
             self_pairs, self_far, terrain_start, terrain_slots, pairs)  # fmt: skip
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge_length, edge_k, drive,
                     drive_count, act_mask, vox_points, vox_edges, vox_surface, vox_xy, edge_surface, waves,
                     wave_mask, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo,
@@ -440,7 +504,7 @@ def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge
     # Robots in contiguous chunks, so that each chunk allocates its scratch and copies the terrain
     # into its global tables once, however many robots it steps.
     for chunk in prange(n_chunks):
-        (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars,
+        (pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi, point_work, kx, kv, spring_vectors, spring_scalars, incidence,
          self_pairs, self_far, terrain_start, terrain_slots, pairs) = _robot_scratch(
             n_p, n_m, n_v, tpos, t_edge_a, t_edge_b, t_edge_surface, t_vox_points, t_vox_edges, t_lo, t_hi,
             columns.size)  # fmt: skip
@@ -450,7 +514,7 @@ def _env_step_batch(pos, vel, vel_true, action, point_mask, edge_a, edge_b, edge
                                         act_mask[i], vox_points[i], vox_edges[i], vox_surface[i], vox_xy[i],
                                         edge_surface[i], waves[i], wave_mask[i], columns, first_column,
                                         corner_sides, skin, pts, vel_all, ga, gb, gsurf, gvp, gve, glo, ghi,
-                                        point_work, kx, kv, spring_vectors, spring_scalars, self_pairs,
+                                        point_work, kx, kv, spring_vectors, spring_scalars, incidence, self_pairs,
                                         self_far, terrain_start, terrain_slots, pairs, out_pos[i],
                                         out_vel[i], out_vel_true[i])  # fmt: skip
 
