@@ -34,6 +34,7 @@ from sim_throughput import random_valid_bodies  # the same bodies, from the scri
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
 from morphcomp.sim import kernel_numba as kn
+from morphcomp.sim import springs_numba as springs
 from morphcomp.sim.padding import padding_for
 from morphcomp.sim.tasks import task_world
 
@@ -43,12 +44,12 @@ SKINS = (1e-4, 0.002, 0.005, 0.01, 0.02, 0.05)
 
 @njit(cache=True, error_model="numpy")
 def _incidence(edge_a, edge_b, edge_k, n_p):
-    """Every robot's :func:`kernel_numba._build_incidence` lists, one row per robot."""
+    """Every robot's :func:`springs_numba.build_incidence` lists, one row per robot."""
     n_m = edge_a.shape[1]
     out = np.empty((edge_a.shape[0], 3 * n_p + 1 + 2 * n_m), np.int64)
     for i in range(edge_a.shape[0]):
         row = out[i]
-        kn._build_incidence(n_p, edge_a[i], edge_b[i], edge_k[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1],
+        springs.build_incidence(n_p, edge_a[i], edge_b[i], edge_k[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1],
                             row[2 * n_p + 1 : 3 * n_p + 1], row[3 * n_p + 1 :])  # fmt: skip
     return out
 
@@ -61,7 +62,7 @@ def _slope_loop(
     for i in range(pos.shape[0]):
         row = incidence[i]
         for _ in range(reps):
-            kn._slope(pos[i], vel[i], rest[i], contact[i], edge_a[i], edge_b[i], edge_k[i], point_mask[i],
+            springs.slope(pos[i], vel[i], rest[i], contact[i], edge_a[i], edge_b[i], edge_k[i], point_mask[i],
                       springs[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1], row[3 * n_p + 1 :], kx[i], kv[i])  # fmt: skip
 
 
@@ -73,7 +74,7 @@ def _strain_loop(reps, pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mas
         work = pos[i].copy()
         for _ in range(reps):
             work[:] = pos[i]
-            kn._strain_limits(work, edge_a[i], edge_b[i], edge_length[i], edge_k[i], waves[i], wave_mask[i],
+            springs.strain_limits(work, edge_a[i], edge_b[i], edge_length[i], edge_k[i], waves[i], wave_mask[i],
                               springs[i], row[: n_p + 1], row[n_p + 1 : 2 * n_p + 1], row[3 * n_p + 1 :])  # fmt: skip
 
 

@@ -11,7 +11,7 @@ which does). Observations follow EvoGym's layout exactly for the body's own size
 (extra entries are ignored).
 
 EvoGym's Python sums over points in point order (its arrays are Fortran-ordered); so do these.
-The orientation (ObstacleTraverser-v1) runs on the host in NumPy: at rest it depends on the last
+The orientation (ObstacleTraverser-v1) runs on the host, compiled: at rest it depends on the last
 bit of products that XLA would fuse (see ``orientation_obs``).
 """
 
@@ -28,8 +28,8 @@ from morphcomp.errors import MorphcompError
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
 from morphcomp.sim import kernel_numba
+from morphcomp.sim.orientation_numba import orientations
 from morphcomp.sim.padding import Padding, padding_for
-from morphcomp.sim.reference import orientation
 from morphcomp.sim.tasks import UNSTABLE_PENALTY, TaskSpec, task_spec, task_world
 
 #: Goal draws kept for BidirectionalWalker-v0; EvoGym draws until the path reaches 100 voxels,
@@ -76,26 +76,26 @@ def _div(a: jax.Array, b: jax.Array) -> jax.Array:
     return a / jax.lax.optimization_barrier(jnp.broadcast_to(b, a.shape))
 
 
-def _orientation_numpy(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.ndarray:
+def _orientation_host(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.ndarray:
     """``reference.orientation`` for a batch of padded bodies: (..., P, 2), (..., P, 2), (...) -> (...).
 
-    Runs in NumPy because XLA contracts multiply-adds into fused multiply-adds, and EvoGym's
-    orientation at rest depends on the last bit of its dot and cross products (a product that
-    rounds above 1 becomes 0.99999, and the sign of a cross sum of exact zeros picks 0 or 2*pi).
+    Runs on the host (compiled: :mod:`morphcomp.sim.orientation_numba`) because XLA contracts
+    multiply-adds into fused multiply-adds, and EvoGym's orientation at rest depends on the last bit
+    of its dot and cross products (a product that rounds above 1 becomes 0.99999, and the sign of a
+    cross sum of exact zeros picks 0 or 2*pi).
     """
     pos, pos0 = np.asarray(pos), np.asarray(pos0)  # JAX may hand over its own arrays
     batch = pos.shape[:-2]
     pos = pos.reshape(-1, *pos.shape[-2:])
     pos0 = pos0.reshape(-1, *pos0.shape[-2:])
     n = np.asarray(n).reshape(-1)
-    out = np.array([orientation(p[:k], p0[:k]) for p, p0, k in zip(pos, pos0, n, strict=True)])
-    return out.reshape(batch).astype(pos.dtype)
+    return orientations(pos, pos0, n).reshape(batch).astype(pos.dtype)
 
 
 def orientation_obs(pos: jax.Array, pos0: jax.Array, n: jax.Array) -> jax.Array:
-    """EvoGym's orientation observation, computed bit-exactly on the host (see ``_orientation_numpy``)."""
+    """EvoGym's orientation observation, computed bit-exactly on the host (see ``_orientation_host``)."""
     shape = jax.ShapeDtypeStruct(n.shape, pos.dtype)
-    return jax.pure_callback(_orientation_numpy, shape, pos, pos0, n, vmap_method="expand_dims")
+    return jax.pure_callback(_orientation_host, shape, pos, pos0, n, vmap_method="expand_dims")
 
 
 def floor_obs(
