@@ -77,8 +77,8 @@ import numpy as np
 
 from morphcomp.bodies.body import Body
 from morphcomp.sim.env import BatchedTask
-from morphcomp.training.ppo_config import PPOConfig
-from morphcomp.training.ppo_jax import lane_keys, make_lane_functions, make_train
+from morphcomp.training.ppo_config import LEARN_CHUNK, PPOConfig
+from morphcomp.training.ppo_jax import lane_keys, make_lane_functions, make_train, over_lanes
 from morphcomp.training.presets import resolve_config
 
 TASK = "Walker-v0"
@@ -358,8 +358,11 @@ class UpdateTiming(NamedTuple):
         return self.steps / self.rollout_s
 
 
-def time_update(sim: BatchedTask, config: PPOConfig, repeats: int) -> UpdateTiming:
-    """Times ``ppo_jax``'s own rollout and learn, vmapped over the lanes as ``make_train`` does."""
+def time_update(
+    sim: BatchedTask, config: PPOConfig, repeats: int, learn_chunk: int | None = LEARN_CHUNK
+) -> UpdateTiming:
+    """Times ``ppo_jax``'s own rollout and learn, over the lanes as ``make_train`` runs them
+    (``learn_chunk`` lanes of the update at a time; None: all at once)."""
     lanes = int(sim.params.n_points.shape[0])
     trainer = make_train(config, sim, np.arange(lanes))
     functions = make_lane_functions(config, sim)
@@ -367,7 +370,7 @@ def time_update(sim: BatchedTask, config: PPOConfig, repeats: int) -> UpdateTimi
     states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
     rollout = jax.jit(lambda states: jax.vmap(functions.rollout)(trainer.lanes, states)[:2])
     learn = jax.jit(
-        lambda params, opt_state, data, orders: jax.vmap(functions.learn)(
+        lambda params, opt_state, data, orders: over_lanes(functions.learn, learn_chunk)(
             trainer.lanes, params, opt_state, data, orders
         )[:2]
     )
@@ -452,6 +455,12 @@ def report_preset(
         + "; ".join(f"{name} {rate:.1f} GB/s" for name, rate in rates.items())
     )
     timing = time_update(sim, config, args.repeats)
+    for chunk in args.learn_chunks or ():
+        swept = time_update(sim, config, args.repeats, learn_chunk=None if chunk == lanes else chunk)
+        print(
+            f"  update alone in chunks of {chunk} lanes: {swept.learn_s:.3f} s "
+            f"({timing.learn_s / swept.learn_s:.2f}x the default chunk of {LEARN_CHUNK})"
+        )
     flop_s = cost.flops / (peak * 1e9)
     byte_s = cost.bytes / (rates[best_name] * 1e9)
     bound_name, bound_s = ("FLOPs", flop_s) if flop_s >= byte_s else ("bytes", byte_s)
@@ -502,6 +511,12 @@ def main() -> None:
         type=float,
         default=None,
         help="array size for the DRAM bandwidth (default 2 x L3, >= 256)",
+    )
+    parser.add_argument(
+        "--learn-chunks",
+        type=int,
+        nargs="+",
+        help="also time the update in chunks of these many lanes (the lane count: all at once)",
     )
     parser.add_argument(
         "--sim-steps", type=int, default=128, help="simulator steps per timed call (default 128, a rollout)"

@@ -99,11 +99,13 @@ def sim_throughput(task: str, size: int, steps: int, backend: str) -> tuple[floa
 
     body = {name: np.asarray(getattr(params.body, name)) for name, _ in kernel_numba._BODY_FIELDS}
     terrain = sim.host_terrain
-    host = [np.asarray(x) for x in (state.phys.pos, state.phys.vel, state.phys.vel_true)]
-    kernel_numba.env_step(body, terrain, *host, np.asarray(actions[0]))  # compiles for these arrays
+    host = [
+        np.array(x) for x in (state.phys.pos, state.phys.vel, state.phys.vel_true)
+    ]  # writable, as returned
+    kernel_numba.env_step(body, terrain, *host, np.array(actions[0]))  # compiles for these array types
     start = time.perf_counter()
     for t in range(steps):
-        *host, _ = kernel_numba.env_step(body, terrain, *host, np.asarray(actions[t + 1]))
+        *host, _ = kernel_numba.env_step(body, terrain, *host, np.array(actions[t + 1]))
     return rate, compile_s, size * steps / (time.perf_counter() - start)
 
 

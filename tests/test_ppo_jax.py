@@ -9,6 +9,8 @@ normalisation, the three loss terms, the gradient clip and Adam in one go.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import jax
@@ -300,3 +302,47 @@ def test_from_train_config_reads_the_ppo_presets_and_refuses_what_it_lacks() -> 
         PPOConfig.from_train_config(resolve_config("ppo", "sane", overrides={"target_kl": 0.02}), hidden=(8,))
     with pytest.raises(MorphcompError, match="multiple of batch_size"):
         PPOConfig(hidden=(8,), n_steps=10, batch_size=4)
+
+
+def _trainer(learn_chunk: int | None, lanes: np.ndarray, seeds: np.ndarray) -> tuple[Callable, Any]:
+    config = PPOConfig(hidden=(8, 8), n_envs=2, n_steps=16, batch_size=8, n_epochs=2)
+    trainer = make_train(config, _sim([LARGE, SMALL]), lanes, learn_chunk=learn_chunk)
+    start = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
+    return (lambda: trainer.train(start, 2).params), start
+
+
+# A lane updated in a chunk of another size runs other XLA kernels, so its float32 weights move in
+# the last bits: measured 6.0e-8 between chunks of two and every lane at once, 4.7e-10 between a
+# lane in a chunk and the lane alone, after two updates of these five lanes (float64: 4.3e-19 and
+# 5.6e-17). The bound leaves room for other machines' kernels, far below an update's size (~1e-3).
+CHUNK_ATOL = 1e-6
+
+
+def test_the_update_in_chunks_of_lanes_is_the_update_of_every_lane_at_once() -> None:
+    # Five lanes in chunks of two: two full chunks and a remainder of one.
+    lanes, seeds = np.array([0, 1, 1, 0, 1]), np.array([0, 1, 2, 3, 4])
+    train_chunked, _ = _trainer(2, lanes, seeds)
+    chunked = train_chunked()
+    for x, y in zip(jax.tree.leaves(chunked), jax.tree.leaves(train_chunked()), strict=True):
+        np.testing.assert_array_equal(x, y)  # the same chunk, the same bits
+    at_once = _trainer(None, lanes, seeds)[0]()
+    alone = _trainer(None, lanes[2:3], seeds[2:3])[0]()
+    gap = max(
+        float(jnp.max(jnp.abs(x - y)))
+        for x, y in zip(jax.tree.leaves(chunked), jax.tree.leaves(at_once), strict=True)
+    )
+    lane_gap = max(
+        float(jnp.max(jnp.abs(x[2] - y[0])))
+        for x, y in zip(jax.tree.leaves(chunked), jax.tree.leaves(alone), strict=True)
+    )
+    assert gap <= CHUNK_ATOL and lane_gap <= CHUNK_ATOL, (gap, lane_gap)
+    # A batch no larger than the chunk is the unchunked program: the same bits.
+    for x, y in zip(jax.tree.leaves(_trainer(5, lanes, seeds)[0]()), jax.tree.leaves(at_once), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("chunk", [0, -3, True, 2.5])
+def test_a_bad_learn_chunk_is_refused_in_one_line(chunk: object) -> None:
+    config = PPOConfig(hidden=(4,), n_steps=8, batch_size=4, n_epochs=1)
+    with pytest.raises(MorphcompError, match="learn_chunk must be a positive integer"):
+        make_train(config, _sim([SMALL]), np.array([0]), learn_chunk=chunk)  # type: ignore[arg-type]

@@ -75,6 +75,19 @@ def build_incidence(n_p, edge_a, edge_b, edge_k, start, mid, cursor, incident):
             cursor[edge_b[e]] += 1
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _incident_sum(x, y, values_x, values_y, p, start, mid, incident):
+    """(x, y) less the values of the springs whose ``a`` end point p is, then plus those whose ``b``
+    end it is, each in spring order: the reference's order of adding springs into a point."""
+    for j in range(start[p], mid[p]):
+        x -= values_x[incident[j]]
+        y -= values_y[incident[j]]
+    for j in range(mid[p], start[p + 1]):
+        x += values_x[incident[j]]
+        y += values_y[incident[j]]
+    return x, y
+
+
 @_jit
 def slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, springs, start, mid, incident, kx,
            kv):  # fmt: skip
@@ -92,13 +105,7 @@ def slope(pos, vel, rest, contact, edge_a, edge_b, edge_k, point_mask, springs, 
         if not point_mask[p]:
             kx[p, 0] = kx[p, 1] = kv[p, 0] = kv[p, 1] = 0.0
             continue
-        spring_x = spring_y = 0.0
-        for j in range(start[p], mid[p]):
-            spring_x -= force_x[incident[j]]
-            spring_y -= force_y[incident[j]]
-        for j in range(mid[p], start[p + 1]):
-            spring_x += force_x[incident[j]]
-            spring_y += force_y[incident[j]]
+        spring_x, spring_y = _incident_sum(0.0, 0.0, force_x, force_y, p, start, mid, incident)
         fx = spring_x + vel[p, 0] * (-_DRAG)
         fy = spring_y + vel[p, 1] * (-_DRAG)
         fy = fy + _MASS * (-_GRAVITY)
@@ -138,15 +145,8 @@ def strain_limits(pos, edge_a, edge_b, edge_length, edge_k, waves, wave_mask, sp
             under = (dist[e] - edge_length[e] * (1 - _LIMIT)) / (dist[e] * 2)
             ux, uy = qx[e] * under, qy[e] * under
         fix_x[e], fix_y[e] = (ox + ux) * _RELAX, (oy + uy) * _RELAX
-    for p in range(n_p):  # a ends subtract, then b ends add, each in spring order: the reference's
-        px, py = pos[p, 0], pos[p, 1]
-        for j in range(start[p], mid[p]):
-            px -= fix_x[incident[j]]
-            py -= fix_y[incident[j]]
-        for j in range(mid[p], start[p + 1]):
-            px += fix_x[incident[j]]
-            py += fix_y[incident[j]]
-        pos[p, 0], pos[p, 1] = px, py
+    for p in range(n_p):
+        pos[p, 0], pos[p, 1] = _incident_sum(pos[p, 0], pos[p, 1], fix_x, fix_y, p, start, mid, incident)
     for w in range(waves.shape[0]):  # entries of a wave share no point: sequential = EvoGym's order
         for j in range(waves.shape[1]):
             if not wave_mask[w, j]:

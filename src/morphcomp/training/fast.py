@@ -54,6 +54,7 @@ from morphcomp.training.batch_checkpoint import (
 from morphcomp.training.episodes import Episode
 from morphcomp.training.fast_evaluation import LaneEvaluator, portable_policy
 from morphcomp.training.portable import PortablePolicy
+from morphcomp.training.ppo_config import LEARN_CHUNK
 from morphcomp.training.presets import HELD_OUT, TrainConfig, for_task, resolve_config
 from morphcomp.training.run_folder import (
     EVAL_SEED_OFFSET,
@@ -124,6 +125,7 @@ def train_fast(
     progress: bool = True,
     checkpoints: CheckpointSchedule | None = None,
     eval_workers: int | None = None,
+    learn_chunk: int | None = LEARN_CHUNK,
 ) -> list[RunResult]:
     """Trains every run of ``runs`` at once on the batched simulator; writes each run's folder.
 
@@ -146,6 +148,9 @@ def train_fast(
         eval_workers: lanes evaluated side by side, each in a thread of its own (None: one per
             core the process may use). Each lane is still a batch of one, so the returns are the
             same bits whatever the number.
+        learn_chunk: lanes whose PPO update runs at once (None: all); see
+            :func:`morphcomp.training.ppo_jax.make_train`. Batches of at most this many lanes
+            train to the same bits as before the update was chunked.
 
     Returns:
         One :class:`RunResult` per run, in order; each is also its folder's run.json.
@@ -187,7 +192,7 @@ def train_fast(
     fixed = None if padding is None else checked_padding(padding)
     sim = BatchedTask.build(task, [body.grid for body in bodies.values()], padding=fixed)
     body_index = np.array([slot[run.body.key] for run in runs])
-    trainer = make_train(ppo, sim, body_index)
+    trainer = make_train(ppo, sim, body_index, learn_chunk=learn_chunk)
     evaluator = LaneEvaluator(sim, body_index)
     lanes = [
         _Lane(

@@ -13,6 +13,11 @@ from morphcomp import limits
 from morphcomp.errors import MorphcompError
 from morphcomp.training.presets import TrainConfig
 
+#: Lanes of a batch whose PPO update runs at once, by default (``ppo_jax.make_train``'s
+#: ``learn_chunk``): the fastest of the measured sweep ``benchmarks/ppo_bound.py --learn-chunks``
+#: (benchmarks/RESULTS.md, issue 27). It fixes the weights' last bits, so it is not tuned per machine.
+LEARN_CHUNK = 3
+
 
 @dataclass(frozen=True, kw_only=True)
 class PPOConfig:

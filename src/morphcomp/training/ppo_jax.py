@@ -40,9 +40,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
 from morphcomp.sim.env import BatchedTask, EnvParams, EnvState
-from morphcomp.training.ppo_config import PPOConfig
+from morphcomp.training.ppo_config import LEARN_CHUNK, PPOConfig
 
 _ADAM_EPS = 1e-5  # SB3's ActorCriticPolicy sets Adam's eps to 1e-5
 _LOG_2PI = math.log(2 * math.pi)
@@ -129,14 +130,15 @@ class LaneFunctions(NamedTuple):
         init: ``init(lane, params, key) -> LaneState`` (envs reset, Adam state zero).
         rollout: ``rollout(lane, state) -> (state, Rollout, RolloutStats)``: ``n_steps`` env steps.
         learn: ``learn(lane, params, opt_state, rollout, orders) -> (params, opt_state, UpdateLog)``.
-        update: rollout then learn: ``update(lane, state) -> (state, RolloutStats, UpdateLog)``.
+        sample_orders: ``sample_orders(key) -> (key, orders)``: the next key, and the epochs'
+            sample orders for ``learn`` drawn from the other half of it.
         evaluate: ``evaluate(lane, params, keys) -> returns``, one deterministic episode per key.
     """
 
     init: Callable
     rollout: Callable
     learn: Callable
-    update: Callable
+    sample_orders: Callable
     evaluate: Callable
 
 
@@ -352,14 +354,12 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         )
         return params, opt_state, log
 
-    def update(lane: Lane, state: LaneState) -> tuple[LaneState, RolloutStats, UpdateLog]:
-        state, data, stats = rollout(lane, state)
-        key, learn_key = jax.random.split(state.key)
+    def sample_orders(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        key, learn_key = jax.random.split(key)
         orders = jax.vmap(lambda k: jax.random.permutation(k, config.rollout_size))(
             jax.random.split(learn_key, config.n_epochs)
         )
-        params, opt_state, log = learn(lane, state.params, state.opt_state, data, orders)
-        return state._replace(params=params, opt_state=opt_state, key=key), stats, log
+        return key, orders
 
     def evaluate(lane: Lane, params: Params, keys: jax.Array) -> jax.Array:
         """Returns of deterministic full episodes (every reward, the last one included), in the
@@ -398,7 +398,9 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
             timesteps=jnp.zeros((), jnp.int64),
         )
 
-    return LaneFunctions(init=init, rollout=rollout, learn=learn, update=update, evaluate=evaluate)
+    return LaneFunctions(
+        init=init, rollout=rollout, learn=learn, sample_orders=sample_orders, evaluate=evaluate
+    )
 
 
 @dataclass(frozen=True)
@@ -448,14 +450,48 @@ def lane_keys(seeds: np.ndarray) -> jax.Array:
     return jnp.stack([jax.random.fold_in(jax.random.key(int(seed)), 1) for seed in seeds])
 
 
-def make_train(config: PPOConfig, sim: BatchedTask, body_index: np.ndarray) -> Trainer:
+def over_lanes(fn: Callable, chunk: int | None) -> Callable:
+    """``fn`` of one lane, over the leading lane axis of all its arguments: every lane at once
+    (``jax.vmap``) when ``chunk`` is None or at least the number of lanes, else ``chunk`` lanes at
+    a time, one chunk after another (``jax.lax.map`` with ``batch_size``; a last, smaller chunk
+    takes the rest). A batch of at most ``chunk`` lanes is thus the very program it was before
+    chunking existed, to the last bit."""
+    vmapped = jax.vmap(fn)
+    if chunk is None:
+        return vmapped
+
+    def chunked(*args: Any) -> Any:
+        if jax.tree.leaves(args)[0].shape[0] <= chunk:
+            return vmapped(*args)
+        return jax.lax.map(lambda lane_args: fn(*lane_args), args, batch_size=chunk)
+
+    return chunked
+
+
+def make_train(
+    config: PPOConfig, sim: BatchedTask, body_index: np.ndarray, *, learn_chunk: int | None = LEARN_CHUNK
+) -> Trainer:
     """Vmapped PPO over lanes; lane i trains body ``body_index[i]`` of ``sim``.
+
+    Every lane's rollout runs at once, so that each env step reaches the simulator as one batch;
+    the update (``learn``) runs over ``learn_chunk`` lanes at a time.
 
     Args:
         config: the hyperparameters shared by every lane.
         sim: the task and the batch's bodies.
         body_index: which body each lane trains (lanes may share a body, e.g. several seeds).
+        learn_chunk: lanes whose update runs at once (None: all). A lane's Adam steps move its
+            parameters, gradients and moments at every minibatch; with every lane at once that is
+            far more than the cache holds, a chunk's fits (see ``ppo_config.LEARN_CHUNK``). The chunk
+            changes the last bits of the weights (XLA compiles other kernels for another batch
+            size), never what is computed; the same chunk gives the same bits.
     """
+    if learn_chunk is not None and (
+        isinstance(learn_chunk, bool) or not isinstance(learn_chunk, int) or learn_chunk < 1
+    ):
+        raise MorphcompError(
+            f"learn_chunk must be a positive integer, or None for every lane at once, got {learn_chunk!r}"
+        )
     body_index = np.asarray(body_index, dtype=np.int64)
     env_params = jax.tree.map(lambda x: jnp.repeat(x[body_index][:, None], config.n_envs, axis=1), sim.params)
     act_dims = np.asarray(sim.act_dims)[body_index]
@@ -467,8 +503,16 @@ def make_train(config: PPOConfig, sim: BatchedTask, body_index: np.ndarray) -> T
         act_dim=jnp.asarray(act_dims),
     )
     functions = make_lane_functions(config, sim)
-    update = jax.vmap(functions.update)
+    rollout = jax.vmap(functions.rollout)
+    learn = over_lanes(functions.learn, learn_chunk)
+    sample_orders = jax.vmap(functions.sample_orders)
     evaluate = jax.vmap(functions.evaluate)
+
+    def update(lanes: Lane, states: LaneState) -> tuple[LaneState, RolloutStats, UpdateLog]:
+        states, data, stats = rollout(lanes, states)
+        key, orders = sample_orders(states.key)
+        params, opt_state, log = learn(lanes, states.params, states.opt_state, data, orders)
+        return states._replace(params=params, opt_state=opt_state, key=key), stats, log
 
     def train(states: LaneState, n_updates: int) -> LaneState:
         def body(states: LaneState, _: None) -> tuple[LaneState, None]:
