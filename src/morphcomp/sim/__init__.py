@@ -8,6 +8,11 @@ Layers, each checked against real EvoGym in ``tests/test_sim_*.py`` (see ``docs/
   ObstacleTraverser-v1.
 - :mod:`morphcomp.sim.reference`: a plain NumPy reference of one substep, one env step and the
   three tasks' observations and rewards, for one robot: the oracle for the batched code.
+- :mod:`morphcomp.sim.batched` and :mod:`morphcomp.sim.env`: the batched env step and tasks in
+  JAX; :mod:`morphcomp.sim.kernel_numba` (with :mod:`~morphcomp.sim.springs_numba` and
+  :mod:`~morphcomp.sim.neighbours_numba`) the same physics as a compiled CPU kernel, and
+  :mod:`morphcomp.sim.orientation_numba` ObstacleTraverser-v1's orientation, bit for bit the
+  reference's.
 """
 
 import gymnasium as _gym
