@@ -86,7 +86,9 @@ check_imports() {
 
 install_system_packages
 create_venv
-if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$(fingerprint)" ] && check_imports 2>/dev/null; then
+# Taken before installing, so that a file edited during the install leaves the stamp stale.
+WANTED="$(fingerprint)"
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANTED" ] && check_imports 2>/dev/null; then
   step "up to date"
   exit 0
 fi
@@ -94,5 +96,5 @@ install_python_packages
 install_evogym
 install_package
 check_imports
-fingerprint > "$STAMP"
+echo "$WANTED" > "$STAMP"
 step "done: $("$VENV/bin/python" -c 'import numpy, evogym, morphcomp; print(f"morphcomp {morphcomp.__version__}, numpy {numpy.__version__}")')"
