@@ -10,6 +10,17 @@ import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 
+# One persistent XLA cache for the whole suite, set before anything imports JAX and inherited by
+# every xdist worker and every study's child process: the same batched trainer is compiled for the
+# same shapes in dozens of processes, and a compile costs seconds (a fast study's kill-and-resume
+# test: 135 s without the cache, 102 s with it cold). A size bound turns on JAX's file lock, so
+# that processes writing the same entry at once do not read each other's half-written file.
+_JAX_CACHE = Path(__file__).resolve().parent.parent / ".cache" / "jax-tests"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_JAX_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))
+
 settings.register_profile("ci", max_examples=200, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=100, deadline=None)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")

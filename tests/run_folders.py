@@ -13,6 +13,7 @@ import io
 import json
 import os
 import pickle
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -206,6 +207,8 @@ def assert_matches_golden(run_dir: Path, name: str, *, new_files: tuple[str, ...
     expected = json.loads(path.read_text())
     actual = golden_fingerprint(run_dir)
     actual["files"] = [f for f in actual["files"] if f not in new_files]
+    for new_file in new_files:  # a new policy file also adds its weights' fingerprint
+        actual.pop(new_file, None)
     _check_heldout_fields(actual["run.json"])
     assert actual == expected
 
@@ -229,15 +232,14 @@ def sb3_run_with_fast_copy(
     root: Path, *, body: str, task: str, overrides: dict[str, Any] | None = None
 ) -> tuple[Any, Path, Path]:
     """A real 256-step SB3 run (preset ``sane``, 2×16) in ``root/sb3``, and ``root/fast`` holding its
-    best and final policies as :class:`PortablePolicy` files, the way a fast-backend run keeps them.
+    best and final policies' portable copies (checked by :func:`assert_portable_copies`), the way a
+    fast-backend run keeps them.
 
     ``root/fast`` has no run.json yet: what fitness it records is the caller's to measure. Returns the
     SB3 run's RunResult and the two folders.
     """
     from morphcomp.bodies.body import Body
-    from morphcomp.evaluation.replay import load_policy
     from morphcomp.training import train
-    from morphcomp.training.portable import PortablePolicy
     from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, load_run
 
     sb3, fast = root / "sb3", root / "fast"
@@ -245,13 +247,36 @@ def sb3_run_with_fast_copy(
         body=Body.from_text(body), task=task, out_dir=sb3, preset="sane", hidden=(16, 16), timesteps=256,
         overrides=overrides, progress=False,
     )  # fmt: skip
+    assert load_run(sb3)["settings"]["rescale_actions"]  # the sane preset
+    assert_portable_copies(sb3)
     fast.mkdir()
-    run = load_run(sb3)
-    assert run["settings"]["rescale_actions"]  # the sane preset
-    for which in ("best", "final"):
-        policy = PortablePolicy.from_sb3(load_policy(sb3, run, which), rescale_actions=True)
-        policy.save(fast / PORTABLE_POLICY_FILES[which])
+    for name in PORTABLE_POLICY_FILES.values():
+        shutil.copyfile(sb3 / name, fast / name)
     return result, sb3, fast
+
+
+def assert_portable_copies(run_dir: Path) -> None:
+    """Each SB3 policy of a run folder has its portable copy beside it (``policy_*.npz``), written at
+    training time: the zip's actor, every weight the same number."""
+    from morphcomp.evaluation.replay import load_policy
+    from morphcomp.training.portable import PortablePolicy
+    from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, load_run
+
+    run = load_run(run_dir)
+    for which, name in PORTABLE_POLICY_FILES.items():
+        rescale = run["settings"]["rescale_actions"]
+        expected = PortablePolicy.from_sb3(load_policy(run_dir, run, which), rescale_actions=rescale)
+        written = PortablePolicy.load(Path(run_dir) / name)
+        assert (written.output, written.rescale_actions, written.activation) == (
+            expected.output,
+            expected.rescale_actions,
+            expected.activation,
+        )
+        assert [a.tobytes() for a in _weights(written)] == [a.tobytes() for a in _weights(expected)]
+
+
+def _weights(policy: Any) -> list[Any]:
+    return [*policy.kernels, *policy.biases, *(() if policy.log_std is None else (policy.log_std,))]
 
 
 def episode_by_hand(

@@ -90,6 +90,8 @@ def test_a_fast_run_reevaluates_to_its_fitness_exactly_in_the_fast_simulator(run
     assert isinstance(load_policy(runs.fast, runs.run, "best"), PortablePolicy)
     # No simulator named: the run's own backend, fast.
     assert evaluate_run(runs.fast) == [runs.run["fitness"]]
+    # A fast run's own policy file is its portable one.
+    assert evaluate_run(runs.fast, portable=True) == [runs.run["fitness"]]
 
 
 def test_a_fast_run_evaluated_in_evogym_gets_evogyms_return(runs) -> None:
@@ -180,7 +182,9 @@ def _broken_copy(runs: Runs, tmp_path: Path, **changes) -> Path:
 def test_a_fast_run_without_its_policy_is_one_line(runs, tmp_path) -> None:
     folder = _broken_copy(runs, tmp_path)
     (folder / "policy_best.npz").unlink()
-    assert_one_line_error(morphcomp("evaluate", str(folder)), "no best policy (policy_best.npz)")
+    assert_one_line_error(
+        morphcomp("evaluate", str(folder)), "no portable best policy (policy_best.npz); the run saved none"
+    )
 
 
 def test_a_fast_run_with_nan_weights_is_one_line(runs, tmp_path) -> None:

@@ -18,7 +18,7 @@ from morphcomp.errors import MorphcompError
 from morphcomp.evaluation.replay import build_env
 from morphcomp.sim.constants import ACTION_HIGH, ACTION_LOW
 from morphcomp.training.portable import FORMAT_VERSION, PortablePolicy
-from morphcomp.training.spec import ControllerSpec, flops
+from morphcomp.training.spec import ControllerSpec, actor_network, flops
 
 BODY = "33/33"  # Walker-v0: obs_dim 22, act_dim 4
 
@@ -118,14 +118,62 @@ def test_from_sb3_of_a_linear_policy() -> None:
         env.close()
 
 
-def test_from_sb3_refuses_what_it_cannot_convert() -> None:
-    from stable_baselines3 import SAC
+def _sb3_off_policy(algo: str, rescale: bool, **kwargs):
+    """An SB3 SAC, TD3 or DDPG actor of 2x16 units with random weights of unit scale."""
+    from morphcomp.training.presets import algo_class
 
-    env = build_env("Walker-v0", Body.from_text(BODY), seed=0, rescale_actions=True)
+    env = build_env("Walker-v0", Body.from_text(BODY), seed=0, rescale_actions=rescale)
+    model = algo_class(algo)(
+        "MlpPolicy",
+        env,
+        seed=0,
+        device="cpu",
+        buffer_size=10,
+        policy_kwargs=ControllerSpec(hidden=(16, 16)).policy_kwargs(algo),
+        **kwargs,
+    )
+    generator = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for parameter in model.policy.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator))
+    return model, env
+
+
+@pytest.mark.parametrize("rescale", [True, False])
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+def test_from_sb3_of_an_off_policy_actor_predicts_what_sb3_predicts(algo, rescale) -> None:
+    model, env = _sb3_off_policy(algo, rescale)
     try:
-        sac = SAC("MlpPolicy", env, device="cpu", buffer_size=10, policy_kwargs={"net_arch": [8]})
-        with pytest.raises(MorphcompError, match="converts a PPO"):
-            PortablePolicy.from_sb3(sac, rescale_actions=True)
+        policy = PortablePolicy.from_sb3(model, rescale_actions=rescale)
+        assert (policy.output, policy.log_std, policy.hidden) == ("tanh", None, (16, 16))
+        assert policy.flops == flops(policy.obs_dim, policy.act_dim, (16, 16))
+        low, high = policy.action_bounds
+        obs = np.random.default_rng(0).normal(scale=2.0, size=(2000, policy.obs_dim))
+        ours, _ = policy.predict(obs)
+        # The same actor in float64 through torch (actor_network: latent, mean head and tanh for
+        # SAC, the actor ending in tanh for TD3 and DDPG), mapped onto the box as SB3 maps it.
+        network = copy.deepcopy(actor_network(model)).double()
+        with torch.no_grad():
+            squashed = network(torch.as_tensor(obs)).numpy()
+        reference = low + 0.5 * (squashed + 1.0) * (high - low)
+        assert np.abs(ours - reference).max() <= 1e-12
+        assert low <= ours.min() and ours.max() <= high
+        assert ((ours - low) < 0.05 * (high - low)).any() and ((high - ours) < 0.05 * (high - low)).any()
+        # SB3's predict runs float32: agreement to its rounding through three layers.
+        theirs, _ = model.predict(obs, deterministic=True)
+        assert theirs.shape == ours.shape
+        assert np.abs(ours - theirs).max() <= 1e-5 * (high - low)
+    finally:
+        env.close()
+
+
+def test_from_sb3_refuses_what_it_cannot_convert() -> None:
+    sde, env = _sb3_off_policy("sac", True, use_sde=True)
+    try:
+        with pytest.raises(MorphcompError, match=r"converts a PPO .* SAC \(without gSDE\)"):
+            PortablePolicy.from_sb3(sde, rescale_actions=True)
+        with pytest.raises(MorphcompError, match="got str"):
+            PortablePolicy.from_sb3("policy.zip", rescale_actions=True)
     finally:
         env.close()
 
@@ -160,6 +208,26 @@ def test_mean_action_and_predict_by_hand() -> None:
         policy.predict(np.zeros(3))
 
 
+def test_a_tanh_output_by_hand() -> None:
+    policy = PortablePolicy(**{**_fields(_hand_policy()), "log_std": None, "output": "tanh"})
+    obs = np.array([0.2, -0.4])
+    hidden = np.tanh([0.2 - 0.2, -0.8, -0.2 + 0.25])
+    pre = hidden[0] - hidden[1] + 0.5 * hidden[2] + 0.1
+    assert policy.mean_action(obs) == pytest.approx([pre], abs=1e-15)
+    assert policy.predict(obs)[0] == pytest.approx([np.tanh(pre)], abs=1e-15)  # [-1, 1]: tanh itself
+    in_evogym_box = PortablePolicy(**{**_fields(policy), "rescale_actions": False})
+    expected = ACTION_LOW + 0.5 * (np.tanh(pre) + 1.0) * (ACTION_HIGH - ACTION_LOW)
+    assert in_evogym_box.predict(obs)[0] == pytest.approx([expected], abs=1e-15)
+    # Where the Gaussian's mean (about 1.6) is clipped to 1, the tanh output squashes it.
+    high = np.array([10.0, -10.0])
+    squashed = policy.predict(high)[0][0]
+    assert squashed == pytest.approx(np.tanh(policy.mean_action(high)[0]), abs=1e-15) and squashed < 0.93
+
+
+def _arrays(policy: PortablePolicy) -> tuple[np.ndarray, ...]:
+    return (*policy.kernels, *policy.biases, *(() if policy.log_std is None else (policy.log_std,)))
+
+
 def _fields(policy: PortablePolicy) -> dict:
     return {
         "kernels": policy.kernels,
@@ -167,6 +235,7 @@ def _fields(policy: PortablePolicy) -> dict:
         "log_std": policy.log_std,
         "activation": policy.activation,
         "rescale_actions": policy.rescale_actions,
+        "output": policy.output,
     }
 
 
@@ -201,6 +270,9 @@ def test_the_policy_is_frozen_and_owns_its_arrays() -> None:
         ({"activation": "relu"}, "unknown activation 'relu'"),
         ({"rescale_actions": "yes"}, "rescale_actions must be True or False"),
         ({"log_std": ["a"]}, "not an array of numbers"),
+        ({"log_std": None}, r"log_std of shape None, expected \(1,\)"),
+        ({"output": "tanh"}, "a tanh-output policy has no log_std"),
+        ({"output": "softmax"}, "unknown policy output 'softmax'"),
     ],
 )
 def test_bad_shapes_are_one_line_errors(change, needle) -> None:
@@ -213,25 +285,24 @@ def test_bad_shapes_are_one_line_errors(change, needle) -> None:
 @given(
     widths=st.lists(st.integers(1, 6), min_size=2, max_size=4),
     rescale=st.booleans(),
+    output=st.sampled_from(["gaussian", "tanh"]),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_save_load_round_trip_is_bit_exact(tmp_path_factory, widths, rescale, seed) -> None:
+def test_save_load_round_trip_is_bit_exact(tmp_path_factory, widths, rescale, output, seed) -> None:
     rng = np.random.default_rng(seed)
     policy = PortablePolicy(
         kernels=tuple(rng.normal(size=(a, b)) for a, b in itertools.pairwise(widths)),
         biases=tuple(rng.normal(size=b) for b in widths[1:]),
-        log_std=rng.normal(size=widths[-1]),
+        log_std=rng.normal(size=widths[-1]) if output == "gaussian" else None,
         rescale_actions=rescale,
+        output=output,
     )
     path = tmp_path_factory.mktemp("policy") / "policy.npz"
     policy.save(path)
     loaded = PortablePolicy.load(path)
     assert loaded.rescale_actions == rescale and loaded.activation == policy.activation
-    for a, b in zip(
-        (*loaded.kernels, *loaded.biases, loaded.log_std),
-        (*policy.kernels, *policy.biases, policy.log_std),
-        strict=True,
-    ):
+    assert loaded.output == output and (loaded.log_std is None) == (output == "tanh")
+    for a, b in zip(_arrays(loaded), _arrays(policy), strict=True):
         assert a.dtype == np.float64 and a.shape == b.shape and a.tobytes() == b.tobytes()
     assert not any(p.name.endswith(".tmp") for p in path.parent.iterdir())  # atomic: no temp left
 
@@ -256,6 +327,13 @@ def test_the_file_holds_the_documented_keys(tmp_path) -> None:
         "activation": "tanh",
         "rescale_actions": True,
     }
+    # A tanh output names itself and has no log_std; a morphcomp that predates it refuses the file
+    # (its arrays lack log_std) rather than reading it as a Gaussian.
+    tanh = tmp_path / "tanh.npz"
+    PortablePolicy(**{**_fields(_hand_policy()), "log_std": None, "output": "tanh"}).save(tanh)
+    with np.load(tanh, allow_pickle=False) as data:
+        assert "log_std" not in data.files
+        assert json.loads(str(data["metadata"]))["output"] == "tanh"
 
 
 def _rewrite(path: Path, **changes) -> None:

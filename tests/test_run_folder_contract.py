@@ -24,8 +24,14 @@ import pytest
 from morphcomp.bodies.body import Body
 from morphcomp.training import train
 from morphcomp.training.fast import train_fast
-from morphcomp.training.run_folder import BatchRun
-from tests.run_folders import assert_matches_golden, golden_fingerprint, golden_path, machine_class
+from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, BatchRun
+from tests.run_folders import (
+    assert_matches_golden,
+    assert_portable_copies,
+    golden_fingerprint,
+    golden_path,
+    machine_class,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -42,8 +48,10 @@ def _train_fast(out_dir: Path) -> Path:
     return out_dir
 
 
-def test_an_evogym_run_folder_is_what_it_was(tmp_path) -> None:
-    assert_matches_golden(_train_evogym(tmp_path / "run"), "golden_evogym_run")
+def test_an_evogym_run_folder_is_what_it_was_and_gains_portable_policies(tmp_path) -> None:
+    run_dir = _train_evogym(tmp_path / "run")
+    assert_portable_copies(run_dir)  # checked before the golden, which skips on a machine unlike its own
+    assert_matches_golden(run_dir, "golden_evogym_run", new_files=tuple(PORTABLE_POLICY_FILES.values()))
 
 
 def test_a_fast_run_folder_is_what_it_was_and_gains_a_training_log(tmp_path) -> None:

@@ -25,7 +25,7 @@ from morphcomp.training.presets import GOAL_TASK_EPISODES
 from morphcomp.training.run_folder import load_run
 from morphcomp.training.spec import actor_network
 from tests.cli_helpers import assert_one_line_error, morphcomp
-from tests.run_folders import replace_sb3_weights
+from tests.run_folders import assert_portable_copies, replace_sb3_weights
 
 # The paper's table (EvoGym's v2 PPO defaults), gae_lambda being EvoGym's and SB3's default.
 PAPER_PPO = {
@@ -54,8 +54,12 @@ OUTPUTS = {
     "learning_curve.png",
     "policy_best.zip",
     "policy_final.zip",
+    "policy_best.npz",
+    "policy_final.npz",
     "progress.csv",
 }
+# Measured at most 2.5e-9 on these short runs (AMD EPYC, AVX2): float64 NumPy against float32 torch.
+PORTABLE_RETURN_GAP = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +142,16 @@ def test_paper_run_fitness_equals_a_reevaluation_of_the_best_policy(paper_runs, 
     assert evaluate_run(out, which="best") == result.heldout_returns
     final = evaluate_run(out, which="final")
     assert sum(final) / len(final) == result.final_return
+    _assert_the_portable_copy_plays_what_sb3_played(out, result)
+
+
+def _assert_the_portable_copy_plays_what_sb3_played(out: Path, result: RunResult) -> None:
+    """The run's portable actor holds the zip's weights, and replaying it (float64 NumPy, not float32
+    torch) gives the fitness within :data:`PORTABLE_RETURN_GAP`."""
+    assert_portable_copies(out)
+    portable = evaluate_run(out, which="best", portable=True)
+    gap = abs(sum(portable) / len(portable) - result.fitness)
+    assert gap <= PORTABLE_RETURN_GAP
 
 
 @pytest.mark.parametrize("task", ACCEPTANCE)
@@ -194,11 +208,14 @@ def test_best_policy_is_saved_at_the_best_of_several_evaluations(tmp_path, small
 def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
     # BidirectionalWalker: its goals come from Python's random in EvoGym, seeded here. 1024 steps
     # complete one 1000-step training episode and give an evaluation mid-training (512) and at the end.
+    # Two goal sequences per evaluation, not the task's ten, and a small network: what is tested is
+    # that the seed decides every bit, which as few episodes show as many (and in a tenth of the time).
     common = {
         "task": "BidirectionalWalker-v0",
         "body": Body.from_text("3434/1243"),
         "timesteps": 1024,
-        "overrides": {"eval_interval": "512"},
+        "hidden": (16, 16),
+        "overrides": {"eval_interval": "512", "eval_episodes": "2", "heldout_episodes": "2"},
     }
     first, again = _short(tmp_path, "a", seed=5, **common), _short(tmp_path, "b", seed=5, **common)
     # Half as long: its final evaluation is at 512 too, after the same number of updates.
@@ -308,6 +325,7 @@ def test_sac_td3_and_ddpg_train_and_reevaluate(tmp_path, algo) -> None:
     assert result.flops == 2 * (result.obs_dim * 64 + 64 * 64 + 64 * result.act_dim)
     assert result.flops_detailed == result.flops + (64 + 64 + result.act_dim) + (128 + result.act_dim)
     assert evaluate_run(tmp_path / algo) == [result.fitness]
+    _assert_the_portable_copy_plays_what_sb3_played(tmp_path / algo, result)
     model = _policy(tmp_path / algo, "best")
     with FlopCounterMode(display=False) as counter, torch.no_grad():
         actor_network(model)(torch.zeros(1, result.obs_dim))
@@ -328,7 +346,16 @@ def test_train_and_evaluate_commands(tmp_path) -> None:
     assert evaluated.returncode == 0, evaluated.stderr
     data = json.loads(evaluated.stdout)
     assert data["returns"] == [run["fitness"]] and data["fitness"] == run["fitness"]
-    assert data["equals_run_json"] is True
+    assert data["equals_run_json"] is True and data["portable"] is False
+    portable = morphcomp("evaluate", str(out), "--portable", "--json")
+    assert portable.returncode == 0, portable.stderr
+    data = json.loads(portable.stdout)
+    assert data["portable"] is True and abs(data["mean_return"] - run["fitness"]) <= PORTABLE_RETURN_GAP
+    assert_one_line_error(morphcomp("evaluate", str(out), "--portable", "--energy"), "--portable is for")
+    (out / "policy_best.npz").unlink()  # as in a run folder from before SB3 runs kept a portable copy
+    assert_one_line_error(
+        morphcomp("evaluate", str(out), "--portable"), "no portable best policy (policy_best.npz)"
+    )
 
 
 @pytest.mark.parametrize(

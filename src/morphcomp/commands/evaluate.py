@@ -1,9 +1,12 @@
-"""``morphcomp evaluate RUN_DIR [--episodes K] [--backend evogym|fast] [--energy] [--robustness]``.
+"""``morphcomp evaluate RUN_DIR [--episodes K] [--backend evogym|fast] [--portable] [--energy] [--robustness]``.
 
 Without ``--energy`` or ``--robustness`` it re-evaluates a trained policy: in the simulator the run
 was trained on (the default), the mean return is compared with run.json for bitwise equality; in
 the other one it is a transfer check, and the line says how large a fraction of the recorded
-fitness the policy keeps there.
+fitness the policy keeps there. ``--portable`` plays the run's portable ``.npz`` actor (which every
+backend writes, and which runs without torch) instead of the backend's own policy file; for an SB3
+run that is the same weights in float64 NumPy, so the return can differ from run.json's by what the
+gait makes of the last bits of float32 torch (docs/controllers.md "Policy files").
 
 ``--energy`` and ``--robustness`` print the run's outcomes of :mod:`morphcomp.evaluation.outcomes`
 instead, as a small table each (docs/outcomes.md defines them). ``--episodes`` is then the energy
@@ -46,6 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the backend whose simulator to evaluate in; default: the one the run was trained on",
     )
     parser.add_argument(
+        "--portable",
+        action="store_true",
+        help="play the portable .npz actor every run folder holds, not the backend's own policy file",
+    )
+    parser.add_argument(
         "--energy",
         action="store_true",
         help="print the energy outcomes (effort, work, cost of transport, ...)",
@@ -82,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
     from morphcomp.evaluation.replay import evaluate_run, trained_on
     from morphcomp.training.run_folder import load_run
 
+    if args.portable and (args.energy or args.robustness):
+        raise MorphcompError("--portable is for re-evaluating a policy; the outcomes play the backend's own")
     if args.energy or args.robustness:
         return _outcomes(args)
     if args.seed is not None:
@@ -92,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
     episodes = (
         None if args.episodes is None else _whole_number("--episodes", args.episodes, default=1, minimum=1)
     )
-    returns = evaluate_run(Path(args.run_dir), episodes=episodes, which=args.which, simulator=backend)
+    returns = evaluate_run(
+        Path(args.run_dir), episodes=episodes, which=args.which, simulator=backend, portable=args.portable
+    )
     mean = sum(returns) / len(returns)
     recorded_key = "fitness" if args.which == "best" else "final_return"
     recorded = recorded_run.get(recorded_key)
@@ -105,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
         data["equals_run_json"] = equal
         data["backend"] = backend
         data["trained_backend"] = trained
+        data["portable"] = args.portable
         data["ratio"] = ratio
         print(json.dumps(data, indent=2))
         return 0

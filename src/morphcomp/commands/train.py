@@ -1,7 +1,8 @@
 """``morphcomp train --task T --body B --out RUN_DIR [--backend evogym|fast] ...``: train one controller.
 
-The run folder is the same for both backends except the policy files (SB3 ``.zip`` or portable
-``.npz``); ``morphcomp evaluate --backend evogym`` replays a fast-trained policy in real EvoGym.
+The run folder is the same for both backends except that an SB3 run keeps SB3's ``.zip`` policies
+beside the portable ``.npz`` ones every run has; ``morphcomp evaluate --backend evogym`` replays a
+fast-trained policy in real EvoGym.
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ import gymnasium as gym
 from morphcomp import limits
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.training.backends import BACKENDS, TrainingBackend, get_backend
+from morphcomp.training.backends import BACKENDS, TrainingBackend, get_backend, load_portable_policy
 from morphcomp.training.episodes import NonFiniteObservation, evaluate_policy, wrap_env
 from morphcomp.training.run_folder import (
     RUN_JSON,
@@ -138,7 +138,7 @@ def run_env(
     return env
 
 
-def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
+def load_policy(run_dir: Path, run: dict[str, Any], which: str, *, portable: bool = False) -> Any:
     """Loads the policy saved at the best evaluation (``best``) or at the end (``final``).
 
     Returns the run's backend's policy: an SB3 policy rebuilt by
@@ -150,9 +150,15 @@ def load_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
         run_dir: the run folder.
         run: its run.json, from :func:`~morphcomp.training.run_folder.load_run`.
         which: ``best`` or ``final``.
+        portable: the portable copy of the actor (``policy_*.npz``), which every backend writes,
+            rather than the backend's own policy. For a fast run they are the same file. For an
+            SB3 run the copy runs the same weights in float64 NumPy rather than float32 torch: the
+            actions agree to about 1e-6, and a return can move by what a gait's chaos makes of that.
     """
     if which not in POLICY_KINDS:
         raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_KINDS)}")
+    if portable:
+        return load_portable_policy(Path(run_dir), run, which)
     return trained_on(Path(run_dir), run).load_policy(Path(run_dir), run, which)
 
 
@@ -181,6 +187,7 @@ def evaluate_run(
     which: str = "best",
     simulator: str | None = None,
     replay_goals: bool = True,
+    portable: bool = False,
 ) -> list[float]:
     """Re-evaluates a saved policy: the returns of deterministic full episodes.
 
@@ -196,6 +203,7 @@ def evaluate_run(
         which: ``best`` or ``final``.
         simulator: ``evogym``, ``fast``, or None for the run's own backend.
         replay_goals: see :func:`run_env`.
+        portable: play the portable copy of the actor (:func:`load_policy`).
     """
     if episodes is not None:
         if episodes < 1:
@@ -206,7 +214,7 @@ def evaluate_run(
     run = load_run(Path(run_dir))
     first_seed, count = recorded_episodes(run, which)
     episodes = count if episodes is None else episodes
-    model = load_policy(Path(run_dir), run, which)
+    model = load_policy(Path(run_dir), run, which, portable=portable)
     env = run_env(run, simulator=simulator or trained_on(Path(run_dir), run).name, replay_goals=replay_goals)
     try:
         with one_torch_thread():

@@ -7,7 +7,8 @@ study, the executors, evaluation, the CLI) asks :func:`get_backend`; adding a ba
 one) is one more entry of :data:`BACKENDS`.
 
 - ``evogym``: Stable-Baselines3 on real EvoGym (:func:`morphcomp.training.train`), one run per
-  batch, one batch per core; policies ``policy_*.zip``.
+  batch, one batch per core; policies ``policy_*.zip``, each with a portable copy of its actor
+  (``policy_*.npz``, :func:`load_portable_policy`).
 - ``fast``: the batched JAX PPO on :mod:`morphcomp.sim`
   (:func:`morphcomp.training.fast.train_fast`), one batch per task and architecture
   whose lanes are every body and seed, one batch at a time (it uses every core); policies
@@ -33,7 +34,7 @@ from morphcomp.training import fast as fast_training
 from morphcomp.training import sb3 as training
 from morphcomp.training.episodes import load_sb3_policy, policy_spaces
 from morphcomp.training.portable import PortablePolicy
-from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, SB3_POLICY_FILES, BatchRun
+from morphcomp.training.run_folder import PORTABLE_POLICY_FILES, SB3_POLICY_FILES, BatchRun, run_backend
 
 EVOGYM = training.BACKEND
 """The default backend."""
@@ -251,11 +252,18 @@ def _fast_env(
     return env
 
 
-def _load_portable_run_policy(run_dir: Path, run: dict[str, Any], which: str) -> Any:
+def load_portable_policy(run_dir: Path, run: dict[str, Any], which: str) -> PortablePolicy:
+    """A run folder's ``best`` or ``final`` actor in the portable format, which every backend writes
+    (EvoGym runs beside SB3's zip, since the portable copy was added), checked against its run.json."""
     path = Path(run_dir) / PORTABLE_POLICY_FILES[which]
     if not path.is_file():
+        because = (
+            "the run was written before SB3 runs kept a portable copy; train it again"
+            if run_backend(run) == EVOGYM
+            else "the run saved none"
+        )
         raise MorphcompError(
-            f"{run_dir}: no {which} policy ({PORTABLE_POLICY_FILES[which]}); the run saved none"
+            f"{run_dir}: no portable {which} policy ({PORTABLE_POLICY_FILES[which]}); {because}"
         )
     policy = PortablePolicy.load(path)
     if policy.rescale_actions != run["settings"]["rescale_actions"]:
@@ -290,7 +298,7 @@ BACKENDS: dict[str, TrainingBackend] = {
             check_spec=_check_fast_spec,
             padding=_fast_padding,
             make_env=_fast_env,
-            load_policy=_load_portable_run_policy,
+            load_policy=load_portable_policy,
             goal_sequence=_fast_goal_sequence,
         ),
     )

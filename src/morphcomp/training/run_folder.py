@@ -11,9 +11,9 @@ One module owns the contract of ``RUN_DIR``:
 - :func:`load_run`, which reads run.json back and checks every field a replay needs.
 
 Files: ``run.json``, ``evals.csv``, ``train_episodes.csv``, ``learning_curve.png``, ``body.json``,
-``progress.csv`` (the training log), and the policies: ``policy_best.zip`` / ``policy_final.zip``
-(Stable-Baselines3) or ``policy_best.npz`` / ``policy_final.npz``
-(:class:`~morphcomp.training.portable.PortablePolicy`).
+``progress.csv`` (the training log), and the policies: ``policy_best.npz`` / ``policy_final.npz``
+(:class:`~morphcomp.training.portable.PortablePolicy`), from every backend, and beside them for
+Stable-Baselines3 runs SB3's own ``policy_best.zip`` / ``policy_final.zip``.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ PROGRESS_CSV = "progress.csv"
 SB3_POLICY_FILES = {"best": "policy_best.zip", "final": "policy_final.zip"}
 """The Stable-Baselines3 policy files (``evogym`` runs)."""
 PORTABLE_POLICY_FILES = {"best": "policy_best.npz", "final": "policy_final.npz"}
-"""The :class:`~morphcomp.training.portable.PortablePolicy` files (``fast`` runs)."""
+"""The :class:`~morphcomp.training.portable.PortablePolicy` files (every run; a ``fast`` run's only policies)."""
 EVAL_SEED_OFFSET = 1_000_000
 """Episode ``k`` of every evaluation of a run with seed ``s`` is reset with ``s + EVAL_SEED_OFFSET + k``."""
 HELDOUT_SEED_OFFSET = 2_000_000

@@ -8,7 +8,9 @@ best policy's fitness on held-out episodes (``held-out`` protocol, :mod:`morphco
 and writes every output into a temporary sibling folder that is renamed to ``out_dir`` once
 complete:
 
-- ``policy_best.zip``: the policy at its best evaluation; ``policy_final.zip``: at the end;
+- ``policy_best.zip``: the policy at its best evaluation; ``policy_final.zip``: at the end; each
+  also as its actor in the portable format (``policy_best.npz``, ``policy_final.npz``,
+  :class:`~morphcomp.training.portable.PortablePolicy`), which needs no torch to run;
 - ``run.json``: everything :class:`RunResult` holds (body, task, algorithm, hyperparameters, seeds,
   dimensions, FLOPs, fitness, timings, package versions, status);
 - ``evals.csv``: every evaluation; ``train_episodes.csv``: every training episode;
@@ -30,10 +32,12 @@ from typing import Any
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.training.episodes import NonFiniteObservation, evaluate_policy, wrap_env
+from morphcomp.training.portable import PortablePolicy
 from morphcomp.training.presets import HELD_OUT, TrainConfig, algo_class, for_task, resolve_config
 from morphcomp.training.run_folder import (
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
+    PORTABLE_POLICY_FILES,
     SB3_POLICY_FILES,
     EvalPoint,
     RunRecord,
@@ -50,6 +54,13 @@ from morphcomp.training.spec import ControllerSpec, actor_network, flops, module
 
 BACKEND = "evogym"
 """This module's name in :mod:`morphcomp.training.backends` and in the run.json files it writes."""
+
+
+def _save_policy(model: Any, work_dir: Path, which: str, *, rescale_actions: bool) -> None:
+    """Writes the model's policy as ``which`` (``best`` or ``final``): SB3's zip and the portable actor."""
+    model.save(work_dir / SB3_POLICY_FILES[which])
+    portable = PortablePolicy.from_sb3(model, rescale_actions=rescale_actions)
+    portable.save(work_dir / PORTABLE_POLICY_FILES[which])
 
 
 def _make_callback(
@@ -87,7 +98,7 @@ def _make_callback(
             record.eval_time_s += time.perf_counter() - start
             point = EvalPoint.of(self.model.num_timesteps, played)
             if record.add_evaluation(point):
-                self.model.save(work_dir / SB3_POLICY_FILES["best"])
+                _save_policy(self.model, work_dir, "best", rescale_actions=settings.rescale_actions)
                 self.best_state = copy.deepcopy(self.model.policy.state_dict())
             self.bar.set_postfix(last=f"{point.mean_return:.3f}", best=f"{record.best:.3f}", refresh=False)
 
@@ -277,7 +288,7 @@ def train(
             finally:
                 callback.close()
             learn_time = time.perf_counter() - learn_start
-            model.save(work_dir / SB3_POLICY_FILES["final"])
+            _save_policy(model, work_dir, "final", rescale_actions=rescale)
             heldout = None
             if status == "done" and config.settings.fitness_protocol == HELD_OUT:
                 heldout, error = _heldout_evaluation(model, callback.best_state, eval_env, config, seed)
