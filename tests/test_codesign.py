@@ -105,7 +105,7 @@ def test_the_clis_algorithm_choices_are_the_specs() -> None:
         ({"codesign": {"evaluations": 2, "batch_size": 3}}, "is less than one generation"),
         ({"codesign": {"evaluations": 4, "mutation_rate": 0}}, 'field "codesign.mutation_rate" must be a number in (0, 1]'),
         ({"codesign": {"evaluations": 10**9}}, "over the limit"),
-        ({"backend": "evogym"}, 'field "backend" must be "fast"'),
+        ({"backend": "evogym"}, 'field "backend" must be "fast": a generation trains'),
         ({"tasks": ["Walker-v0", "ObstacleTraverser-v1"]}, "a co-design searches one task"),
         ({"bodies": {"source": "map_elites"}}, 'has no "bodies" section'),
     ],

@@ -198,3 +198,24 @@ def test_no_module_is_over_600_lines() -> None:
         if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES
     }
     assert long == {}, f"split these modules by what they do: {long}"
+
+
+# Where a backend's name may be written as a literal: its own module (the registry entry's name),
+# and the demo command, whose --backend choices are the two bundled demo specs.
+NAMES_BACKENDS = {"training/fast.py", "training/sb3.py", "commands/demo.py"}
+
+
+def test_only_the_registry_names_a_backend() -> None:
+    """Everything else asks ``training.backends`` (a string constant equal to a backend's name
+    would be a branch on it); docstrings and messages, which are longer strings, may mention one.
+    The default backend is left out: "evogym" is also the library's package name."""
+    from morphcomp.training.backends import BACKENDS, EVOGYM
+
+    named = {
+        f"{path.relative_to(PACKAGE)}:{node.lineno}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if str(path.relative_to(PACKAGE)) not in NAMES_BACKENDS
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Constant) and node.value in set(BACKENDS) - {EVOGYM}
+    }
+    assert named == set(), f"use training.backends (get_backend, a TrainingBackend field): {sorted(named)}"

@@ -156,12 +156,12 @@ def test_bodies_of_one_shape_share_the_compiled_simulator_exactly() -> None:
     import jax
     import jax.numpy as jnp
 
-    from morphcomp.evaluation.players import fast_functions
     from morphcomp.sim.env import BatchedTask
     from morphcomp.sim.gym import next_reset_key
+    from morphcomp.sim.lanes import episode_lanes
 
-    first, reset, step = fast_functions(TASK, BODY, None)
-    other, shared_reset, shared_step = fast_functions(TASK, "34/43", first.padding)
+    first, reset, step = episode_lanes(TASK, BODY, None)
+    other, shared_reset, shared_step = episode_lanes(TASK, "34/43", first.padding)
     assert (shared_reset, shared_step) == (reset, step)
     own = BatchedTask.build(TASK, [Body.from_text("34/43").grid], padding=first.padding)
     own_reset, own_step = jax.jit(jax.vmap(own.reset)), jax.jit(jax.vmap(own.step))

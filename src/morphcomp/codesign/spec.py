@@ -32,6 +32,7 @@ from morphcomp import limits
 from morphcomp.bodies.variation import parse_grid
 from morphcomp.errors import MorphcompError
 from morphcomp.studies.spec import SpecError, StudySpec, load_spec_file
+from morphcomp.training.backends import BACKENDS, get_backend
 
 Algorithm = Literal["map-elites", "ga", "random"]
 ALGORITHMS: tuple[Algorithm, ...] = ("map-elites", "ga", "random")
@@ -198,8 +199,9 @@ class CodesignSpec:
         study = StudySpec.from_dict(data, base_dir=base_dir)
         if len(study.tasks) != 1:
             raise SpecError(f'field "tasks": a co-design searches one task, got {list(study.tasks)}')
-        if study.backend != "fast":
-            raise SpecError('field "backend" must be "fast": a generation trains its children as batches')
+        if not get_backend(study.backend).batched:
+            batched = ", ".join(f'"{name}"' for name, backend in BACKENDS.items() if backend.batched)
+            raise SpecError(f'field "backend" must be {batched}: a generation trains its children as batches')
         if study.seeds != (0,):
             raise SpecError('field "seeds" is not used by a co-design: set codesign.seed instead')
         return cls(study=study, search=search)

@@ -2,8 +2,7 @@
 :func:`actuation_effort`, :func:`cost_of_transport` (with :func:`cost_of_transport_reason`),
 :func:`control_energy`, :func:`robot_mass`, :func:`robustness_ratio`, and :func:`actuator_work`,
 which re-simulates a recorded fast-simulator trajectory step by step on the JAX physics to
-integrate the actuators' power over every substep; and what every outcome shares: the simulators'
-names, an episode to play (:class:`EpisodeLane`, :class:`EpisodeRecord`) and a run's policy
+integrate the actuators' power over every substep; and what every outcome shares: an episode to play (:class:`EpisodeLane`, :class:`EpisodeRecord`) and a run's policy
 (:func:`load_run_policy`)."""
 
 from __future__ import annotations
@@ -26,17 +25,8 @@ from morphcomp.evaluation.replay import (
     trained_on,
 )
 from morphcomp.sim import constants as c
+from morphcomp.training.backends import TrainingBackend, get_backend
 from morphcomp.training.run_folder import load_run
-
-EVOGYM = "evogym"
-
-
-FAST = "fast"
-
-
-SIMULATORS = (EVOGYM, FAST)
-"""Where outcomes are measured: real EvoGym, or :mod:`morphcomp.sim` (the fast simulator)."""
-
 
 UNSTABLE_PENALTY = -3.0
 """EvoGym's reward for the step on which the simulation becomes unstable (it then ends the episode)."""
@@ -223,15 +213,16 @@ def episode_count(episodes: Any) -> int:
     return episodes
 
 
-def load_run_policy(run_dir: Path, which: str, simulator: str | None) -> tuple[dict[str, Any], Any, str]:
-    """run.json, the ``which`` policy and the simulator to play in (the run's own for None)."""
+def load_run_policy(
+    run_dir: Path, which: str, simulator: str | None
+) -> tuple[dict[str, Any], Any, TrainingBackend]:
+    """run.json, the ``which`` policy and the backend whose simulator plays (the run's own for None)."""
     if which not in POLICY_KINDS:
         raise MorphcompError(f"unknown policy {which!r}: use one of {', '.join(POLICY_KINDS)}")
-    if simulator is not None and simulator not in SIMULATORS:
-        raise MorphcompError(f"unknown simulator {simulator!r}: use one of {', '.join(SIMULATORS)}")
+    backend = None if simulator is None else get_backend(simulator, what="simulator")
     run = load_run(run_dir)
     model = load_policy(run_dir, run, which)
-    return run, model, simulator or trained_on(run_dir, run).name
+    return run, model, backend or trained_on(run_dir, run)
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,8 @@ docs/outcomes.md defines every outcome, its units and the simulator that measure
 
 EvoGym exposes neither spring forces nor a velocity setter, so an EvoGym evaluation has no work
 (and so no cost of transport), no push and no stiffness perturbation; those fields are NaN with a
-reason. Evaluating an EvoGym-trained run in the fast simulator (``simulator="fast"``) measures them
-there, as a transfer check.
+reason. Evaluating an EvoGym-trained run in a simulator with episode lanes (the fast backend's,
+``simulator`` being that backend's name) measures them there, as a transfer check.
 """
 
 from __future__ import annotations
@@ -32,8 +32,6 @@ import numpy as np
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
 from morphcomp.evaluation.measures import (
-    EVOGYM,
-    FAST,
     NO_WORK_IN_EVOGYM,
     PERTURBATION_CODES,
     EpisodeLane,
@@ -46,7 +44,7 @@ from morphcomp.evaluation.measures import (
     robot_mass,
     robustness_ratio,
 )
-from morphcomp.evaluation.players import FastPlayer, evogym_play, evogym_records
+from morphcomp.evaluation.players import evogym_play, evogym_records, lane_player
 from morphcomp.evaluation.replay import (
     evaluate_run,
     one_torch_thread,
@@ -54,6 +52,7 @@ from morphcomp.evaluation.replay import (
     trained_on,
 )
 from morphcomp.tasks import has_random_goals
+from morphcomp.training.backends import EVOGYM
 from morphcomp.training.run_folder import check_seed, load_run
 from morphcomp.training.spec import flops
 
@@ -196,13 +195,14 @@ def energy_outcomes(
         MorphcompError: bad arguments, an unreadable run folder, or a diverged simulation.
     """
     run_dir = Path(run_dir)
-    run, model, simulator = load_run_policy(run_dir, which, simulator)
+    run, model, backend = load_run_policy(run_dir, which, simulator)
+    simulator = backend.name
     first_seed, recorded = recorded_episodes(run, which)
     count = episode_count(recorded if episodes is None else episodes)
     seeds = [first_seed + k for k in range(count)]
+    player = lane_player(run_dir, run, backend)
     with one_torch_thread():
-        if simulator == FAST:
-            player = FastPlayer(run, own=trained_on(run_dir, run).name == FAST)
+        if player is not None:
             records = player.record(model, seeds, rescale=run["settings"]["rescale_actions"])
         else:
             records = evogym_records(run_dir, run, model, seeds)
@@ -222,7 +222,7 @@ def energy_outcomes(
         effort=float(np.mean([actuation_effort(r.actions) for r in records])),
         work=work,
         work_measured_by=simulator if measured else "",
-        work_reason="" if measured else _work_reason(simulator),
+        work_reason="" if measured else _work_reason(player is not None),
         mass=mass,
         distance=distance,
         cost_of_transport=cost_of_transport(work, mass, distance),
@@ -232,8 +232,8 @@ def energy_outcomes(
     )
 
 
-def _work_reason(simulator: str) -> str:
-    if simulator == EVOGYM:
+def _work_reason(played_in_lanes: bool) -> str:
+    if not played_in_lanes:
         return NO_WORK_IN_EVOGYM
     return "the JAX physics overflowed its contact slots on some step, so the work is not exact"
 
@@ -286,7 +286,7 @@ class Perturbations:
         ]
 
 
-_FAST_ONLY = {
+_LANES_ONLY = {
     "push": "EvoGym has no velocity setter (EvoSim can only translate objects); use --backend fast",
     "stiffness": "EvoGym's spring constants are compiled into its simulator; use --backend fast",
 }
@@ -427,20 +427,21 @@ def robustness_outcomes(
     perturbations = Perturbations() if perturbations is None else perturbations
     check_seed(seed)
     episodes = episode_count(episodes)
-    run, model, simulator = load_run_policy(run_dir, which, simulator)
+    run, model, backend = load_run_policy(run_dir, which, simulator)
+    simulator = backend.name
     first_seed, recorded = recorded_episodes(run, which)
     reset_seeds = [first_seed + k for k in range(episode_count(recorded))]
     rescale = run["settings"]["rescale_actions"]
-    player = FastPlayer(run, own=trained_on(run_dir, run).name == FAST) if simulator == FAST else None
+    player = lane_player(run_dir, run, backend)
     baseline_lanes = [EpisodeLane(reset_seed=s, baseline=True) for s in reset_seeds]
     plan: list[tuple[str, str, float, list[EpisodeLane]]] = []
     unavailable: dict[str, str] = {}
     for column, kind, level in perturbations.kinds():
-        if simulator == EVOGYM and kind in _FAST_ONLY:
-            unavailable[column] = _FAST_ONLY[kind]
+        if player is None and kind in _LANES_ONLY:
+            unavailable[column] = _LANES_ONLY[kind]
             lanes = []
         else:
-            # Only the fast simulator pushes, so only it needs the episode length.
+            # Only a simulator with lanes pushes, so only it needs the episode length.
             max_steps = player.max_steps if player is not None else 0
             lanes = _lanes(
                 kind, level, seed=seed, episodes=episodes, reset_seeds=reset_seeds, max_steps=max_steps

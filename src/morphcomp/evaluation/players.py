@@ -1,6 +1,7 @@
-"""Episodes of a run's policy on either simulator, recorded or perturbed: EvoGym through
-Gymnasium wrappers (:func:`evogym_records`, :func:`evogym_play`), the fast simulator with every
-episode a lane of one vmapped step (:class:`FastPlayer`)."""
+"""Episodes of a run's policy, recorded or perturbed: EvoGym's one after another through Gymnasium
+wrappers (:func:`evogym_records`, :func:`evogym_play`), and those of a backend whose simulator
+offers episode lanes (:attr:`~morphcomp.training.backends.TrainingBackend.episode_lanes`) every
+episode a lane of one vmapped step (:class:`LanePlayer`)."""
 
 from __future__ import annotations
 
@@ -14,11 +15,10 @@ import numpy as np
 
 from morphcomp.bodies.body import Body
 from morphcomp.errors import MorphcompError
-from morphcomp.evaluation.measures import EVOGYM, UNSTABLE_PENALTY, EpisodeLane, EpisodeRecord, actuator_work
-from morphcomp.evaluation.replay import (
-    run_env,
-)
+from morphcomp.evaluation.measures import UNSTABLE_PENALTY, EpisodeLane, EpisodeRecord, actuator_work
+from morphcomp.evaluation.replay import run_env, trained_on
 from morphcomp.sim import constants as c
+from morphcomp.training.backends import EVOGYM, TrainingBackend
 from morphcomp.training.episodes import NonFiniteObservation, run_episode
 
 
@@ -123,28 +123,24 @@ def evogym_play(
     return returns
 
 
-class FastPlayer:
-    """Episodes of a policy on the fast simulator, every episode a lane of one vmapped step.
+class LanePlayer:
+    """Episodes of a policy on a backend's episode lanes, every episode a lane of one vmapped step.
 
-    Each lane runs the policy on its own observation, exactly as the fast backend's evaluation
-    does; a single lane is bit-identical to :class:`~morphcomp.sim.gym.FastEnv` and so to the
-    run's fitness.
+    Each lane runs the policy on its own observation, exactly as the backend's evaluation does; a
+    single lane is bit-identical to the backend's environment and so to the run's fitness.
 
     Args:
         run: the run's run.json.
-        own: the run was trained on the fast backend (its ``sim_padding`` is then used, so that the
+        backend: the backend whose simulator plays (one with ``episode_lanes``).
+        own: the run was trained on that backend (its ``sim_padding`` is then used, so that the
             simulator runs the arithmetic of its training).
     """
 
-    def __init__(self, run: dict[str, Any], *, own: bool) -> None:
+    def __init__(self, run: dict[str, Any], backend: TrainingBackend, *, own: bool) -> None:
         from morphcomp.sim.padding import Padding
-        from morphcomp.sim.tasks import TASKS as FAST_TASKS
 
-        task = run["task"]
-        if task not in FAST_TASKS:
-            raise MorphcompError(
-                f"the fast simulator has no task {task!r} (it has {', '.join(FAST_TASKS)}): use simulator evogym"
-            )
+        if backend.episode_lanes is None:
+            raise MorphcompError(f"the {backend.name} simulator plays no episode lanes")
         padding = None
         if own and run.get("sim_padding") is not None:
             try:
@@ -153,7 +149,9 @@ class FastPlayer:
                 raise MorphcompError(
                     f"run.json's sim_padding {run['sim_padding']!r} is not a padding; train the run again"
                 ) from None
-        self.sim, self._reset, self._step = fast_functions(task, Body.from_json(run["body"]).text, padding)
+        self.sim, self._reset, self._step = backend.episode_lanes(
+            run["task"], Body.from_json(run["body"]).text, padding
+        )
         self.obs_dim, self.act_dim = int(self.sim.obs_dims[0]), int(self.sim.act_dims[0])
         if (self.obs_dim, self.act_dim) != (run["obs_dim"], run["act_dim"]):
             raise MorphcompError(
@@ -288,40 +286,8 @@ class FastPlayer:
         return records
 
 
-_COMPILED: dict[tuple, tuple[Any, Callable, Callable]] = {}
-"""Per task and simulator shapes: the task whose pure functions were jitted, and the jitted ones."""
-
-
-def fast_functions(task: str, body_text: str, padding: Any) -> tuple[Any, Callable, Callable]:
-    """A one-body fast-simulator task and its jitted, vmapped reset and step.
-
-    The jitted functions are shared by every body of the same task and shapes in this process (a
-    study worker's batch of runs, both outcome groups of a run, the calls of a test), so XLA
-    compiles each batch shape once rather than per call. That is exact because the task's pure
-    functions read a body only from the parameters passed to them; what they do read of the
-    task (its spec, terrain, padding and physics) is compared before they are shared.
-    """
-    import jax
-
-    from morphcomp.sim.env import BatchedTask
-
-    sim = BatchedTask.build(task, [Body.from_text(body_text).grid], padding=padding)
-    key = (task, sim.padding, sim.backend, sim.max_contacts)
-    compiled = _COMPILED.get(key)
-    if compiled is None or not _same_world(compiled[0], sim):
-        compiled = (sim, jax.jit(jax.vmap(sim.reset)), jax.jit(jax.vmap(sim.step)))
-        _COMPILED[key] = compiled
-    return sim, compiled[1], compiled[2]
-
-
-def _same_world(a: Any, b: Any) -> bool:
-    """Whether two one-body tasks' pure functions compute the same (their non-body fields agree)."""
-    import jax
-
-    leaves = [jax.tree.leaves(x) for x in (a.terrain, a.host_terrain, b.terrain, b.host_terrain)]
-    first, second = leaves[0] + leaves[1], leaves[2] + leaves[3]
-    return (
-        a.spec == b.spec
-        and len(first) == len(second)
-        and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(first, second, strict=True))
-    )
+def lane_player(run_dir: Path, run: dict[str, Any], backend: TrainingBackend) -> LanePlayer | None:
+    """A :class:`LanePlayer` of ``run`` on ``backend``'s simulator, or None where it has no lanes."""
+    if backend.episode_lanes is None:
+        return None
+    return LanePlayer(run, backend, own=trained_on(run_dir, run).name == backend.name)

@@ -115,6 +115,11 @@ class TrainingBackend:
             can replay the episodes a run was evaluated on; None where they cannot be replayed.
         load_policy: reads a run folder's ``best`` or ``final`` policy (``run_dir, run, which``),
             in the backend's policy format.
+        episode_lanes: ``episode_lanes(task, body_text, padding)``, the simulator's one-body task
+            with its reset and step vmapped over episode lanes, for outcomes that play many episodes
+            at once and perturb what only such a simulator exposes (its velocities, its spring
+            constants, its spring forces); None where episodes play one at a time through
+            :attr:`make_env`.
     """
 
     name: str
@@ -127,6 +132,7 @@ class TrainingBackend:
     make_env: Callable[..., gym.Env]
     load_policy: Callable[[Path, dict[str, Any], str], Any]
     goal_sequence: Callable[[str, int], list[int]] | None
+    episode_lanes: Callable[[str, str, Any], tuple[Any, Callable, Callable]] | None
 
     def batch_key(self, *, run_key: str, task: str, controller: str) -> tuple[str, ...]:
         """Which batch a run belongs to: runs with the same key train together."""
@@ -191,13 +197,13 @@ def _train_fast(request: BatchRequest) -> list[RunResult]:
 
 
 def _check_fast_spec(spec: Any, config: TrainConfig) -> None:
-    from morphcomp.sim.tasks import TASKS as FAST_TASKS
+    from morphcomp.sim.tasks import TASKS as BATCHED_TASKS
     from morphcomp.training.ppo_config import PPOConfig
 
-    missing = [task for task in spec.tasks if task not in FAST_TASKS]
+    missing = [task for task in spec.tasks if task not in BATCHED_TASKS]
     if missing:
         raise MorphcompError(
-            f'field "tasks": the fast backend has no {", ".join(missing)} (it has {", ".join(FAST_TASKS)}); '
+            f'field "tasks": the fast backend has no {", ".join(missing)} (it has {", ".join(BATCHED_TASKS)}); '
             'use backend = "evogym"'
         )
     try:
@@ -232,7 +238,6 @@ def _fast_env(
 
     import morphcomp.sim  # noqa: F401  (registers the morphcomp/<task> ids)
     from morphcomp.sim.padding import checked_padding
-    from morphcomp.sim.tasks import TASKS as FAST_TASKS
 
     if render_mode is not None:
         raise MorphcompError("the fast simulator cannot render: render in EvoGym (simulator evogym)")
@@ -240,16 +245,29 @@ def _fast_env(
         raise MorphcompError(
             "the fast simulator cannot replay another simulator's goals: it plays its own for each seed"
         )
-    if task not in FAST_TASKS:
-        raise MorphcompError(
-            f"the fast simulator has no task {task!r} (it has {', '.join(FAST_TASKS)}): use simulator evogym"
-        )
+    _check_fast_task(task)
     if not isinstance(body, Body):
         raise MorphcompError(f"the fast simulator needs a morphcomp Body, got {type(body).__name__}")
     padding = None if sim_padding is None else checked_padding(sim_padding)
     env = gym.make(f"morphcomp/{task}", body=body.grid, padding=padding)
     env.action_space.seed(seed)
     return env
+
+
+def _check_fast_task(task: str) -> None:
+    from morphcomp.sim.tasks import TASKS as BATCHED_TASKS
+
+    if task not in BATCHED_TASKS:
+        raise MorphcompError(
+            f"the fast simulator has no task {task!r} (it has {', '.join(BATCHED_TASKS)}): use simulator evogym"
+        )
+
+
+def _fast_episode_lanes(task: str, body_text: str, padding: Any) -> tuple[Any, Callable, Callable]:
+    from morphcomp.sim.lanes import episode_lanes
+
+    _check_fast_task(task)
+    return episode_lanes(task, body_text, padding)
 
 
 def load_portable_policy(run_dir: Path, run: dict[str, Any], which: str) -> PortablePolicy:
@@ -288,6 +306,7 @@ BACKENDS: dict[str, TrainingBackend] = {
             make_env=_evogym_env,
             load_policy=_load_sb3_run_policy,
             goal_sequence=None,  # EvoGym draws them inside the env, from Python's random
+            episode_lanes=None,
         ),
         TrainingBackend(
             name=fast_training.BACKEND,
@@ -300,6 +319,7 @@ BACKENDS: dict[str, TrainingBackend] = {
             make_env=_fast_env,
             load_policy=load_portable_policy,
             goal_sequence=_fast_goal_sequence,
+            episode_lanes=_fast_episode_lanes,
         ),
     )
 }

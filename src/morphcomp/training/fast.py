@@ -161,7 +161,7 @@ def train_fast(
     # JAX is imported here, not with the module: the EvoGym backend never needs it.
     from morphcomp.sim.env import BatchedTask
     from morphcomp.sim.padding import checked_padding
-    from morphcomp.sim.tasks import TASKS as FAST_TASKS
+    from morphcomp.sim.tasks import TASKS as BATCHED_TASKS
     from morphcomp.tasks import resolve_task
     from morphcomp.training.ppo_jax import PPOConfig, make_train
 
@@ -169,9 +169,9 @@ def train_fast(
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
     config = for_task(config, task)
-    if task not in FAST_TASKS:
+    if task not in BATCHED_TASKS:
         raise MorphcompError(
-            f"the fast backend has no task {task!r} (it has {', '.join(FAST_TASKS)}): use --backend evogym"
+            f"the fast backend has no task {task!r} (it has {', '.join(BATCHED_TASKS)}): use --backend evogym"
         )
     spec = ControllerSpec(hidden=tuple(hidden))
     if spec.activation != "tanh":
