@@ -21,8 +21,8 @@ from typing import Any
 import pandas as pd
 import torch
 
-from morphcomp.analysis.dataset import prepare_dataset
 from morphcomp.bodies.metrics import METRIC_NAMES, compute_metrics
+from morphcomp.dataset.validated import prepare_dataset
 from morphcomp.report.inputs import ReportInputs
 
 

@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from morphcomp import cli
-from morphcomp.analysis.dataset import LEVEL_COLUMNS, NORM_COLUMNS, load_csv_dataset, prepare_dataset
 from morphcomp.analysis.regression import PAPER_REGRESSION, analyze, fit_ols, paper_row
 from morphcomp.analysis.tables import format_fit, format_text, paper_verdicts
 from morphcomp.bodies.metrics import METRIC_NAMES
+from morphcomp.dataset.validated import LEVEL_COLUMNS, NORM_COLUMNS, load_csv_dataset, prepare_dataset
 from morphcomp.errors import MorphcompError
 from tests.analysis_helpers import PAPER_COEFFICIENTS, cluster_robust_by_hand, synthetic_study
 from tests.cli_helpers import assert_one_line_error, morphcomp
@@ -611,9 +611,9 @@ def test_raw_flops_coefficients_keep_their_digits_and_the_paper_row_is_flagged()
 def test_the_x2_choices_are_defined_once_and_match_the_analysis_type() -> None:
     from typing import get_args
 
-    from morphcomp.analysis.dataset import X2Column
     from morphcomp.commands import analyze as analyze_command
     from morphcomp.commands import report as report_command
+    from morphcomp.dataset.validated import X2Column
 
     assert report_command.X2_CHOICES is analyze_command.X2_CHOICES
     assert get_args(X2Column) == analyze_command.X2_CHOICES

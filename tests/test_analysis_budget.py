@@ -28,8 +28,8 @@ from morphcomp.analysis.comparisons import (
     paired_comparison,
     transfer_summary,
 )
-from morphcomp.analysis.dataset import Dataset, prepare_dataset
 from morphcomp.analysis.regression import fit_ols
+from morphcomp.dataset.validated import Dataset, prepare_dataset
 from morphcomp.errors import MorphcompError
 from morphcomp.plots.budget import budget_sensitivity_figure
 from tests.cli_helpers import assert_one_line_error, morphcomp

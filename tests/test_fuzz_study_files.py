@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from morphcomp.dataset.rows import dataset_records, outcome_records
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.dataset import dataset_records, outcome_records
 from morphcomp.studies.store import StudyStore
 from morphcomp.training.batch_checkpoint import CheckpointError
 from morphcomp.training.batch_progress import PROGRESS_FILE, BatchProgress, read_progress

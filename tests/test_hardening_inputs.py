@@ -22,8 +22,8 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from morphcomp.analysis.dataset import load_dataset
 from morphcomp.bodies.body import Body
+from morphcomp.dataset.validated import load_dataset
 from morphcomp.errors import MorphcompError
 from morphcomp.evaluation.render import check_render_options
 from morphcomp.studies.spec import TOP_LEVEL_KEYS, StudySpec

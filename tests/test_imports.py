@@ -46,6 +46,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("evaluation", ("morphcomp.evaluation",)),
     ("studies", ("morphcomp.studies",)),
     ("codesign", ("morphcomp.codesign",)),
+    ("dataset", ("morphcomp.dataset",)),
     ("analysis", ("morphcomp.analysis",)),
     (
         "report",

@@ -11,10 +11,10 @@ from matplotlib.collections import LineCollection, PathCollection
 from matplotlib.contour import ContourSet
 from PIL import Image
 
-from morphcomp.analysis.dataset import LEVEL_COLUMNS, prepare_dataset
 from morphcomp.analysis.regression import analyze, fit_ols
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import METRIC_NAMES
+from morphcomp.dataset.validated import LEVEL_COLUMNS, prepare_dataset
 from morphcomp.plots import MATERIAL_COLORS, save_figure
 from morphcomp.plots.analysis import body_figure, learning_curves_figure, sensitivity_figure, tradeoff_figure
 from tests.analysis_helpers import synthetic_study

@@ -22,11 +22,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 from PIL import Image
 
-from morphcomp.analysis.dataset import load_csv_dataset, prepare_dataset
 from morphcomp.analysis.regression import PAPER_REGRESSION, analyze
 from morphcomp.analysis.tables import format_coefficient
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import METRIC_NAMES
+from morphcomp.dataset.validated import load_csv_dataset, prepare_dataset
 from morphcomp.errors import MorphcompError
 from morphcomp.report.inputs import MARKER, ReportInputs
 from morphcomp.report.writer import write_report

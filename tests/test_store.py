@@ -11,8 +11,8 @@ import pytest
 
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import compute_metrics
+from morphcomp.dataset.rows import dataset_columns, dataset_records
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.dataset import dataset_columns, dataset_records
 from morphcomp.studies.store import MAX_INTERRUPTIONS, StudyStore
 from morphcomp.training.run_folder import pack_run_dir
 

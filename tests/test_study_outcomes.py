@@ -15,16 +15,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from morphcomp.analysis.dataset import prepare_dataset
 from morphcomp.analysis.regression import analyze, pareto_front
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.cli import main
+from morphcomp.dataset.rows import dataset_columns
+from morphcomp.dataset.validated import prepare_dataset
 from morphcomp.evaluation.measures import ENERGY_COLUMNS
 from morphcomp.evaluation.outcomes import energy_outcomes, robustness_columns
 from morphcomp.report.inputs import ReportInputs
 from morphcomp.report.writer import write_report
-from morphcomp.studies.dataset import dataset_columns
 from morphcomp.studies.spec import SpecError, StudySpec
 from morphcomp.studies.store import StudyStore
 from morphcomp.training.run_folder import pack_run_dir

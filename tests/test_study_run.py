@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from morphcomp.bodies.body import Body
-from morphcomp.studies.dataset import dataset_columns
+from morphcomp.dataset.rows import dataset_columns
 from morphcomp.studies.driver import run_study
 from morphcomp.studies.spec import ExecutorSpec, StudySpec
 from tests.cli_helpers import MORPHCOMP, morphcomp

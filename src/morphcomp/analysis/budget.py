@@ -26,15 +26,15 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from morphcomp.analysis.dataset import Dataset, X2Column
 from morphcomp.analysis.regression import OlsFit, fit_ols
+from morphcomp.dataset.validated import Dataset, X2Column
 from morphcomp.errors import MorphcompError
 
 Statistic = Literal["best", "last"]
 STATISTICS: tuple[Statistic, ...] = ("best", "last")
 CURVE_COLUMNS = ("run_key", "timestep", "mean_return")
 """The learning-curve columns :func:`budget_sensitivity` needs (``study export --curves`` writes them;
-:func:`morphcomp.studies.dataset.load_eval_curves` reads them from a study directory)."""
+:func:`morphcomp.dataset.rows.load_eval_curves` reads them from a study directory)."""
 QUANTITIES = ("beta1", "beta2", "r2")
 """What :func:`budget_sensitivity` reports at each checkpoint, in its rows' order."""
 GROUP_COLUMNS = ("body_key", "controller", "algo", "preset")

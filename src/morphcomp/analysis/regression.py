@@ -1,4 +1,4 @@
-"""The analysis of a study's dataset (:mod:`morphcomp.analysis.dataset`): the paper's per-task
+"""The analysis of a study's dataset (:mod:`morphcomp.dataset.validated`): the paper's per-task
 regression, and the sensitivity analysis. Its text tables are in :mod:`morphcomp.analysis.tables`.
 
 The paper (§5, Table 2) fits, per task, ``fitness = β0 + β1·x1 + β2·x2`` by ordinary least squares,
@@ -25,7 +25,8 @@ from typing import Any, get_args
 import numpy as np
 import pandas as pd
 
-from morphcomp.analysis.dataset import (
+from morphcomp.bodies.metrics import METRIC_NAMES
+from morphcomp.dataset.validated import (
     _CONSTANT_RTOL,
     ENERGY_OUTCOMES,
     NORM_COLUMNS,
@@ -35,7 +36,6 @@ from morphcomp.analysis.dataset import (
     X2Column,
     _numeric,
 )
-from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.errors import MorphcompError
 
 

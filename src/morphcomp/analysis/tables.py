@@ -13,10 +13,10 @@ import pandas as pd
 
 from morphcomp.analysis.budget import QUANTITIES, HalfBudgetCheck, NoiseCeiling
 from morphcomp.analysis.comparisons import PAIR_KEYS, DesignComparison, PairedComparison, TransferSummary
-from morphcomp.analysis.dataset import DERIVED_LEVELS, Dataset, X2Column
 from morphcomp.analysis.regression import Analysis, OlsFit, model_formula, none_if_nan, paper_row
+from morphcomp.dataset import rows as study_rows
+from morphcomp.dataset.validated import DERIVED_LEVELS, Dataset, X2Column
 from morphcomp.errors import MorphcompError
-from morphcomp.studies import dataset as study_dataset
 
 # --------------------------------------------------------------------------------------------------
 # The learning curves a budget analysis reads, and the tables
@@ -36,7 +36,7 @@ def load_curves(data: Path, curves_csv: Path | None) -> pd.DataFrame:
             "--curves CURVES.csv (run_key, timestep, mean_return; `morphcomp study export STUDY --out "
             "DATA.csv --curves CURVES.csv` writes both)"
         )
-    return study_dataset.load_eval_curves(Path(data))
+    return study_rows.load_eval_curves(Path(data))
 
 
 def _interval(lo: float, hi: float) -> str:

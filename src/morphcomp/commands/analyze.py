@@ -92,9 +92,9 @@ def _add_extra_analyses(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from morphcomp.analysis.dataset import load_dataset
     from morphcomp.analysis.regression import analyze
     from morphcomp.analysis.tables import format_text
+    from morphcomp.dataset.validated import load_dataset
     from morphcomp.fileio import check_writable_parent
 
     for flag, path in (("--figure", args.figure), ("--sweep-figure", args.sweep_figure)):
@@ -135,8 +135,8 @@ def _run_analyses(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from morphcomp.analysis import budget, comparisons, tables
-    from morphcomp.analysis.dataset import load_dataset
     from morphcomp.analysis.regression import regress
+    from morphcomp.dataset.validated import load_dataset
 
     dataset = load_dataset(args.data)
     text: list[str] = [

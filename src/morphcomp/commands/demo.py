@@ -57,11 +57,11 @@ def run(args: argparse.Namespace) -> int:
     import time
     from dataclasses import replace
 
+    from morphcomp.dataset.rows import study_frame
     from morphcomp.errors import MorphcompError
     from morphcomp.fileio import atomic_write_text
     from morphcomp.report.inputs import ReportInputs, default_out_dir
     from morphcomp.report.writer import write_report
-    from morphcomp.studies.dataset import load_dataset
     from morphcomp.studies.driver import run_study
     from morphcomp.studies.spec import StudySpec
     from morphcomp.training.backends import EVOGYM
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"demo: {counts['done']} runs done, {counts['failed']} failed in {time.monotonic() - started:.0f} s"
     )
-    frame = load_dataset(out)
+    frame = study_frame(out)
     if frame.empty:
         print("demo: no run finished; see `morphcomp study status` for the reasons")
         return 1

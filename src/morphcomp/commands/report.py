@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if args.replicates is not None:
         from dataclasses import replace
 
-        from morphcomp.analysis.dataset import load_dataset
+        from morphcomp.dataset.validated import load_dataset
 
         inputs = replace(inputs, replicates=load_dataset(args.replicates))
     files = write_report(

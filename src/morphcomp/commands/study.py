@@ -146,7 +146,7 @@ def _batch_line(batch: BatchProgress) -> str:
 
 
 def export_command(args: argparse.Namespace) -> int:
-    from morphcomp.studies.driver import export_curves, export_dataset
+    from morphcomp.dataset.rows import export_curves, export_dataset
 
     rows = export_dataset(args.study_dir, args.out)
     print(f"wrote {rows} rows to {args.out}")

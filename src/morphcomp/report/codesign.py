@@ -14,12 +14,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from morphcomp.dataset.rows import study_frame
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import staged_folder
 from morphcomp.report.gif import render_gif
 from morphcomp.report.page import Page, format_cell
 from morphcomp.report.writer import prepare_out_dir, write_pages
-from morphcomp.studies.dataset import load_dataset
 from morphcomp.studies.store import StudyStore
 
 FRONTIER_QUANTILES = (0.5, 0.75, 0.9)
@@ -50,7 +50,7 @@ def codesign_frames(study_dir: Path) -> dict[str, Any]:
             "FROM codesign_retrained t JOIN runs USING (run_key) LEFT JOIN results r USING (run_key) ORDER BY t.rank"
         ))  # fmt: skip
     if not retrained.empty:
-        dataset = load_dataset(study_dir)
+        dataset = study_frame(study_dir)
         if "evogym_fitness" in dataset:
             retrained = retrained.merge(dataset[["run_key", "evogym_fitness"]], on="run_key", how="left")
     elites["cell"] = elites["cell"].map(lambda text: tuple(json.loads(text)))

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from morphcomp.analysis.dataset import Dataset, load_dataset, load_study_dataset
+from morphcomp.dataset import rows as study_rows
+from morphcomp.dataset.validated import Dataset, load_dataset, load_study_dataset
 from morphcomp.errors import MorphcompError
-from morphcomp.studies import dataset as study_dataset
 
 MARKER = ".morphcomp-report"
 
@@ -62,8 +62,8 @@ class ReportInputs:
         return cls(
             dataset=load_study_dataset(study_dir),
             title=study_dir.resolve().name,
-            spec_text=study_dataset.load_spec_text(study_dir),
-            curves=study_dataset.load_eval_curves(study_dir),
+            spec_text=study_rows.load_spec_text(study_dir),
+            curves=study_rows.load_eval_curves(study_dir),
             study_dir=study_dir,
         )
 

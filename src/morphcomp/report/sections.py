@@ -16,7 +16,6 @@ import pandas as pd
 from tqdm import tqdm
 
 from morphcomp import __version__
-from morphcomp.analysis.dataset import Dataset
 from morphcomp.analysis.regression import (
     COST_OUTCOMES,
     Analysis,
@@ -34,6 +33,7 @@ from morphcomp.analysis.tables import (
     paper_comparability,
     paper_verdicts,
 )
+from morphcomp.dataset.validated import Dataset
 from morphcomp.errors import MorphcompError, first_line
 from morphcomp.fileio import (
     LinkRefused,

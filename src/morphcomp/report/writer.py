@@ -20,10 +20,10 @@ import os
 import shutil
 from pathlib import Path
 
-from morphcomp.analysis.dataset import X2Column
 from morphcomp.analysis.regression import (
     analyze,
 )
+from morphcomp.dataset.validated import X2Column
 from morphcomp.errors import MorphcompError
 from morphcomp.fileio import (
     LinkRefused,

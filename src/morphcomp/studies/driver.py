@@ -1,4 +1,4 @@
-"""Running a study: bodies, the store, the executor, and the study's status and dataset.
+"""Running a study: bodies, the store, the executor, and the study's status.
 
 :func:`run_study` runs (or resumes) the runs a :class:`~morphcomp.studies.spec.StudySpec` plans, in
 batches that its backend (:mod:`morphcomp.training.backends`) forms, and records each outcome in
@@ -7,14 +7,13 @@ the study's store (:mod:`morphcomp.studies.store`). A fast batch checkpoints int
 short resumes where it was; the folder goes once the batch's runs are committed. Then, where the
 spec enables outcomes, :func:`~morphcomp.studies.outcome_stage.run_outcome_stage` computes them per run.
 :func:`study_status` reads the progress of a study, running or not, down to the updates of a
-running batch; :func:`export_dataset` writes its dataset.
+running batch. Its dataset is :mod:`morphcomp.dataset`'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -32,8 +31,6 @@ from morphcomp import __version__
 from morphcomp.bodies.body import Body
 from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.errors import MorphcompError
-from morphcomp.fileio import atomic_write_bytes
-from morphcomp.studies.dataset import load_dataset, load_eval_curves
 from morphcomp.studies.executors import Executor, LocalExecutor, RayExecutor
 from morphcomp.studies.outcome_stage import run_outcome_stage
 from morphcomp.studies.schema import stored_json
@@ -503,36 +500,3 @@ def _recorded_executor(spec_text: str) -> ExecutorSpec:
         return parse_executor(tomllib.loads(spec_text).get("executor", {}))
     except (tomllib.TOMLDecodeError, SpecError):
         return ExecutorSpec()
-
-
-def export_dataset(study_dir: Path, out: Path) -> int:
-    """Writes the dataset (one row per done run) as CSV or Parquet, atomically; returns the rows."""
-    out = Path(out)
-    if out.suffix not in (".csv", ".parquet"):
-        raise MorphcompError(f"cannot export to {out.name}: use a .csv or .parquet file name")
-    frame = load_dataset(Path(study_dir))
-    buffer = io.BytesIO()
-    if out.suffix == ".csv":
-        frame.to_csv(buffer, index=False)
-    else:
-        frame.to_parquet(buffer, index=False)
-    _write_atomically(out, buffer.getvalue())
-    return len(frame)
-
-
-def export_curves(study_dir: Path, out: Path) -> int:
-    """Writes the done runs' learning curves (``run_key``, ``task``, ``controller``, ``body_key``,
-    ``seed``, ``timestep``, ``mean_return``) as CSV, atomically; returns the points written."""
-    out = Path(out)
-    if out.suffix != ".csv":
-        raise MorphcompError(f"cannot export learning curves to {out.name}: use a .csv file name")
-    frame = load_eval_curves(Path(study_dir))
-    _write_atomically(out, frame.to_csv(index=False).encode())
-    return len(frame)
-
-
-def _write_atomically(out: Path, data: bytes) -> None:
-    try:
-        atomic_write_bytes(out, data)
-    except OSError as err:
-        raise MorphcompError(f"cannot write {out}: {err.strerror}") from None

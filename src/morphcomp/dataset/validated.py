@@ -3,7 +3,7 @@
 :func:`load_dataset` is the one loader every analysis and the report use; it returns a
 :class:`Dataset` whose frame has the columns of docs/architecture.md, numeric where they should
 be, with the metric levels derived where a file lacks them. A study directory's rows come from
-:func:`morphcomp.studies.dataset.load_dataset` (the store's export).
+:func:`morphcomp.dataset.rows.study_frame` (what the store's export writes).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 
 from morphcomp.bodies.metrics import METRIC_NAMES
+from morphcomp.dataset import rows as study_rows
 from morphcomp.errors import MorphcompError
-from morphcomp.studies import dataset as study_dataset
 
 # The CLI's --x2 choices are morphcomp.commands.analyze.X2_CHOICES, which a test holds equal to these.
 X2Column = Literal["log2_flops", "flops"]
@@ -270,7 +270,7 @@ def load_parquet_dataset(path: Path) -> Dataset:
 
 def load_study_dataset(study_dir: Path) -> Dataset:
     """The dataset of a study directory (its done runs), validated."""
-    return prepare_dataset(study_dataset.load_dataset(Path(study_dir)), source=str(study_dir))
+    return prepare_dataset(study_rows.study_frame(Path(study_dir)), source=str(study_dir))
 
 
 def load_dataset(path: Path) -> Dataset:

@@ -1,11 +1,13 @@
 """A study's dataset as its store holds it: one record per done run (the run's spec, body, metrics,
 control complexity and fitness), its outcome columns, and the learning curves, read from
-``study.sqlite``. ``morphcomp study export`` writes these rows; :mod:`morphcomp.analysis.dataset`
-validates them into the :class:`~morphcomp.analysis.dataset.Dataset` every analysis reads.
+``study.sqlite`` (:func:`study_frame`, :func:`load_eval_curves`) and written by ``morphcomp study
+export`` (:func:`export_dataset`, :func:`export_curves`). :mod:`morphcomp.dataset.validated`
+checks these rows into the :class:`~morphcomp.dataset.validated.Dataset` every analysis reads.
 """
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -13,6 +15,7 @@ from typing import Any
 
 from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.errors import MorphcompError, first_line
+from morphcomp.fileio import atomic_write_bytes
 from morphcomp.studies.schema import stored_json
 from morphcomp.studies.store import StudyStore
 from morphcomp.training.presets import FITNESS_PROTOCOLS, LEGACY_FITNESS_PROTOCOL
@@ -122,8 +125,8 @@ def outcome_records(store: StudyStore) -> tuple[dict[str, dict[str, Any]], list[
     return by_run, ordered
 
 
-def load_dataset(study_dir: Path):
-    """The study's dataset as a pandas DataFrame (columns of docs/architecture.md), with the
+def study_frame(study_dir: Path):
+    """The study's rows as a pandas DataFrame (columns of docs/architecture.md), with the
     outcome columns of docs/outcomes.md where the study computed outcomes."""
     import pandas as pd
 
@@ -155,3 +158,36 @@ def load_eval_curves(study_dir: Path):
     return pd.DataFrame.from_records(
         rows, columns=["run_key", "task", "controller", "body_key", "seed", "timestep", "mean_return"]
     )
+
+
+def export_dataset(study_dir: Path, out: Path) -> int:
+    """Writes the dataset (one row per done run) as CSV or Parquet, atomically; returns the rows."""
+    out = Path(out)
+    if out.suffix not in (".csv", ".parquet"):
+        raise MorphcompError(f"cannot export to {out.name}: use a .csv or .parquet file name")
+    frame = study_frame(Path(study_dir))
+    buffer = io.BytesIO()
+    if out.suffix == ".csv":
+        frame.to_csv(buffer, index=False)
+    else:
+        frame.to_parquet(buffer, index=False)
+    _write_atomically(out, buffer.getvalue())
+    return len(frame)
+
+
+def export_curves(study_dir: Path, out: Path) -> int:
+    """Writes the done runs' learning curves (``run_key``, ``task``, ``controller``, ``body_key``,
+    ``seed``, ``timestep``, ``mean_return``) as CSV, atomically; returns the points written."""
+    out = Path(out)
+    if out.suffix != ".csv":
+        raise MorphcompError(f"cannot export learning curves to {out.name}: use a .csv file name")
+    frame = load_eval_curves(Path(study_dir))
+    _write_atomically(out, frame.to_csv(index=False).encode())
+    return len(frame)
+
+
+def _write_atomically(out: Path, data: bytes) -> None:
+    try:
+        atomic_write_bytes(out, data)
+    except OSError as err:
+        raise MorphcompError(f"cannot write {out}: {err.strerror}") from None
