@@ -28,7 +28,7 @@ from morphcomp.analysis.comparisons import (
     paired_comparison,
     transfer_summary,
 )
-from morphcomp.analysis.regression import fit_ols
+from morphcomp.analysis.ols import fit_ols
 from morphcomp.dataset.validated import Dataset, prepare_dataset
 from morphcomp.errors import MorphcompError
 from morphcomp.plots.budget import budget_sensitivity_figure

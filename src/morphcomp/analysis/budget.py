@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from morphcomp.analysis.regression import OlsFit, fit_ols
+from morphcomp.analysis.ols import OlsFit, fit_ols
 from morphcomp.dataset.validated import Dataset, X2Column
 from morphcomp.errors import MorphcompError
 

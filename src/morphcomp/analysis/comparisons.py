@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from morphcomp.analysis.regression import fit_ols
+from morphcomp.analysis.ols import fit_ols
 from morphcomp.dataset.validated import Dataset, X2Column
 from morphcomp.errors import MorphcompError
 

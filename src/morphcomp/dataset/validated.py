@@ -147,6 +147,23 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
         raise MorphcompError(f"{source}: {int(frame['task'].isna().sum())} rows have no task; fill them in")
     frame["task"] = frame["task"].astype(str)
 
+    _complete_flops(frame, source)
+
+    needed = ["fitness", "composite", "flops"]
+    incomplete = frame[needed].isna().any(axis=1)
+    if incomplete.any():
+        counts = ", ".join(f"{c} {int(frame[c].isna().sum())}" for c in needed if frame[c].isna().any())
+        notes.append(f"dropped {int(incomplete.sum())} of {len(frame)} rows with missing values ({counts})")
+        frame = frame[~incomplete].reset_index(drop=True)
+        if len(frame) == 0:
+            raise MorphcompError(f"{source}: no row has fitness, composite and FLOPs all filled in")
+
+    frame = _complete_levels(frame, source, notes)
+    return Dataset(frame=frame, source=source, notes=tuple(notes))
+
+
+def _complete_flops(frame: pd.DataFrame, source: str) -> None:
+    """Fills ``flops`` and ``log2_flops`` from each other in place, after checking that they agree."""
     if "flops" in frame and (frame["flops"] <= 0).any():
         raise MorphcompError(f"{source}: column 'flops' has values <= 0; FLOPs of a controller are positive")
     if "flops" in frame and "log2_flops" in frame:
@@ -181,15 +198,10 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
             f"(2**{frame['log2_flops'][first]:g} {why}); fix that value or give flops instead"
         )
 
-    needed = ["fitness", "composite", "flops"]
-    incomplete = frame[needed].isna().any(axis=1)
-    if incomplete.any():
-        counts = ", ".join(f"{c} {int(frame[c].isna().sum())}" for c in needed if frame[c].isna().any())
-        notes.append(f"dropped {int(incomplete.sum())} of {len(frame)} rows with missing values ({counts})")
-        frame = frame[~incomplete].reset_index(drop=True)
-        if len(frame) == 0:
-            raise MorphcompError(f"{source}: no row has fitness, composite and FLOPs all filled in")
 
+def _complete_levels(frame: pd.DataFrame, source: str, notes: list[str]) -> pd.DataFrame:
+    """The frame with whole-number metric levels: the archive's bins where every row has them, else
+    tertiles of the normalised metrics (each derivation noted in ``notes``)."""
     present_levels = [c for c in LEVEL_COLUMNS if c in frame]
     for level in present_levels:
         values = frame[level].dropna()
@@ -227,7 +239,7 @@ def prepare_dataset(frame: pd.DataFrame, *, source: str) -> Dataset:
     for level in LEVEL_COLUMNS:
         if level in frame:
             frame[level] = frame[level].astype(int)
-    return Dataset(frame=frame, source=source, notes=tuple(notes))
+    return frame
 
 
 def _first_line(err: BaseException) -> str:

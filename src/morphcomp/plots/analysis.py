@@ -19,7 +19,8 @@ from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from morphcomp.analysis.regression import OlsFit, pareto_front
+from morphcomp.analysis.ols import OlsFit
+from morphcomp.analysis.regression import pareto_front
 from morphcomp.bodies.metrics import METRIC_NAMES
 from morphcomp.dataset.validated import LEVEL_COLUMNS
 from morphcomp.plots import MATERIAL_COLORS

@@ -350,20 +350,10 @@ def set_aside(path: Path) -> Path:
     return aside
 
 
-def _decode(
-    arrays: dict[str, np.ndarray],
-    metadata: dict[str, Any],
-    n_updates: int,
-    template: Any,
-    policy_sizes: Sequence[tuple[int, int]],
-    hidden: tuple[int, ...],
-    rescale_actions: bool,
-) -> Checkpoint:
+def _decode_states(arrays: dict[str, np.ndarray], metadata: dict[str, Any], template: Any) -> Any:
+    """The batch's training state, each array checked against this batch's ``template``."""
     import jax
 
-    update = metadata["update"]
-    if not (_is_int(update) and 1 <= update < n_updates):
-        raise CheckpointError(f"update {update!r} is not between 1 and {n_updates - 1}")
     leaves, treedef = jax.tree_util.tree_flatten(template)
     if metadata["state_leaves"] != len(leaves):
         raise CheckpointError(f"{metadata['state_leaves']} state arrays, this batch has {len(leaves)}")
@@ -384,6 +374,22 @@ def _decode(
         restored.append(
             jax.random.wrap_key_data(saved, impl=jax.random.key_impl(leaf)) if key else jax.device_put(saved)
         )
+    return treedef.unflatten(restored)
+
+
+def _decode(
+    arrays: dict[str, np.ndarray],
+    metadata: dict[str, Any],
+    n_updates: int,
+    template: Any,
+    policy_sizes: Sequence[tuple[int, int]],
+    hidden: tuple[int, ...],
+    rescale_actions: bool,
+) -> Checkpoint:
+    update = metadata["update"]
+    if not (_is_int(update) and 1 <= update < n_updates):
+        raise CheckpointError(f"update {update!r} is not between 1 and {n_updates - 1}")
+    states = _decode_states(arrays, metadata, template)
     lanes_meta = metadata["lanes"]
     if len(lanes_meta) != len(policy_sizes):
         raise CheckpointError(f"{len(lanes_meta)} lanes, this batch has {len(policy_sizes)}")
@@ -450,7 +456,7 @@ def _decode(
     return Checkpoint(
         update=update,
         next_eval=metadata["next_eval"],
-        states=treedef.unflatten(restored),
+        states=states,
         lanes=lanes,
         clocks=clocks,
         started_at=str(metadata["started_at"]),

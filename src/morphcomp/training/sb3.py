@@ -189,6 +189,73 @@ def _build_model(config: TrainConfig, spec: ControllerSpec, env: Any, seed: int,
         raise MorphcompError(f"invalid {config.algo} hyperparameters {kwargs}: {err}") from None
 
 
+def _checked_inputs(
+    body: Any,
+    task: str,
+    out_dir: Path,
+    algo: str,
+    preset: str,
+    timesteps: int | None,
+    overrides: dict[str, object] | None,
+    seed: int,
+) -> tuple[str, TrainConfig]:
+    """The task's id and the run's config, after every check of :func:`train`'s input (one line each)."""
+    from morphcomp.tasks import resolve_task
+
+    if not isinstance(body, Body):
+        raise MorphcompError(f"train needs a morphcomp Body, got {type(body).__name__}: use Body.parse")
+    config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
+    task = resolve_task(task).task_id
+    check_out_dir(Path(out_dir))
+    check_seed(seed)
+    return task, for_task(config, task)
+
+
+def _seed_one_thread(seed: int) -> int:
+    """Seeds Python's ``random``, NumPy, torch and SB3 with ``seed`` and runs torch on one thread,
+    so that a run is the same on any machine; returns torch's threads before, to restore."""
+    import numpy as np
+    import torch
+    from stable_baselines3.common.utils import set_random_seed
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    random.seed(seed)
+    np.random.seed(seed)
+    set_random_seed(seed)
+    return threads
+
+
+def _check_actor_flops(model: Any, obs_dim: int, act_dim: int, spec: ControllerSpec) -> None:
+    """The built actor's counted FLOPs are the formula's, which run.json records."""
+    counted = module_flops(actor_network(model))
+    if counted != flops(obs_dim, act_dim, spec.hidden):
+        raise RuntimeError(
+            f"actor has {counted} FLOPs, the formula says {flops(obs_dim, act_dim, spec.hidden)}"
+        )
+
+
+def _learn(model: Any, callback: Any, config: TrainConfig) -> tuple[str, str | None, float]:
+    """Trains ``model`` for the budget, then evaluates it once more; returns the status, the error
+    of a run whose simulation diverged, and the seconds it took."""
+    status, error = "done", None
+    learn_start = time.perf_counter()
+    try:
+        model.learn(
+            total_timesteps=config.settings.timesteps,
+            callback=callback,
+            log_interval=config.settings.log_interval,
+        )
+        # Every run, however short, is evaluated at the end, so fitness and final_return exist.
+        callback.evaluate()
+    except NonFiniteObservation as err:
+        status = "failed"
+        error = f"{err} (at timestep {model.num_timesteps})"
+    finally:
+        callback.close()
+    return status, error, time.perf_counter() - learn_start
+
+
 def train(
     *,
     body: Body,
@@ -222,32 +289,18 @@ def train(
     Raises:
         MorphcompError: bad input, before anything is trained.
     """
-    from morphcomp.tasks import make_env, resolve_task
+    from morphcomp.tasks import make_env
 
     started, started_at = time.perf_counter(), utc_now()
-    if not isinstance(body, Body):
-        raise MorphcompError(f"train needs a morphcomp Body, got {type(body).__name__}: use Body.parse")
-    config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
-    task = resolve_task(task).task_id
-    config = for_task(config, task)
-    spec = ControllerSpec(hidden=tuple(hidden))
-    out_dir = Path(out_dir)
-    check_out_dir(out_dir)
-    check_seed(seed)
-    eval_seed = seed + EVAL_SEED_OFFSET
+    task, config = _checked_inputs(body, task, out_dir, algo, preset, timesteps, overrides, seed)
+    spec, out_dir, eval_seed = ControllerSpec(hidden=tuple(hidden)), Path(out_dir), seed + EVAL_SEED_OFFSET
 
-    import numpy as np
     import torch
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    random.seed(seed)
-    np.random.seed(seed)
-    set_random_seed(seed)
+    threads = _seed_one_thread(seed)
     rescale = config.settings.rescale_actions
     train_env = wrap_env(make_env(task, body, seed=seed), rescale_actions=rescale)
     eval_env = wrap_env(make_env(task, body, seed=eval_seed), rescale_actions=rescale)
@@ -257,12 +310,7 @@ def train(
             vec_env = DummyVecEnv([lambda: Monitor(train_env)])
             model = _build_model(config, spec, vec_env, seed, act_dim)
             model.set_logger(configure(str(work_dir), ["csv"]))
-            counted = module_flops(actor_network(model))
-            if counted != flops(obs_dim, act_dim, spec.hidden):
-                raise RuntimeError(
-                    f"actor has {counted} FLOPs, the formula says {flops(obs_dim, act_dim, spec.hidden)}"
-                )
-
+            _check_actor_flops(model, obs_dim, act_dim, spec)
             record = RunRecord()
             callback = _make_callback(
                 eval_env=eval_env,
@@ -272,22 +320,7 @@ def train(
                 record=record,
                 progress=progress,
             )
-            status, error = "done", None
-            learn_start = time.perf_counter()
-            try:
-                model.learn(
-                    total_timesteps=config.settings.timesteps,
-                    callback=callback,
-                    log_interval=config.settings.log_interval,
-                )
-                # Every run, however short, is evaluated at the end, so fitness and final_return exist.
-                callback.evaluate()
-            except NonFiniteObservation as err:
-                status = "failed"
-                error = f"{err} (at timestep {model.num_timesteps})"
-            finally:
-                callback.close()
-            learn_time = time.perf_counter() - learn_start
+            status, error, learn_time = _learn(model, callback, config)
             _save_policy(model, work_dir, "final", rescale_actions=rescale)
             heldout = None
             if status == "done" and config.settings.fitness_protocol == HELD_OUT:
