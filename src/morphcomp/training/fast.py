@@ -161,31 +161,11 @@ def train_fast(
     # JAX is imported here, not with the module: the EvoGym backend never needs it.
     from morphcomp.sim.env import BatchedTask
     from morphcomp.sim.padding import checked_padding
-    from morphcomp.sim.tasks import TASKS as BATCHED_TASKS
-    from morphcomp.tasks import resolve_task
-    from morphcomp.training.ppo_jax import PPOConfig, make_train
+    from morphcomp.training.ppo_jax import make_train
 
     started, started_at = time.perf_counter(), utc_now()
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
-    task = resolve_task(task).task_id
-    config = for_task(config, task)
-    if task not in BATCHED_TASKS:
-        raise MorphcompError(
-            f"the fast backend has no task {task!r} (it has {', '.join(BATCHED_TASKS)}): use --backend evogym"
-        )
-    spec = ControllerSpec(hidden=tuple(hidden))
-    if spec.activation != "tanh":
-        raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
-    ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
-    _check_runs(runs)
-    limits.BATCH_ENVS.check(len(runs) * n_envs, "lanes × n_envs")
-    limits.BATCH_ROLLOUT.check(len(runs) * ppo.rollout_size, "lanes × n_envs × n_steps")
-    if eval_workers is not None and (
-        isinstance(eval_workers, bool) or not isinstance(eval_workers, int) or eval_workers < 1
-    ):
-        raise MorphcompError(
-            f"eval_workers must be a positive integer, or None for one per core, got {eval_workers!r}"
-        )
+    task, config, spec, ppo = _checked_batch(config, task, hidden, n_envs, runs, eval_workers)
 
     bodies = {run.body.key: run.body for run in runs}  # each body once, in order of first use
     slot = {key: i for i, key in enumerate(bodies)}
@@ -223,6 +203,41 @@ def train_fast(
         identity=_batch_identity(task=task, config=config, ppo=ppo, runs=runs, sim=sim),
         eval_workers=len(os.sched_getaffinity(0)) if eval_workers is None else eval_workers,
     )
+
+
+def _checked_batch(
+    config: TrainConfig,
+    task: str,
+    hidden: tuple[int, ...],
+    n_envs: int,
+    runs: list[BatchRun],
+    eval_workers: int | None,
+) -> tuple[str, TrainConfig, ControllerSpec, Any]:
+    """Task id, config, controller and PPO settings, once :func:`train_fast`'s input is checked."""
+    from morphcomp.sim.tasks import TASKS as BATCHED_TASKS
+    from morphcomp.tasks import resolve_task
+    from morphcomp.training.ppo_jax import PPOConfig
+
+    task = resolve_task(task).task_id
+    config = for_task(config, task)
+    if task not in BATCHED_TASKS:
+        raise MorphcompError(
+            f"the fast backend has no task {task!r} (it has {', '.join(BATCHED_TASKS)}): use --backend evogym"
+        )
+    spec = ControllerSpec(hidden=tuple(hidden))
+    if spec.activation != "tanh":
+        raise MorphcompError(f"the fast backend's networks use tanh, not {spec.activation}")
+    ppo = PPOConfig.from_train_config(config, hidden=spec.hidden, n_envs=n_envs)
+    _check_runs(runs)
+    limits.BATCH_ENVS.check(len(runs) * n_envs, "lanes × n_envs")
+    limits.BATCH_ROLLOUT.check(len(runs) * ppo.rollout_size, "lanes × n_envs × n_steps")
+    if eval_workers is not None and (
+        isinstance(eval_workers, bool) or not isinstance(eval_workers, int) or eval_workers < 1
+    ):
+        raise MorphcompError(
+            f"eval_workers must be a positive integer, or None for one per core, got {eval_workers!r}"
+        )
+    return task, config, spec, ppo
 
 
 def _batch_identity(
