@@ -220,3 +220,19 @@ def test_only_the_registry_names_a_backend() -> None:
         if isinstance(node, ast.Constant) and node.value in set(BACKENDS) - {EVOGYM}
     }
     assert named == set(), f"use training.backends (get_backend, a TrainingBackend field): {sorted(named)}"
+
+
+def test_the_architecture_figure_names_every_module() -> None:
+    """docs/architecture.md's figure of the layers is the package's module map: a module it does
+    not name is one a reader of the docs cannot place."""
+    import re
+
+    doc = (PACKAGE.parents[1] / "docs" / "architecture.md").read_text()
+    figure = doc.split("## The layers", 1)[1].split("```", 2)[1]
+    named = set(re.findall(r"[A-Za-z_][A-Za-z_0-9]*", figure))
+    unnamed = sorted(
+        str(path.relative_to(PACKAGE))
+        for path in PACKAGE.rglob("*.py")
+        if path.name != "__init__.py" and path.stem not in named
+    )
+    assert unnamed == [], f"add these modules to docs/architecture.md's figure: {unnamed}"
