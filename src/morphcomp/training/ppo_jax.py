@@ -30,6 +30,7 @@ do not depend on the padding: each action dimension's noise comes from its own f
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -224,23 +225,128 @@ def make_optimiser(config: PPOConfig) -> optax.GradientTransformation:
 # ---- one lane ---------------------------------------------------------------------------------
 
 
+def _env_step(
+    config: PPOConfig, sim: BatchedTask, lane: Lane, env: EnvState, action: jax.Array, key: jax.Array
+) -> tuple:
+    """Steps every env of the lane; finished ones reset at once (SB3's VecEnv) and report the
+    value-bootstrapping observation of a truncation."""
+    stepped, obs, reward, done, info = jax.vmap(sim.step)(env, to_env_action(config, action))
+    fresh, fresh_obs = jax.vmap(sim.reset)(jax.random.split(key, config.n_envs), lane.env_params)
+    env = jax.tree.map(
+        lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, stepped
+    )
+    next_obs = jnp.where(done[:, None], fresh_obs, obs)
+    return env, next_obs, obs, reward, done, info
+
+
+def _sample_orders(config: PPOConfig, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The lane's next key, and the sample orders of an update's epochs (see ``learn``)."""
+    key, learn_key = jax.random.split(key)
+    orders = jax.vmap(lambda k: jax.random.permutation(k, config.rollout_size))(
+        jax.random.split(learn_key, config.n_epochs)
+    )
+    return key, orders
+
+
+def _gae(
+    config: PPOConfig, values: jax.Array, rewards: jax.Array, dones: jax.Array, last_value: jax.Array
+) -> tuple:
+    """Generalised advantage estimates and the returns they give, as SB3's rollout buffer computes them."""
+
+    def backward(carry: tuple, step: tuple) -> tuple:
+        advantage, next_value = carry
+        value, reward, done = step
+        not_done = 1.0 - done
+        delta = reward + config.gamma * next_value * not_done - value
+        advantage = delta + config.gamma * config.gae_lambda * not_done * advantage
+        return (advantage, value), advantage
+
+    _, advantages = jax.lax.scan(
+        backward, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True
+    )
+    return advantages, advantages + values
+
+
+def _ppo_loss(
+    config: PPOConfig, params: Params, act_mask: jax.Array, batch: tuple
+) -> tuple[jax.Array, jax.Array]:
+    """SB3's PPO loss of one minibatch, and its diagnostics (the training log's losses, KL, clipping)."""
+    dtype = jnp.dtype(config.dtype)
+    obs, action, old_log_prob, advantage, returns = batch
+    if config.batch_size > 1:  # SB3 skips the normalisation of a single sample
+        advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
+    mean = mlp(params.actor, obs)
+    value = mlp(params.critic, obs)[:, 0]
+    log_ratio = _log_prob(mean, params.log_std, action, act_mask) - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    clipped = jnp.clip(ratio, 1 - config.clip_range, 1 + config.clip_range)
+    policy_loss = -jnp.mean(jnp.minimum(advantage * ratio, advantage * clipped))
+    value_loss = jnp.mean((returns - value) ** 2)
+    entropy_loss = -_entropy(params.log_std, act_mask)
+    loss = policy_loss + config.ent_coef * entropy_loss + config.vf_coef * value_loss
+    # SB3's diagnostics, for the training log only: no gradient flows through them.
+    approx_kl = jax.lax.stop_gradient(jnp.mean((ratio - 1) - log_ratio))
+    clip_fraction = jax.lax.stop_gradient(jnp.mean(jnp.abs(ratio - 1) > config.clip_range))
+    return loss, jnp.stack([policy_loss, value_loss, entropy_loss, approx_kl, clip_fraction.astype(dtype)])
+
+
+def _lane_evaluate(config: PPOConfig, sim: BatchedTask) -> Callable:
+    """A lane's ``evaluate(lane, params, keys)`` (see :class:`LaneFunctions`)."""
+    dtype = jnp.dtype(config.dtype)
+
+    def evaluate(lane: Lane, params: Params, keys: jax.Array) -> jax.Array:
+        """Returns of deterministic full episodes (every reward, the last one included), in the
+        networks' dtype, all lanes vectorised: a quick look at learning. A run's fitness is made by
+        :mod:`morphcomp.training.fast` instead (the saved policy's float64 forward pass,
+        one lane at a time), which ``morphcomp evaluate`` reproduces bit for bit."""
+        env_params = jax.tree.map(lambda x: x[0], lane.env_params)
+
+        def episode(key: jax.Array) -> jax.Array:
+            env, obs = sim.reset(key, env_params)
+
+            def step(carry: tuple, _: None) -> tuple:
+                env, obs, total, done = carry
+                action = to_env_action(config, mlp(params.actor, obs.astype(dtype)))
+                env, obs, reward, finished, _ = sim.step(env, action)
+                return (env, obs, total + jnp.where(done, 0.0, reward), done | finished), None
+
+            start = (env, obs, jnp.zeros((), jnp.float64), jnp.zeros((), bool))
+            (_, _, total, _), _ = jax.lax.scan(step, start, None, sim.spec.max_steps)
+            return total
+
+        return jax.vmap(episode)(keys)
+
+    return evaluate
+
+
+def _lane_init(config: PPOConfig, sim: BatchedTask, optimiser: Any) -> Callable:
+    """A lane's ``init(lane, params, key)``: its first state (see :class:`LaneFunctions`)."""
+    n_envs = config.n_envs
+
+    def init(lane: Lane, params: Params, key: jax.Array) -> LaneState:
+        env_key, key = jax.random.split(key)
+        env, obs = jax.vmap(sim.reset)(jax.random.split(env_key, n_envs), lane.env_params)
+        zeros = jnp.zeros(n_envs, jnp.float64)
+        return LaneState(
+            params=params,
+            opt_state=optimiser.init(params),
+            env=env,
+            obs=obs,
+            episode_return=zeros,
+            episode_length=jnp.zeros(n_envs, jnp.int32),
+            key=key,
+            timesteps=jnp.zeros((), jnp.int64),
+        )
+
+    return init
+
+
 def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
     """The pure per-lane functions (see :class:`LaneFunctions`)."""
     optimiser = make_optimiser(config)
     n_envs, n_steps = config.n_envs, config.n_steps
     n_minibatches = config.rollout_size // config.batch_size
     dtype = jnp.dtype(config.dtype)
-
-    def env_step(lane: Lane, env: EnvState, action: jax.Array, key: jax.Array) -> tuple:
-        """Steps every env of the lane; finished ones reset at once (SB3's VecEnv) and report the
-        value-bootstrapping observation of a truncation."""
-        stepped, obs, reward, done, info = jax.vmap(sim.step)(env, to_env_action(config, action))
-        fresh, fresh_obs = jax.vmap(sim.reset)(jax.random.split(key, n_envs), lane.env_params)
-        env = jax.tree.map(
-            lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, stepped
-        )
-        next_obs = jnp.where(done[:, None], fresh_obs, obs)
-        return env, next_obs, obs, reward, done, info
 
     def rollout_step(lane: Lane, carry: LaneState, _: None) -> tuple[LaneState, tuple]:
         params = carry.params
@@ -254,7 +360,9 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         ).T
         action = mean + jnp.exp(params.log_std) * noise
         log_prob = _log_prob(mean, params.log_std, action, lane.act_mask)
-        env, next_obs, final_obs, reward, done, info = env_step(lane, carry.env, action, reset_key)
+        env, next_obs, final_obs, reward, done, info = _env_step(
+            config, sim, lane, carry.env, action, reset_key
+        )
         truncated = info["truncated"]
         final_value = mlp(params.critic, final_obs.astype(dtype))[:, 0]
         train_reward = reward.astype(dtype) + jnp.where(truncated, config.gamma * final_value, 0.0)
@@ -273,41 +381,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         sample = (obs, action, log_prob, value, train_reward, done.astype(dtype))
         return new, (sample, stats)
 
-    def gae(values: jax.Array, rewards: jax.Array, dones: jax.Array, last_value: jax.Array) -> tuple:
-        def backward(carry: tuple, step: tuple) -> tuple:
-            advantage, next_value = carry
-            value, reward, done = step
-            not_done = 1.0 - done
-            delta = reward + config.gamma * next_value * not_done - value
-            advantage = delta + config.gamma * config.gae_lambda * not_done * advantage
-            return (advantage, value), advantage
-
-        _, advantages = jax.lax.scan(
-            backward, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True
-        )
-        return advantages, advantages + values
-
-    def loss_fn(params: Params, act_mask: jax.Array, batch: tuple) -> tuple[jax.Array, jax.Array]:
-        obs, action, old_log_prob, advantage, returns = batch
-        if config.batch_size > 1:  # SB3 skips the normalisation of a single sample
-            advantage = (advantage - advantage.mean()) / (jnp.std(advantage, ddof=1) + 1e-8)
-        mean = mlp(params.actor, obs)
-        value = mlp(params.critic, obs)[:, 0]
-        log_ratio = _log_prob(mean, params.log_std, action, act_mask) - old_log_prob
-        ratio = jnp.exp(log_ratio)
-        clipped = jnp.clip(ratio, 1 - config.clip_range, 1 + config.clip_range)
-        policy_loss = -jnp.mean(jnp.minimum(advantage * ratio, advantage * clipped))
-        value_loss = jnp.mean((returns - value) ** 2)
-        entropy_loss = -_entropy(params.log_std, act_mask)
-        loss = policy_loss + config.ent_coef * entropy_loss + config.vf_coef * value_loss
-        # SB3's diagnostics, for the training log only: no gradient flows through them.
-        approx_kl = jax.lax.stop_gradient(jnp.mean((ratio - 1) - log_ratio))
-        clip_fraction = jax.lax.stop_gradient(jnp.mean(jnp.abs(ratio - 1) > config.clip_range))
-        return loss, jnp.stack(
-            [policy_loss, value_loss, entropy_loss, approx_kl, clip_fraction.astype(dtype)]
-        )
-
-    grad_fn = jax.grad(loss_fn, has_aux=True)
+    grad_fn = jax.grad(functools.partial(_ppo_loss, config), has_aux=True)
 
     def rollout(lane: Lane, state: LaneState) -> tuple[LaneState, Rollout, RolloutStats]:
         state, (samples, stats) = jax.lax.scan(lambda s, x: rollout_step(lane, s, x), state, None, n_steps)
@@ -321,7 +395,7 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         flattened env-major as SB3's buffer does (``swap_and_flatten``); consecutive
         ``batch_size`` entries form a minibatch.
         """
-        advantages, returns = gae(data.value, data.reward, data.done, data.last_value)
+        advantages, returns = _gae(config, data.value, data.reward, data.done, data.last_value)
         flat = jax.tree.map(
             lambda x: x.swapaxes(0, 1).reshape(config.rollout_size, *x.shape[2:]),
             (data.obs, data.action, data.log_prob, advantages, returns),
@@ -354,52 +428,12 @@ def make_lane_functions(config: PPOConfig, sim: BatchedTask) -> LaneFunctions:
         )
         return params, opt_state, log
 
-    def sample_orders(key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        key, learn_key = jax.random.split(key)
-        orders = jax.vmap(lambda k: jax.random.permutation(k, config.rollout_size))(
-            jax.random.split(learn_key, config.n_epochs)
-        )
-        return key, orders
-
-    def evaluate(lane: Lane, params: Params, keys: jax.Array) -> jax.Array:
-        """Returns of deterministic full episodes (every reward, the last one included), in the
-        networks' dtype, all lanes vectorised: a quick look at learning. A run's fitness is made by
-        :mod:`morphcomp.training.fast` instead (the saved policy's float64 forward pass,
-        one lane at a time), which ``morphcomp evaluate`` reproduces bit for bit."""
-        env_params = jax.tree.map(lambda x: x[0], lane.env_params)
-
-        def episode(key: jax.Array) -> jax.Array:
-            env, obs = sim.reset(key, env_params)
-
-            def step(carry: tuple, _: None) -> tuple:
-                env, obs, total, done = carry
-                action = to_env_action(config, mlp(params.actor, obs.astype(dtype)))
-                env, obs, reward, finished, _ = sim.step(env, action)
-                return (env, obs, total + jnp.where(done, 0.0, reward), done | finished), None
-
-            start = (env, obs, jnp.zeros((), jnp.float64), jnp.zeros((), bool))
-            (_, _, total, _), _ = jax.lax.scan(step, start, None, sim.spec.max_steps)
-            return total
-
-        return jax.vmap(episode)(keys)
-
-    def init(lane: Lane, params: Params, key: jax.Array) -> LaneState:
-        env_key, key = jax.random.split(key)
-        env, obs = jax.vmap(sim.reset)(jax.random.split(env_key, n_envs), lane.env_params)
-        zeros = jnp.zeros(n_envs, jnp.float64)
-        return LaneState(
-            params=params,
-            opt_state=optimiser.init(params),
-            env=env,
-            obs=obs,
-            episode_return=zeros,
-            episode_length=jnp.zeros(n_envs, jnp.int32),
-            key=key,
-            timesteps=jnp.zeros((), jnp.int64),
-        )
-
     return LaneFunctions(
-        init=init, rollout=rollout, learn=learn, sample_orders=sample_orders, evaluate=evaluate
+        init=_lane_init(config, sim, optimiser),
+        rollout=rollout,
+        learn=learn,
+        sample_orders=functools.partial(_sample_orders, config),
+        evaluate=_lane_evaluate(config, sim),
     )
 
 
