@@ -58,7 +58,7 @@ OUTPUTS = {
     "policy_final.npz",
     "progress.csv",
 }
-# Measured at most 2.5e-9 on these short runs (AMD EPYC, AVX2): float64 NumPy against float32 torch.
+# Measured at most 2.5e-9 on these short runs (AMD EPYC with AVX-512): float64 NumPy against float32 torch.
 PORTABLE_RETURN_GAP = 1e-6
 
 
