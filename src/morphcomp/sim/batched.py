@@ -278,6 +278,113 @@ def _first_k(mask: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     return jnp.minimum(idx, mask.shape[0] - 1), jnp.arange(k) < csum[-1], csum[-1]
 
 
+def _terrain_window(
+    terrain: TerrainParams, lo: jax.Array, hi: jax.Array, surf: jax.Array
+) -> tuple[jax.Array, ...]:
+    """The terrain voxels and points of the world columns the robot's surface voxels can reach
+    (indices, validity masks), and whether the window was too narrow for them."""
+    # Terrain window: the world columns whose voxels can overlap the robot's surface voxels (one
+    # more either side, for rounding), as local columns of the terrain's table.
+    x_min = jnp.min(jnp.where(surf, lo[:, 0], jnp.inf))
+    x_max = jnp.max(jnp.where(surf, hi[:, 0], -jnp.inf))
+    n_cols = terrain.columns.shape[0]
+    need_lo = jnp.floor(x_min / c.CELL_SIZE).astype(jnp.int32) - 1 - terrain.first_column
+    need_hi = jnp.floor(x_max / c.CELL_SIZE).astype(jnp.int32) + 1 - terrain.first_column
+    start = jnp.clip(need_lo, 0, n_cols - terrain.window)
+    window_overflow = jnp.minimum(need_hi, n_cols - 1) >= start + terrain.window
+    tv = jax.lax.dynamic_slice_in_dim(terrain.columns, start, terrain.window, axis=0).reshape(-1)
+    tv_valid = tv >= 0
+    tv = jnp.where(tv_valid, tv, 0)
+    # Terrain points that can lie in a robot voxel: those of the same columns.
+    tp = jax.lax.dynamic_slice_in_dim(terrain.point_columns, start, terrain.window, axis=0).reshape(-1)
+    tp_valid = tp >= 0
+    tp = jnp.where(tp_valid, tp, 0)
+    return tv, tv_valid, tp, tp_valid, window_overflow
+
+
+def _intersecting(
+    pos_all: jax.Array, edge_a: jax.Array, edge_b: jax.Array, e1: jax.Array, e2: jax.Array
+) -> jax.Array:
+    """Whether springs ``e1`` and ``e2`` cross (EvoGym's segment test; parallel ones do not)."""
+    a1, a2 = pos_all[edge_a[e1]], pos_all[edge_a[e2]]
+    d1 = pos_all[edge_b[e1]] - a1
+    d2 = pos_all[edge_b[e2]] - a2
+    det = -d1[..., 0] * d2[..., 1] + d2[..., 0] * d1[..., 1]
+    x_diff = a2[..., 0] - a1[..., 0]
+    y_diff = a2[..., 1] - a1[..., 1]
+    safe = jnp.where(jnp.abs(det) < c.PARALLEL_TOL, 1.0, det)
+    t = (-d2[..., 1] * x_diff + d2[..., 0] * y_diff) / safe
+    s = (-d1[..., 1] * x_diff + d1[..., 0] * y_diff) / safe
+    return (jnp.abs(det) >= c.PARALLEL_TOL) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
+
+
+def _contact_forces(
+    pos_all: jax.Array,
+    vel_all: jax.Array,
+    edge_a: jax.Array,
+    edge_b: jax.Array,
+    pt: jax.Array,
+    ref: jax.Array,
+    viable: jax.Array,
+    w: jax.Array,
+    n_p: int,
+) -> jax.Array:
+    """The robot points' forces from the kept (point, main voxel) contacts: each against the
+    nearest viable surface spring of its reference voxel, penalty, damping and friction as
+    EvoGym adds them, weighted by ``w`` (0 for a dropped contact)."""
+    ea_all, eb_all = edge_a[ref], edge_b[ref]
+    base = pos_all[eb_all] - pos_all[ea_all]
+    length = _norm(base)
+    slant = pos_all[pt][:, None, :] - pos_all[ea_all]
+    cross = jnp.abs(base[..., 0] * slant[..., 1] - slant[..., 0] * base[..., 1])
+    dist = jnp.where(
+        length < c.DEGENERATE_EDGE, c.DEGENERATE_DIST, cross / jnp.where(length > 0, length, 1.0)
+    )
+    score = jnp.where(viable, dist, jnp.inf)
+    best = jnp.argmin(score, axis=1)
+    has = viable.any(axis=1) & (w != 0)
+    w = jnp.where(has, w, 0.0)
+    edge = jnp.take_along_axis(ref, best[:, None], axis=1)[:, 0]
+    d = jnp.take_along_axis(dist, best[:, None], axis=1)[:, 0]
+    ea, eb = edge_a[edge], edge_b[edge]
+    slope = pos_all[eb] - pos_all[ea]
+    normal = jnp.stack([-slope[:, 1], slope[:, 0]], -1)
+    normal = normal / jnp.where(has, _norm(normal), 1.0)[:, None]
+    normal_force = normal * c.COLLISION_K_OBJECT * (c.COLLISION_BASE_DIST + jnp.where(has, d, 0.0))[:, None]
+    unit = normal / jnp.where(has, _norm(normal), 1.0)[:, None]
+
+    def along(v: jax.Array) -> jax.Array:
+        return (unit[:, 0] * v[:, 0] + unit[:, 1] * v[:, 1])[:, None]
+
+    damp_p = unit * (-1) * along(vel_all[pt]) * c.COLLISION_VEL_DAMPING
+    damp_a = unit * along(vel_all[ea]) * c.COLLISION_VEL_DAMPING
+    damp_b = unit * along(vel_all[eb]) * c.COLLISION_VEL_DAMPING
+    tangent = jnp.stack([-unit[:, 1], unit[:, 0]], -1)
+    projected = tangent[:, 0] * vel_all[pt, 0] + tangent[:, 1] * vel_all[pt, 1]
+    flip = projected < 0
+    projected = jnp.where(flip, -projected, projected)
+    tangent = jnp.where(flip[:, None], -tangent, tangent)
+    magnitude = _norm(normal_force)
+    scale = jnp.where(has, c.DYNAMIC_FRICTION * magnitude, 1.0)
+    friction = c.FRICTION * tangent * (-1) * c.DYNAMIC_FRICTION * magnitude[:, None]
+    friction = friction * jnp.tanh(projected / scale)[:, None]
+    w2 = w[:, None]
+    n_all = pos_all.shape[0]
+    idx_all = jnp.concatenate([pt, ea, eb, pt, ea, eb])
+    val_all = jnp.concatenate(
+        [
+            w2 * (normal_force + damp_p),
+            -w2 * (normal_force / 2 + damp_a / 2),
+            -w2 * (normal_force / 2 + damp_b / 2),
+            w2 * friction,
+            -w2 * (friction / 2),
+            -w2 * (friction / 2),
+        ]
+    )
+    forces = jax.ops.segment_sum(val_all, idx_all, num_segments=n_all)[:n_p]
+    return forces
+
+
 def collision_forces(
     params: BodyParams, terrain: TerrainParams, state: State, max_contacts: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -303,24 +410,9 @@ def collision_forces(
     surf = params.vox_surface
     n_v = surf.shape[0]
 
-    # Terrain window: the world columns whose voxels can overlap the robot's surface voxels (one
-    # more either side, for rounding), as local columns of the terrain's table.
-    x_min = jnp.min(jnp.where(surf, lo[:, 0], jnp.inf))
-    x_max = jnp.max(jnp.where(surf, hi[:, 0], -jnp.inf))
-    n_cols = terrain.columns.shape[0]
-    need_lo = jnp.floor(x_min / c.CELL_SIZE).astype(jnp.int32) - 1 - terrain.first_column
-    need_hi = jnp.floor(x_max / c.CELL_SIZE).astype(jnp.int32) + 1 - terrain.first_column
-    start = jnp.clip(need_lo, 0, n_cols - terrain.window)
-    window_overflow = jnp.minimum(need_hi, n_cols - 1) >= start + terrain.window
-    tv = jax.lax.dynamic_slice_in_dim(terrain.columns, start, terrain.window, axis=0).reshape(-1)
-    tv_valid = tv >= 0
-    tv = jnp.where(tv_valid, tv, 0)
+    tv, tv_valid, tp, tp_valid, window_overflow = _terrain_window(terrain, lo, hi, surf)
     t_lo, t_hi = terrain.vox_lo[tv], terrain.vox_hi[tv]
     t_corners = terrain.pos[terrain.vox_points[tv]]  # (T, 4, 2)
-    # Terrain points that can lie in a robot voxel: those of the same columns.
-    tp = jax.lax.dynamic_slice_in_dim(terrain.point_columns, start, terrain.window, axis=0).reshape(-1)
-    tp_valid = tp >= 0
-    tp = jnp.where(tp_valid, tp, 0)
 
     # Main voxels of each candidate point and their boxes.
     r_main, r_main_ok = params.point_voxels, params.point_voxel_mask  # (P, 4)
@@ -385,69 +477,11 @@ def collision_forces(
     ref = jnp.repeat(ref_edges, 4, axis=0)  # (K*4, 4)
     w = jnp.where(valid.reshape(k4), jnp.repeat(weight, 4), 0.0)
 
-    def intersecting(e1: jax.Array, e2: jax.Array) -> jax.Array:
-        a1, a2 = pos_all[edge_a[e1]], pos_all[edge_a[e2]]
-        d1 = pos_all[edge_b[e1]] - a1
-        d2 = pos_all[edge_b[e2]] - a2
-        det = -d1[..., 0] * d2[..., 1] + d2[..., 0] * d1[..., 1]
-        x_diff = a2[..., 0] - a1[..., 0]
-        y_diff = a2[..., 1] - a1[..., 1]
-        safe = jnp.where(jnp.abs(det) < c.PARALLEL_TOL, 1.0, det)
-        t = (-d2[..., 1] * x_diff + d2[..., 0] * y_diff) / safe
-        s = (-d1[..., 1] * x_diff + d1[..., 0] * y_diff) / safe
-        return (jnp.abs(det) >= c.PARALLEL_TOL) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
-
-    viable = edge_surface[ref] & (intersecting(own[:, :1], ref) | intersecting(own[:, 1:], ref))
-    ea_all, eb_all = edge_a[ref], edge_b[ref]
-    base = pos_all[eb_all] - pos_all[ea_all]
-    length = _norm(base)
-    slant = pos_all[pt][:, None, :] - pos_all[ea_all]
-    cross = jnp.abs(base[..., 0] * slant[..., 1] - slant[..., 0] * base[..., 1])
-    dist = jnp.where(
-        length < c.DEGENERATE_EDGE, c.DEGENERATE_DIST, cross / jnp.where(length > 0, length, 1.0)
+    viable = edge_surface[ref] & (
+        _intersecting(pos_all, edge_a, edge_b, own[:, :1], ref)
+        | _intersecting(pos_all, edge_a, edge_b, own[:, 1:], ref)
     )
-    score = jnp.where(viable, dist, jnp.inf)
-    best = jnp.argmin(score, axis=1)
-    has = viable.any(axis=1) & (w != 0)
-    w = jnp.where(has, w, 0.0)
-    edge = jnp.take_along_axis(ref, best[:, None], axis=1)[:, 0]
-    d = jnp.take_along_axis(dist, best[:, None], axis=1)[:, 0]
-    ea, eb = edge_a[edge], edge_b[edge]
-    slope = pos_all[eb] - pos_all[ea]
-    normal = jnp.stack([-slope[:, 1], slope[:, 0]], -1)
-    normal = normal / jnp.where(has, _norm(normal), 1.0)[:, None]
-    normal_force = normal * c.COLLISION_K_OBJECT * (c.COLLISION_BASE_DIST + jnp.where(has, d, 0.0))[:, None]
-    unit = normal / jnp.where(has, _norm(normal), 1.0)[:, None]
-
-    def along(v: jax.Array) -> jax.Array:
-        return (unit[:, 0] * v[:, 0] + unit[:, 1] * v[:, 1])[:, None]
-
-    damp_p = unit * (-1) * along(vel_all[pt]) * c.COLLISION_VEL_DAMPING
-    damp_a = unit * along(vel_all[ea]) * c.COLLISION_VEL_DAMPING
-    damp_b = unit * along(vel_all[eb]) * c.COLLISION_VEL_DAMPING
-    tangent = jnp.stack([-unit[:, 1], unit[:, 0]], -1)
-    projected = tangent[:, 0] * vel_all[pt, 0] + tangent[:, 1] * vel_all[pt, 1]
-    flip = projected < 0
-    projected = jnp.where(flip, -projected, projected)
-    tangent = jnp.where(flip[:, None], -tangent, tangent)
-    magnitude = _norm(normal_force)
-    scale = jnp.where(has, c.DYNAMIC_FRICTION * magnitude, 1.0)
-    friction = c.FRICTION * tangent * (-1) * c.DYNAMIC_FRICTION * magnitude[:, None]
-    friction = friction * jnp.tanh(projected / scale)[:, None]
-    w2 = w[:, None]
-    n_all = pos_all.shape[0]
-    idx_all = jnp.concatenate([pt, ea, eb, pt, ea, eb])
-    val_all = jnp.concatenate(
-        [
-            w2 * (normal_force + damp_p),
-            -w2 * (normal_force / 2 + damp_a / 2),
-            -w2 * (normal_force / 2 + damp_b / 2),
-            w2 * friction,
-            -w2 * (friction / 2),
-            -w2 * (friction / 2),
-        ]
-    )
-    forces = jax.ops.segment_sum(val_all, idx_all, num_segments=n_all)[:n_p]
+    forces = _contact_forces(pos_all, vel_all, edge_a, edge_b, pt, ref, viable, w, n_p)
     overflow = (count > max_contacts) | window_overflow
     return forces, (lo, hi), overflow
 

@@ -76,6 +76,37 @@ _CHUNKS_PER_THREAD = 4
 _kernel_jit = njit(cache=True, error_model="numpy")
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _contact(ax, ay, bx, by, dist, vpx, vpy, vax, vay, vbx, vby):
+    """The penalty force on a point at ``dist`` inside the spring a→b, the velocity damping of the
+    point and of the spring's two ends, and the friction on the point: EvoGym's arithmetic, in its
+    order. Scalars only, and inlined, so that the pair loop pays no call."""
+    nx, ny = -(by - ay), bx - ax
+    norm = math.sqrt(nx * nx + ny * ny)
+    nx, ny = nx / norm, ny / norm
+    gap = _BASE_DIST + dist
+    fx, fy = nx * _K_OBJECT * gap, ny * _K_OBJECT * gap
+    norm = math.sqrt(nx * nx + ny * ny)
+    ux, uy = nx / norm, ny / norm
+    along_p = ux * vpx + uy * vpy
+    along_a = ux * vax + uy * vay
+    along_b = ux * vbx + uy * vby
+    dpx, dpy = ux * (-1) * along_p * _DAMPING, uy * (-1) * along_p * _DAMPING
+    dax, day = ux * along_a * _DAMPING, uy * along_a * _DAMPING
+    dbx, dby = ux * along_b * _DAMPING, uy * along_b * _DAMPING
+    tx, ty = -uy, ux
+    projected = tx * vpx + ty * vpy
+    if projected < 0:
+        projected = -projected
+        tx, ty = -tx, -ty
+    magnitude = math.sqrt(fx * fx + fy * fy)
+    scale = _DYN_FRICTION * magnitude
+    slip = math.tanh(projected / scale)
+    frx = _FRICTION * tx * (-1) * _DYN_FRICTION * magnitude * slip
+    fry = _FRICTION * ty * (-1) * _DYN_FRICTION * magnitude * slip
+    return fx, fy, dpx, dpy, dax, day, dbx, dby, frx, fry
+
+
 @_kernel_jit
 def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, corner_sides):
     """``resolve_boxel_collisions(main, ref)`` for main voxel mv and reference voxel rv, in the global
@@ -140,32 +171,10 @@ def _resolve(mv, rv, weight, n_p, pts, vel, forces, ga, gb, gsurf, gvp, gve, cor
         if best < 0:
             continue
         ea, eb = ga[best], gb[best]
-        ax, ay = pts[ea, 0], pts[ea, 1]
-        bx, by = pts[eb, 0], pts[eb, 1]
-        nx, ny = -(by - ay), bx - ax
-        norm = math.sqrt(nx * nx + ny * ny)
-        nx, ny = nx / norm, ny / norm
-        gap = _BASE_DIST + best_dist
-        fx, fy = nx * _K_OBJECT * gap, ny * _K_OBJECT * gap
-        norm = math.sqrt(nx * nx + ny * ny)
-        ux, uy = nx / norm, ny / norm
-        vpx, vpy = vel[p, 0], vel[p, 1]
-        along_p = ux * vpx + uy * vpy
-        along_a = ux * vel[ea, 0] + uy * vel[ea, 1]
-        along_b = ux * vel[eb, 0] + uy * vel[eb, 1]
-        dpx, dpy = ux * (-1) * along_p * _DAMPING, uy * (-1) * along_p * _DAMPING
-        dax, day = ux * along_a * _DAMPING, uy * along_a * _DAMPING
-        dbx, dby = ux * along_b * _DAMPING, uy * along_b * _DAMPING
-        tx, ty = -uy, ux
-        projected = tx * vpx + ty * vpy
-        if projected < 0:
-            projected = -projected
-            tx, ty = -tx, -ty
-        magnitude = math.sqrt(fx * fx + fy * fy)
-        scale = _DYN_FRICTION * magnitude
-        slip = math.tanh(projected / scale)
-        frx = _FRICTION * tx * (-1) * _DYN_FRICTION * magnitude * slip
-        fry = _FRICTION * ty * (-1) * _DYN_FRICTION * magnitude * slip
+        fx, fy, dpx, dpy, dax, day, dbx, dby, frx, fry = _contact(
+            pts[ea, 0], pts[ea, 1], pts[eb, 0], pts[eb, 1], best_dist,
+            vel[p, 0], vel[p, 1], vel[ea, 0], vel[ea, 1], vel[eb, 0], vel[eb, 1],
+        )  # fmt: skip
         if p < n_p:
             forces[p, 0] += weight * (fx + dpx)
             forces[p, 1] += weight * (fy + dpy)

@@ -185,19 +185,9 @@ def build_object(
             bot = idx(x, y + 1) if nb[BOT] else None
             left = idx(x - 1, y) if nb[LEFT] else None
             right = idx(x + 1, y) if nb[RIGHT] else None
-            top_left = top_right = bot_left = bot_right = None
-            if (top is not None and neighbors[top, LEFT]) or (left is not None and neighbors[left, TOP]):
-                top_left = idx(x - 1, y - 1)
-            if (top is not None and neighbors[top, RIGHT]) or (right is not None and neighbors[right, TOP]):
-                top_right = idx(x + 1, y - 1)
-            if (bot is not None and neighbors[bot, LEFT]) or (left is not None and neighbors[left, BOT]):
-                bot_left = idx(x - 1, y + 1)
-            if (bot is not None and neighbors[bot, RIGHT]) or (right is not None and neighbors[right, BOT]):
-                bot_right = idx(x + 1, y + 1)
-            nb[TOP_LEFT] = top_left is not None
-            nb[TOP_RIGHT] = top_right is not None
-            nb[BOT_LEFT] = bot_left is not None
-            nb[BOT_RIGHT] = bot_right is not None
+            top_left, top_right, bot_left, bot_right = _diagonal_neighbours(
+                neighbors, (top, bot, left, right), x, y, width
+            )
 
             # Each corner: the last set candidate wins, in EvoGym's order (cardinal, cardinal, diagonal).
             shares = (
@@ -226,23 +216,26 @@ def build_object(
                 side[i, SIDE_LEFT] = make_edge(corner[i, TL], corner[i, BL], abs(size), c.RIGID_MAIN_K)
             side[i, SIDE_RIGHT] = make_edge(corner[i, TR], corner[i, BR], abs(size), c.RIGID_MAIN_K)
 
-    diagonal = np.sqrt(size * size + size * size)
-    for y in range(height):
-        for x in range(width):
-            i = idx(x, y)
-            code = int(grid[y, x])
-            if code == EMPTY:
-                continue
-            if code in (SOFT, H_ACT, V_ACT):
-                k_main = c.SOFT_MAIN_K if code == SOFT else c.ACTUATOR_MAIN_K
-                for s in range(4):
-                    edges[side[i, s]][3] = k_main
-            make_edge(corner[i, TR], corner[i, BL], diagonal, _DIAGONAL_K[code])
-            make_edge(corner[i, TL], corner[i, BR], diagonal, _DIAGONAL_K[code])
+    _add_materials(grid, corner, side, edges, size)
 
     filled = grid.reshape(-1) != EMPTY
     _check_connected(neighbors, filled, width, name)
 
+    return _frozen_object(name, grid, pos, edges, corner, side, neighbors, filled, point_offset)
+
+
+def _frozen_object(
+    name: str,
+    grid: np.ndarray,
+    pos: list[tuple[float, float]],
+    edges: list[list[float]],
+    corner: np.ndarray,
+    side: np.ndarray,
+    neighbors: np.ndarray,
+    filled: np.ndarray,
+    point_offset: int,
+) -> VoxelObject:
+    """The built object as read-only arrays with local indices, its surface springs oriented."""
     points = np.array(pos, dtype=np.float64).reshape(-1, 2)
     n_points = points.shape[0]
     edge_array = np.array(edges, dtype=np.float64)
@@ -257,22 +250,8 @@ def build_object(
     fixed = np.zeros(n_points, dtype=bool)
     fixed[voxel_points[voxel_type == FIXED].reshape(-1)] = True
 
-    # Surface sides (ObjectCreator's COMPUTE SURFACES): a side with no neighbour across it.
-    edge_surface = np.zeros(edge_a.shape[0], dtype=bool)
+    edge_surface = _orient_surfaces(points, edge_a, edge_b, voxel_neighbors, voxel_edges)
     voxel_surface = ~voxel_neighbors[:, :4].all(axis=1)
-    outward = {SIDE_TOP: (TOP, (0.0, 1.0)), SIDE_BOT: (BOT, (0.0, -1.0))}
-    outward |= {SIDE_LEFT: (LEFT, (-1.0, 0.0)), SIDE_RIGHT: (RIGHT, (1.0, 0.0))}
-    for v in range(voxel_cells.shape[0]):
-        for s, (direction, ref) in outward.items():
-            if voxel_neighbors[v, direction]:
-                continue
-            e = voxel_edges[v, s]
-            if edge_surface[e]:
-                continue
-            edge_surface[e] = True
-            diff = points[edge_b[e]] - points[edge_a[e]]
-            if ref[0] * -diff[1] + ref[1] * diff[0] < 0:
-                edge_a[e], edge_b[e] = edge_b[e], edge_a[e]
 
     arrays = {
         "pos": points,
@@ -294,6 +273,76 @@ def build_object(
     grid = grid.copy()
     grid.setflags(write=False)
     return VoxelObject(name=name, grid=grid, **arrays)
+
+
+def _diagonal_neighbours(
+    neighbors: np.ndarray, cardinal: tuple[int | None, ...], x: int, y: int, width: int
+) -> tuple[int | None, ...]:
+    """The cell indices of voxel (x, y)'s diagonal neighbours (None where not connected through a
+    cardinal one), as EvoGym finds them; sets the voxel's diagonal flags in ``neighbors``."""
+    top, bot, left, right = cardinal
+    i = y * width + x
+    top_left = top_right = bot_left = bot_right = None
+    if (top is not None and neighbors[top, LEFT]) or (left is not None and neighbors[left, TOP]):
+        top_left = (y - 1) * width + x - 1
+    if (top is not None and neighbors[top, RIGHT]) or (right is not None and neighbors[right, TOP]):
+        top_right = (y - 1) * width + x + 1
+    if (bot is not None and neighbors[bot, LEFT]) or (left is not None and neighbors[left, BOT]):
+        bot_left = (y + 1) * width + x - 1
+    if (bot is not None and neighbors[bot, RIGHT]) or (right is not None and neighbors[right, BOT]):
+        bot_right = (y + 1) * width + x + 1
+    neighbors[i, TOP_LEFT] = top_left is not None
+    neighbors[i, TOP_RIGHT] = top_right is not None
+    neighbors[i, BOT_LEFT] = bot_left is not None
+    neighbors[i, BOT_RIGHT] = bot_right is not None
+    return top_left, top_right, bot_left, bot_right
+
+
+def _add_materials(
+    grid: np.ndarray, corner: np.ndarray, side: np.ndarray, edges: list[list[float]], size: float
+) -> None:
+    """Each voxel's material: its sides' stiffness (soft and actuator voxels) and its two diagonal
+    springs, appended to ``edges`` after every side, in EvoGym's order."""
+    height, width = grid.shape
+    diagonal = np.sqrt(size * size + size * size)
+    for y in range(height):
+        for x in range(width):
+            i = y * width + x
+            code = int(grid[y, x])
+            if code == EMPTY:
+                continue
+            if code in (SOFT, H_ACT, V_ACT):
+                k_main = c.SOFT_MAIN_K if code == SOFT else c.ACTUATOR_MAIN_K
+                for s in range(4):
+                    edges[side[i, s]][3] = k_main
+            edges.append([corner[i, TR], corner[i, BL], diagonal, _DIAGONAL_K[code]])
+            edges.append([corner[i, TL], corner[i, BR], diagonal, _DIAGONAL_K[code]])
+
+
+def _orient_surfaces(
+    points: np.ndarray,
+    edge_a: np.ndarray,
+    edge_b: np.ndarray,
+    voxel_neighbors: np.ndarray,
+    voxel_edges: np.ndarray,
+) -> np.ndarray:
+    """Which springs are surface sides (ObjectCreator's COMPUTE SURFACES: a side with no neighbour
+    across it), each turned in place so that its outward normal points away from its voxel."""
+    edge_surface = np.zeros(edge_a.shape[0], dtype=bool)
+    outward = {SIDE_TOP: (TOP, (0.0, 1.0)), SIDE_BOT: (BOT, (0.0, -1.0))}
+    outward |= {SIDE_LEFT: (LEFT, (-1.0, 0.0)), SIDE_RIGHT: (RIGHT, (1.0, 0.0))}
+    for v in range(voxel_edges.shape[0]):
+        for s, (direction, ref) in outward.items():
+            if voxel_neighbors[v, direction]:
+                continue
+            e = voxel_edges[v, s]
+            if edge_surface[e]:
+                continue
+            edge_surface[e] = True
+            diff = points[edge_b[e]] - points[edge_a[e]]
+            if ref[0] * -diff[1] + ref[1] * diff[0] < 0:
+                edge_a[e], edge_b[e] = edge_b[e], edge_a[e]
+    return edge_surface
 
 
 def _check_connected(neighbors: np.ndarray, filled: np.ndarray, width: int, name: str) -> None:
