@@ -23,7 +23,7 @@ from morphcomp.bodies.body import Body
 from morphcomp.studies.driver import CHECKPOINTS_DIR, BatchTicker, batch_runs, open_study, run_study
 from morphcomp.studies.spec import StudySpec, plan_runs
 from morphcomp.studies.workers import WORKER_LOG, BatchJob, execute
-from morphcomp.training import fast as fast_training
+from morphcomp.training import fast_loop
 from morphcomp.training.backends import get_backend
 from morphcomp.training.batch_checkpoint import (
     CHECKPOINT_FILE,
@@ -94,14 +94,14 @@ def train_then_die_mid_batch(root: str) -> None:
         task=first.task, preset=first.preset, hidden=first.hidden, timesteps=first.timesteps,
         overrides=first.overrides, padding=batch.padding, progress=False,
     )  # fmt: skip
-    record_update = fast_training._record_update
+    record_update = fast_loop._record_update
 
     def record_or_die(*args: object, iteration: int, **kwargs: object) -> None:
         if iteration == KILL_AT:
             os.kill(os.getpid(), signal.SIGKILL)
         record_update(*args, iteration=iteration, **kwargs)
 
-    fast_training._record_update = record_or_die
+    fast_loop._record_update = record_or_die
     batch.checkpoints.folder.mkdir(parents=True)
     batch.checkpoints.path.write_bytes(GARBAGE)
     execute(batch)

@@ -167,7 +167,7 @@ def test_row_6_a_refused_checkpoint_is_set_aside_with_one_warning(tmp_path, capf
     from types import SimpleNamespace
 
     from morphcomp.training.batch_checkpoint import CHECKPOINT_FILE, CheckpointSchedule
-    from morphcomp.training.fast import _resume
+    from morphcomp.training.fast_loop import _resume
 
     schedule = CheckpointSchedule(folder=tmp_path, every_s=60)
     (tmp_path / CHECKPOINT_FILE).write_bytes(b"not a checkpoint")

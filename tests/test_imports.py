@@ -236,3 +236,17 @@ def test_the_architecture_figure_names_every_module() -> None:
         if path.name != "__init__.py" and path.stem not in named
     )
     assert unnamed == [], f"add these modules to docs/architecture.md's figure: {unnamed}"
+
+
+MAX_FUNCTION_LINES = 100
+
+
+def test_no_function_is_over_100_lines() -> None:
+    long = {
+        f"{path.relative_to(PACKAGE)}:{node.name}": n
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES
+    }
+    assert long == {}, f"split these functions by what they do: {long}"

@@ -31,10 +31,7 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -42,27 +39,20 @@ import numpy as np
 
 from morphcomp import limits
 from morphcomp.bodies.body import Body
-from morphcomp.errors import MorphcompError, first_line
+from morphcomp.errors import MorphcompError
 from morphcomp.training.batch_checkpoint import (
-    Checkpoint,
-    CheckpointError,
-    CheckpointKeeper,
     CheckpointSchedule,
-    load_checkpoint,
-    set_aside,
 )
-from morphcomp.training.episodes import Episode
-from morphcomp.training.fast_evaluation import LaneEvaluator, portable_policy
+from morphcomp.training.fast_evaluation import LaneEvaluator
+from morphcomp.training.fast_loop import Lane, train_lanes
 from morphcomp.training.portable import PortablePolicy
 from morphcomp.training.ppo_config import LEARN_CHUNK
-from morphcomp.training.presets import HELD_OUT, TrainConfig, for_task, resolve_config
+from morphcomp.training.presets import TrainConfig, for_task, resolve_config
 from morphcomp.training.run_folder import (
     EVAL_SEED_OFFSET,
     HELDOUT_SEED_OFFSET,
     PORTABLE_POLICY_FILES,
     BatchRun,
-    EvalPoint,
-    RunRecord,
     RunResult,
     build_result,
     check_out_dir,
@@ -79,23 +69,6 @@ if TYPE_CHECKING:
 
 BACKEND = "fast"
 """This module's name in :mod:`morphcomp.training.backends` and in the run.json files it writes."""
-_DIVERGED = "non-finite observation or reward: the simulation diverged"
-
-
-@dataclass
-class _Lane:
-    """What the driver tracks for one run while the batch trains."""
-
-    run: BatchRun
-    eval_seed: int
-    heldout_seed: int
-    obs_dim: int
-    act_dim: int
-    record: RunRecord = dataclasses.field(default_factory=RunRecord)
-    best_policy: PortablePolicy | None = None
-    error: str | None = None
-    failed_at: int | None = None  # env steps trained when the lane failed
-    heldout: EvalPoint | None = None  # the best policy's held-out episodes (the fitness)
 
 
 def _check_runs(runs: list[BatchRun]) -> None:
@@ -175,7 +148,7 @@ def train_fast(
     trainer = make_train(ppo, sim, body_index, learn_chunk=learn_chunk)
     evaluator = LaneEvaluator(sim, body_index)
     lanes = [
-        _Lane(
+        Lane(
             run=run,
             eval_seed=run.seed + EVAL_SEED_OFFSET,
             heldout_seed=run.seed + HELDOUT_SEED_OFFSET,
@@ -187,22 +160,45 @@ def train_fast(
     seeds = np.array([run.seed for run in runs])
     settings = config.settings
     n_updates = math.ceil(settings.timesteps / ppo.rollout_size)
-    return _train_lanes(
+    trained = train_lanes(
         trainer=trainer,
         evaluator=evaluator,
         lanes=lanes,
         seeds=seeds,
         config=config,
-        spec=spec,
         n_updates=n_updates,
         progress=progress,
         started=started,
         started_at=started_at,
-        task=task,
         checkpoints=checkpoints,
         identity=_batch_identity(task=task, config=config, ppo=ppo, runs=runs, sim=sim),
         eval_workers=len(os.sched_getaffinity(0)) if eval_workers is None else eval_workers,
     )
+    common = {
+        "config": config,
+        "spec": spec,
+        "task": task,
+        "train_time": trained.train_time,
+        "started": trained.started,
+        "started_at": trained.started_at,
+        "sim_padding": {k: int(v) for k, v in sim.padding._asdict().items()},
+    }
+    return _write_runs(lanes, trained.final_policies, n_updates * ppo.rollout_size, common)
+
+
+def _write_runs(
+    lanes: list[Lane], final_policies: list[PortablePolicy], timesteps: int, common: dict[str, Any]
+) -> list[RunResult]:
+    """Each lane's run folder and result; a lane that failed counts the steps it trained."""
+    results = []
+    for lane, final_policy in zip(lanes, final_policies, strict=True):
+        steps = timesteps if lane.failed_at is None else lane.failed_at
+        try:
+            results.append(_write_run(lane, final_policy=final_policy, timesteps=steps, **common))
+        except Exception as err:  # one folder that cannot be written must not lose the others
+            lane.error = f"writing the run folder failed: {type(err).__name__}: {err}"
+            results.append(_result(lane, timesteps=steps, **common))
+    return results
 
 
 def _checked_batch(
@@ -264,293 +260,8 @@ def _batch_identity(
     return json.loads(json.dumps(identity, default=str))  # as a checkpoint's JSON gives it back
 
 
-def _policies(states: Any, lanes: list[_Lane], rescale: bool) -> list[PortablePolicy]:
-    params = states.params
-    return [
-        portable_policy(params, i, obs_dim=lane.obs_dim, act_dim=lane.act_dim, rescale=rescale)
-        for i, lane in enumerate(lanes)
-    ]
-
-
-def _train_lanes(
-    *,
-    trainer: Any,
-    evaluator: LaneEvaluator,
-    lanes: list[_Lane],
-    seeds: np.ndarray,
-    config: TrainConfig,
-    spec: ControllerSpec,
-    n_updates: int,
-    progress: bool,
-    started: float,
-    started_at: str,
-    task: str,
-    checkpoints: CheckpointSchedule | None,
-    identity: dict[str, Any],
-    eval_workers: int,
-) -> list[RunResult]:
-    import jax
-    from tqdm import tqdm
-
-    from morphcomp.training.ppo_jax import lane_keys
-
-    settings = config.settings
-    rescale = settings.rescale_actions
-    rollout = trainer.config.rollout_size
-    n_envs = trainer.config.n_envs
-    states = trainer.init(trainer.initial_params(seeds), lane_keys(seeds))
-    # Compiled ahead, so that the training rate excludes XLA's compilation (tens of seconds). Compiled
-    # for the fresh states, whose shapes and dtypes a resumed batch's restored states must have.
-    update = trainer.update.lower(states).compile()
-    eval_time, learned_s = 0.0, 0.0
-    first_update, next_eval = 0, settings.eval_interval
-    resumed = (
-        None if checkpoints is None else _resume(checkpoints, identity, n_updates, states, lanes, trainer)
-    )
-    if resumed is not None:
-        states, first_update, next_eval = resumed.states, resumed.update, resumed.next_eval
-        for lane, saved in zip(lanes, resumed.lanes, strict=True):
-            lane.record, lane.best_policy = saved.record, saved.best_policy
-            lane.error, lane.failed_at = saved.error, saved.failed_at
-        # The clocks go on from the checkpoint's: the work a kill lost is not counted.
-        started, started_at = time.perf_counter() - resumed.clocks["wall_s"], resumed.started_at
-        eval_time, learned_s = resumed.clocks["eval_s"], resumed.clocks["learn_s"]
-        print(
-            f"morphcomp: resuming the batch from its checkpoint at update {first_update} of {n_updates} "
-            f"({checkpoints.path})",
-            file=sys.stderr,
-            flush=True,
-        )
-    keeper = None
-    if checkpoints is not None:
-        keeper = CheckpointKeeper(
-            checkpoints,
-            identity=identity,
-            n_updates=n_updates,
-            lanes=len(lanes),
-            steps_per_update=rollout,
-            start_update=first_update,
-        )
-
-    # An evaluation steps one lane at a time and so uses one core; XLA's step and NumPy's forward
-    # pass release the GIL, so lanes in threads of their own fill the others.
-    eval_pool = ThreadPoolExecutor(max_workers=eval_workers, thread_name_prefix="morphcomp-eval")
-
-    def evaluate(timestep: int) -> None:
-        nonlocal eval_time
-        start = time.perf_counter()
-        policies = _policies(states, lanes, rescale)
-        live = [i for i, lane in enumerate(lanes) if not lane.error]
-
-        def episodes_of(i: int) -> list[Episode | None]:
-            return [
-                evaluator.run(i, policies[i], lanes[i].eval_seed + k) for k in range(settings.eval_episodes)
-            ]
-
-        for i, episodes in zip(live, eval_pool.map(episodes_of, live), strict=True):
-            lane = lanes[i]
-            if any(episode is None for episode in episodes):
-                lane.error = f"{_DIVERGED} (evaluation at timestep {timestep})"
-                continue
-            if lane.record.add_evaluation(EvalPoint.of(timestep, episodes)):
-                lane.best_policy = policies[i]
-        eval_time += time.perf_counter() - start
-
-    def measure_heldout(timestep: int) -> None:
-        """Each healthy lane's best policy on its held-out episodes, whose mean is its fitness."""
-        nonlocal eval_time
-        start = time.perf_counter()
-        live = [i for i, lane in enumerate(lanes) if not lane.error and lane.best_policy is not None]
-
-        def episodes_of(i: int) -> list[Episode | None]:
-            lane = lanes[i]
-            return [
-                evaluator.run(i, lane.best_policy, lane.heldout_seed + k)
-                for k in range(settings.heldout_episodes)
-            ]
-
-        for i, episodes in zip(live, eval_pool.map(episodes_of, live), strict=True):
-            if any(episode is None for episode in episodes):
-                lanes[i].error = f"{_DIVERGED} (held-out evaluation of the best policy)"
-            else:
-                lanes[i].heldout = EvalPoint.of(timestep, episodes)
-        eval_time += time.perf_counter() - start
-
-    bar = tqdm(
-        total=n_updates * rollout * len(lanes),
-        initial=first_update * rollout * len(lanes),
-        unit="step",
-        desc=f"fast {config.algo} {config.preset} ×{len(lanes)}",
-        disable=not progress,
-        mininterval=1.0,
-        dynamic_ncols=True,
-    )
-    learn_start = time.perf_counter() - learned_s
-
-    def snapshot() -> Checkpoint:
-        """The batch as it stands after update ``done_updates`` and its evaluation."""
-        now = time.perf_counter()
-        clocks = {"wall_s": now - started, "learn_s": now - learn_start, "eval_s": eval_time}
-        return Checkpoint(
-            update=done_updates,
-            next_eval=next_eval,
-            states=states,
-            lanes=lanes,
-            clocks=clocks,
-            started_at=started_at,
-        )
-
-    try:
-        for done_updates in range(first_update + 1, n_updates + 1):
-            states, stats, log = update(states)
-            timestep = done_updates * rollout
-            _record_rollout(lanes, jax.device_get(stats), first_timestep=timestep - rollout, n_envs=n_envs)
-            _record_update(
-                lanes,
-                jax.device_get(log),
-                log_std=np.asarray(states.params.log_std),
-                config=trainer.config,
-                timestep=timestep,
-                iteration=done_updates,
-                steps_per_s=timestep / max(time.perf_counter() - learn_start - eval_time, 1e-9),
-            )
-            bar.update(rollout * len(lanes))
-            # As on the SB3 path: an evaluation is due at a rollout's start, and one is made at the end.
-            if done_updates < n_updates and next_eval <= timestep:
-                evaluate(timestep)
-                while next_eval <= timestep:
-                    next_eval += settings.eval_interval
-                best = [lane.record.best for lane in lanes if lane.record.best is not None]
-                if best:
-                    bar.set_postfix(best=f"{max(best):.3f}", refresh=False)
-            if keeper is not None:
-                keeper.after_update(done_updates, snapshot)
-        evaluate(n_updates * rollout)
-        if settings.fitness_protocol == HELD_OUT:
-            measure_heldout(n_updates * rollout)
-    finally:
-        bar.close()
-        eval_pool.shutdown()
-    train_time = max(time.perf_counter() - learn_start - eval_time, 1e-9)
-    final = _policies(states, lanes, rescale)
-    results = []
-    for lane, final_policy in zip(lanes, final, strict=True):
-        common = {
-            "config": config,
-            "spec": spec,
-            "task": task,
-            "timesteps": n_updates * rollout if lane.failed_at is None else lane.failed_at,
-            "train_time": train_time,
-            "started": started,
-            "started_at": started_at,
-            "sim_padding": {k: int(v) for k, v in trainer.sim.padding._asdict().items()},
-        }
-        try:
-            results.append(_write_run(lane, final_policy=final_policy, **common))
-        except Exception as err:  # one folder that cannot be written must not lose the others
-            lane.error = f"writing the run folder failed: {type(err).__name__}: {err}"
-            results.append(_result(lane, **common))
-    return results
-
-
-def _resume(
-    checkpoints: CheckpointSchedule,
-    identity: dict[str, Any],
-    n_updates: int,
-    template: Any,
-    lanes: list[_Lane],
-    trainer: Any,
-) -> Checkpoint | None:
-    """The batch's checkpoint, if its folder holds a usable one; a bad one is reported and ignored."""
-    try:
-        return load_checkpoint(
-            checkpoints.path,
-            identity=identity,
-            n_updates=n_updates,
-            template=template,
-            policy_sizes=[(lane.obs_dim, lane.act_dim) for lane in lanes],
-            hidden=trainer.config.hidden,
-            rescale_actions=trainer.config.rescale_actions,
-        )
-    except CheckpointError as err:
-        try:
-            where = f"set aside as {set_aside(checkpoints.path).name}"
-        except OSError as move_err:
-            where = f"not set aside ({first_line(move_err)})"
-        print(
-            f"morphcomp: ignoring {err} ({where}); training the batch from the start",
-            file=sys.stderr,
-            flush=True,
-        )
-        return None
-
-
-def _record_update(
-    lanes: list[_Lane],
-    log: Any,
-    *,
-    log_std: np.ndarray,
-    config: PPOConfig,
-    timestep: int,
-    iteration: int,
-    steps_per_s: float,
-) -> None:
-    """Adds one update's row to each healthy lane's training log, in SB3's ``progress.csv`` columns."""
-    for i, lane in enumerate(lanes):
-        if lane.error:
-            continue
-        recent = lane.record.episodes[-100:]  # SB3's ep_info_buffer holds the last 100 episodes
-        lane.record.progress.append(
-            {
-                "time/total_timesteps": timestep,
-                "time/iterations": iteration,
-                "time/fps": int(steps_per_s),
-                "rollout/ep_rew_mean": float(np.mean([e[1] for e in recent])) if recent else "",
-                "rollout/ep_len_mean": float(np.mean([e[2] for e in recent])) if recent else "",
-                "train/n_updates": iteration * config.n_epochs,
-                "train/learning_rate": config.learning_rate,
-                "train/clip_range": config.clip_range,
-                **{f"train/{name}": float(value[i]) for name, value in log._asdict().items()},
-                "train/std": float(np.exp(log_std[i, : lane.act_dim]).mean()),
-            }
-        )
-
-
-def _record_rollout(lanes: list[_Lane], stats: Any, *, first_timestep: int, n_envs: int) -> None:
-    """Adds one rollout's finished episodes and instabilities to each lane's record; a lane whose
-    simulation diverged or overflowed fails, keeping what happened before that step."""
-    done = np.asarray(stats.episode_done)  # (lanes, n_steps, n_envs)
-    for i, lane in enumerate(lanes):
-        if lane.error:
-            continue
-        bad = ~np.asarray(stats.finite[i]).all(axis=-1)
-        overflow = np.asarray(stats.overflow[i]).any(axis=-1)
-        stop = int(np.argmax(bad | overflow)) if (bad | overflow).any() else done.shape[1]
-        record = lane.record
-        record.unstable_count += int(np.asarray(stats.unstable[i])[:stop].sum())
-        for step, env in np.argwhere(done[i][:stop]):
-            record.episodes.append(
-                (
-                    first_timestep + (int(step) + 1) * n_envs,
-                    float(stats.episode_return[i][step, env]),
-                    int(stats.episode_length[i][step, env]),
-                    bool(stats.unstable[i][step, env]),
-                )
-            )
-        if stop < done.shape[1]:
-            lane.failed_at = first_timestep + stop * n_envs  # as SB3 counts: the failing step is not
-            if bad[stop]:
-                lane.error = f"{_DIVERGED} (at timestep {lane.failed_at})"
-            else:
-                lane.error = (
-                    f"the simulator's contact buffer or terrain window overflowed at timestep "
-                    f"{lane.failed_at}, so its physics was not exact; use the numba backend (CPU) "
-                    "or a larger max_contacts/window"
-                )
-
-
 def _result(
-    lane: _Lane,
+    lane: Lane,
     *,
     config: TrainConfig,
     spec: ControllerSpec,
@@ -586,7 +297,7 @@ def _result(
     )
 
 
-def _write_run(lane: _Lane, *, final_policy: PortablePolicy, **common: Any) -> RunResult:
+def _write_run(lane: Lane, *, final_policy: PortablePolicy, **common: Any) -> RunResult:
     """Writes the lane's run folder (policies, tables, run.json) atomically; returns its result."""
     if final_policy.flops != flops(lane.obs_dim, lane.act_dim, common["spec"].hidden):
         raise RuntimeError(f"the policy has {final_policy.flops} FLOPs, the formula says otherwise")
