@@ -2,8 +2,8 @@
 :func:`actuation_effort`, :func:`cost_of_transport` (with :func:`cost_of_transport_reason`),
 :func:`control_energy`, :func:`robot_mass`, :func:`robustness_ratio`, and :func:`actuator_work`,
 which re-simulates a recorded fast-simulator trajectory step by step on the JAX physics to
-integrate the actuators' power over every substep; and what every outcome shares: an episode to play (:class:`EpisodeLane`, :class:`EpisodeRecord`) and a run's policy
-(:func:`load_run_policy`)."""
+integrate the actuators' power over every substep; and what every outcome shares: an episode to
+play (:class:`EpisodeLane`, :class:`EpisodeRecord`) and a run's policy (:func:`load_run_policy`)."""
 
 from __future__ import annotations
 

@@ -197,18 +197,22 @@ def _checked_inputs(
     preset: str,
     timesteps: int | None,
     overrides: dict[str, object] | None,
+    hidden: tuple[int, ...],
     seed: int,
-) -> tuple[str, TrainConfig]:
-    """The task's id and the run's config, after every check of :func:`train`'s input (one line each)."""
+) -> tuple[str, TrainConfig, ControllerSpec]:
+    """The task's id, the run's config and its controller, after every check of :func:`train`'s
+    input, in the order they were always made (one line each)."""
     from morphcomp.tasks import resolve_task
 
     if not isinstance(body, Body):
         raise MorphcompError(f"train needs a morphcomp Body, got {type(body).__name__}: use Body.parse")
     config = resolve_config(algo, preset, timesteps=timesteps, overrides=overrides)
     task = resolve_task(task).task_id
+    config = for_task(config, task)
+    spec = ControllerSpec(hidden=tuple(hidden))
     check_out_dir(Path(out_dir))
     check_seed(seed)
-    return task, for_task(config, task)
+    return task, config, spec
 
 
 def _seed_one_thread(seed: int) -> int:
@@ -292,8 +296,10 @@ def train(
     from morphcomp.tasks import make_env
 
     started, started_at = time.perf_counter(), utc_now()
-    task, config = _checked_inputs(body, task, out_dir, algo, preset, timesteps, overrides, seed)
-    spec, out_dir, eval_seed = ControllerSpec(hidden=tuple(hidden)), Path(out_dir), seed + EVAL_SEED_OFFSET
+    task, config, spec = _checked_inputs(
+        body, task, out_dir, algo, preset, timesteps, overrides, hidden, seed
+    )
+    out_dir, eval_seed = Path(out_dir), seed + EVAL_SEED_OFFSET
 
     import torch
     from stable_baselines3.common.logger import configure
