@@ -9,20 +9,26 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from morphcomp.commands.demo import DEMO_SPECS, add_evogym_fitness, best_run_lines
+from morphcomp.commands.demo import DEFAULT_DEMO, add_evogym_fitness, best_run_lines, bundled_demo
 from morphcomp.studies.spec import StudySpec
+from morphcomp.training.backends import BACKENDS, EVOGYM
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
 
-@pytest.mark.parametrize("backend", sorted(DEMO_SPECS))
-def test_each_bundled_demo_trains_walker_on_its_backend_with_two_controller_sizes(backend: str) -> None:
-    spec = StudySpec.load(DEMO_SPECS[backend])
+@pytest.mark.parametrize("backend", sorted(BACKENDS))
+def test_each_backend_has_a_bundled_demo_that_trains_walker_with_two_controller_sizes(backend: str) -> None:
+    spec = StudySpec.load(bundled_demo(backend))
     assert spec.backend == backend
     assert "Walker-v0" in spec.tasks
     assert len(spec.controllers) == 2
     assert spec.bodies.max_bodies is not None and spec.bodies.max_bodies >= 3
     # A fast run's fitness is the fast simulator's: the demo reports its EvoGym re-evaluation too.
-    assert spec.outcomes.transfer == (backend == "fast")
+    assert spec.outcomes.transfer == (backend != EVOGYM)
+
+
+def test_the_default_demo_is_the_batched_backends() -> None:
+    assert bundled_demo(None) == DEFAULT_DEMO
+    assert BACKENDS[StudySpec.load(DEFAULT_DEMO).backend].batched
 
 
 @pytest.mark.parametrize(

@@ -203,7 +203,7 @@ def test_no_module_is_over_600_lines() -> None:
 
 # Where a backend's name may be written as a literal: its own module (the registry entry's name),
 # and the demo command, whose --backend choices are the two bundled demo specs.
-NAMES_BACKENDS = {"training/fast.py", "training/sb3.py", "commands/demo.py"}
+NAMES_BACKENDS = {"training/fast.py", "training/sb3.py"}
 
 
 def test_only_the_registry_names_a_backend() -> None:

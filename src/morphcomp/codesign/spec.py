@@ -1,14 +1,9 @@
-"""A co-design spec: a study spec's training fields (one task, the ladder of controller sizes, the
-fast backend, the executor and outcomes) and a ``[codesign]`` table for the search.
+"""A co-design spec: a study spec's training fields (one task, the ladder of controller sizes, a
+batched backend, the executor and outcomes) and a ``[codesign]`` table for the search.
+
+studies/codesign-demo.toml is a whole spec. The search is its ``[codesign]`` table, for example
 
 ```toml
-name = "codesign-demo"
-tasks = ["Walker-v0"]
-controllers = [[16, 16], [32, 32], [64, 64], [128, 128], [256, 256]]
-preset = "sane"
-backend = "fast"
-timesteps = 40000                 # each child's training budget
-
 [codesign]
 algorithm = "map-elites"          # or "ga" (EvoGym's GA) or "random"
 descriptors = "tradeoff"          # composite bins x controller size; or "paper"

@@ -18,15 +18,32 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from morphcomp.errors import MorphcompError
+from morphcomp.training.backends import BACKENDS, EVOGYM
+
 if TYPE_CHECKING:
     import pandas as pd
 
 STUDIES = Path(__file__).resolve().parents[3] / "studies"
-DEMO_SPECS = {"fast": STUDIES / "demo.toml", "evogym": STUDIES / "demo-evogym.toml"}
-"""The bundled demo spec of each backend."""
-DEFAULT_OUT = {"fast": Path("out/demo"), "evogym": Path("out/demo-evogym")}
-"""The study folder of each backend's demo (two folders: a study folder holds one spec)."""
+DEFAULT_DEMO = STUDIES / "demo.toml"
+"""The demo without ``--backend``; another backend's is ``studies/demo-BACKEND.toml``."""
 EVOGYM_FITNESS_CSV = "evogym_fitness.csv"
+
+
+def bundled_demo(backend: str | None) -> Path:
+    """The bundled demo spec of ``backend`` (None: the default demo, whichever backend it names).
+
+    Raises:
+        MorphcompError: no bundled spec trains on ``backend``.
+    """
+    from morphcomp.studies.spec import StudySpec
+
+    if backend is None:
+        return DEFAULT_DEMO
+    for path in (STUDIES / f"demo-{backend}.toml", DEFAULT_DEMO):
+        if path.is_file() and StudySpec.load(path).backend == backend:
+            return path
+    raise MorphcompError(f"no bundled demo trains on the {backend} backend; give --spec SPEC instead")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,13 +53,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--backend",
-        choices=sorted(DEMO_SPECS),
-        help="fast: studies/demo.toml, batched JAX PPO on the fast simulator (default); "
-        "evogym: studies/demo-evogym.toml, Stable-Baselines3 on real EvoGym",
+        choices=sorted(BACKENDS),
+        help="the backend's bundled demo: studies/demo.toml is the fast backend's, batched JAX PPO on "
+        "the fast simulator (the default); studies/demo-evogym.toml is Stable-Baselines3 on real EvoGym",
     )
     parser.add_argument("--spec", type=Path, help="run this study spec (and its backend) instead")
     parser.add_argument(
-        "--out", type=Path, help="study folder (default: out/demo; out/demo-evogym with --backend evogym)"
+        "--out",
+        type=Path,
+        help="study folder (default: out/ and the spec's name: out/demo, out/demo-evogym with --backend evogym)",
     )
     parser.add_argument("--workers", type=int, help="concurrent batches (default: the backend's)")
     parser.set_defaults(run=run)
@@ -58,22 +77,19 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from morphcomp.dataset.rows import study_frame
-    from morphcomp.errors import MorphcompError
     from morphcomp.fileio import atomic_write_text
     from morphcomp.report.inputs import ReportInputs, default_out_dir
     from morphcomp.report.writer import write_report
     from morphcomp.studies.driver import run_study
     from morphcomp.studies.spec import StudySpec
-    from morphcomp.training.backends import EVOGYM
 
     if args.workers is not None and args.workers <= 0:
         raise MorphcompError(f"--workers must be a positive integer, got {args.workers}")
     if args.spec is not None and args.backend is not None:
         raise MorphcompError("give --spec or --backend, not both: a spec names its own backend")
     started = time.monotonic()
-    backend = args.backend or "fast"
-    spec_path = args.spec or DEMO_SPECS[backend]
-    out = args.out or DEFAULT_OUT[backend]
+    spec_path = args.spec or bundled_demo(args.backend)
+    out = args.out or Path("out") / spec_path.stem
     spec = StudySpec.load(spec_path)
     executor = replace(spec.executor, workers=args.workers) if args.workers else spec.executor
     budget = f"{spec.timesteps:,} steps per run" if spec.timesteps else "the preset's budget"
