@@ -1,4 +1,4 @@
-"""Runs issue 15's four studies and publishes their results in ``results/``.
+"""Runs the published studies (issue 15's four, issue 28's) and publishes their results in ``results/``.
 
     python scripts/publish_results.py run      [--studies DIR]   # run or resume every study, then publish
     python scripts/publish_results.py run      --study NAME      # run or resume that one only (repeatable)
@@ -7,12 +7,14 @@
 
 ``run`` is resumable: stop it at any moment and run it again (each study resumes from its store and
 its batches from their last checkpoint). Each start and stop of a study is appended to
-``DIR/segments.jsonl`` with the machine it ran on, which ``publish`` copies into ``results/``.
+``DIR/segments.jsonl`` with the machine it ran on, which ``publish`` merges into ``results/``'s.
 
-``publish`` exports each study's runs and learning curves as CSV, writes the reports (Markdown and
-PNG figures) of the reproduction and the control sweep, and then ``results/README.md``. Every table in the README is the printed output of the
-``morphcomp analyze`` command shown above it, run on the published CSVs, so anyone can reproduce it;
-``check`` re-runs those commands and fails if any output differs.
+``publish`` exports the runs and learning curves of each study DIR holds as CSV, writes the reports
+(Markdown and PNG figures) of the reproduction and the control sweep, keeps the published CSVs of a
+study DIR does not hold, and then writes ``results/README.md``. Every table in the README is the
+printed output of the ``morphcomp analyze`` command shown above it, run on the published CSVs, so
+anyone can reproduce it; ``check`` re-runs those commands and fails if any output differs. An
+analysis of a study not published yet is left out until it is.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ import os
 import platform
 import re
 import shlex
-import shutil
 import signal
 import sqlite3
 import subprocess
@@ -34,18 +35,22 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-STUDIES = ("reproduction", "reproduction-paper-preset", "reproduction-seeds", "control-sweep")
-"""The specs in studies/ that make up the published results, in the order ``run`` runs them."""
-RUNNING_STUDIES = (
+STUDIES = (
+    "reproduction",
+    "reproduction-paper-preset",
+    "reproduction-seeds",
+    "control-sweep",
     "seeds-other-tasks",
     "control-sweep-obstacle",
     "control-sweep-bidirectional",
+    "reproduction-bidirectional",
     "paper-budget-walker",
 )
-"""Issue 28's studies (held-out fitness), which ``run`` runs after :data:`STUDIES`; they join the
-published set once they are done."""
+"""The specs in studies/ that make up the published results, in the order ``run`` runs them: issue
+15's four, then issue 28's (held-out fitness), which join results/ as each is done."""
 REPORT_STUDIES = ("reproduction", "control-sweep")
 """The studies whose report (Markdown and PNG figures) is published: the issue's two studies. The
 other two are read through the README's analyses; their reports, like the reports' SVG copies and
@@ -88,12 +93,12 @@ def _log_segment(studies_dir: Path, record: dict[str, object]) -> None:
 
 def run_studies(studies_dir: Path, names: tuple[str, ...] = STUDIES) -> int:
     """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`), in the order of
-    :data:`STUDIES` then :data:`RUNNING_STUDIES`; returns the first non-zero exit status."""
+    :data:`STUDIES`; returns the first non-zero exit status."""
     studies_dir.mkdir(parents=True, exist_ok=True)
     # A shell that starts a command in the background without job control makes it ignore SIGINT,
     # and its children with it; SIGINT is how this driver and its studies stop cleanly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    for name in (n for n in (*STUDIES, *RUNNING_STUDIES) if n in names):
+    for name in (n for n in STUDIES if n in names):
         spec = REPO / "studies" / f"{name}.toml"
         start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
         _log_segment(studies_dir, {**start, "event": "start"})
@@ -171,27 +176,54 @@ def publish_study(
     return clocks
 
 
+def published_studies(results_dir: Path) -> list[str]:
+    """The studies of :data:`STUDIES` that ``results_dir`` holds (their runs.csv), in that order."""
+    return [name for name in STUDIES if (results_dir / name / "runs.csv").exists()]
+
+
+def _merge_segments(studies_dir: Path, results_dir: Path) -> None:
+    """Appends to ``results_dir``'s segments.jsonl the segments of ``studies_dir`` it lacks: a study
+    folder's log holds the segments of its own machines, the published one every machine's."""
+    published = results_dir / SEGMENTS
+    kept = published.read_text().splitlines() if published.exists() else []
+    new = (studies_dir / SEGMENTS).read_text().splitlines() if (studies_dir / SEGMENTS).exists() else []
+    merged = kept + [line for line in new if line not in set(kept)]
+    if merged:
+        published.write_text("\n".join(merged) + "\n")
+
+
 def publish(studies_dir: Path, results_dir: Path) -> None:
-    """Exports every study in ``studies_dir`` into ``results_dir`` and writes its README.md."""
-    missing = [name for name in STUDIES if not (studies_dir / name / "study.sqlite").exists()]
-    if missing:
-        raise SystemExit(f"{studies_dir}: no study folder for {', '.join(missing)}; run `run` first")
+    """Exports every study of :data:`STUDIES` that ``studies_dir`` holds into ``results_dir`` and
+    writes its README.md. A study without a folder there keeps its published export (a study's store
+    outlives its machine only as study-runs/ keeps it), and one never published is left out until
+    it is done."""
+    stored = [name for name in STUDIES if (studies_dir / name / "study.sqlite").exists()]
+    if not stored:
+        raise SystemExit(f"{studies_dir}: no study folder of {', '.join(STUDIES)}; run `run` first")
     unfinished = {
-        name: runs for name in STUDIES if set(runs := _study_clocks(studies_dir / name)["runs"]) != {"done"}
+        name: runs for name in stored if set(runs := _study_clocks(studies_dir / name)["runs"]) != {"done"}
     }  # type: ignore[arg-type]
     if unfinished:
         raise SystemExit(f"not finished: {unfinished}; run `run` again to finish them")
-    provenance: dict[str, object] = {"studies": {}, "published_on": _machine(), "commit": _commit()}
-    for name in STUDIES:
-        provenance["studies"][name] = publish_study(  # type: ignore[index]
+    if "reproduction" in stored and "reproduction-seeds" not in stored:
+        raise SystemExit(
+            f"{studies_dir}: the reproduction's report needs reproduction-seeds' folder there too"
+        )
+    old = results_dir / PROVENANCE
+    provenance: dict[str, Any] = json.loads(old.read_text()) if old.exists() else {"studies": {}}
+    provenance |= {"published_on": _machine(), "commit": _commit()}
+    for name in stored:
+        provenance["studies"][name] = publish_study(
             studies_dir / name,
             results_dir / name,
             report=name in REPORT_STUDIES,
             replicates=studies_dir / "reproduction-seeds" if name == "reproduction" else None,
         )
-    segments = studies_dir / SEGMENTS
-    if segments.exists():
-        shutil.copyfile(segments, results_dir / SEGMENTS)
+    for name in published_studies(results_dir):
+        if name not in stored:
+            print(f"kept the published export of {name} (no study folder in {studies_dir})")
+    provenance["studies"] = {n: provenance["studies"][n] for n in STUDIES if n in provenance["studies"]}
+    _merge_segments(studies_dir, results_dir)
     (results_dir / PROVENANCE).write_text(json.dumps(provenance, indent=2) + "\n")
     write_readme(results_dir)
     size = sum(p.stat().st_size for p in results_dir.rglob("*") if p.is_file())
@@ -212,11 +244,44 @@ class Analysis:
     args: tuple[str, ...]
     intro: str
 
+    def studies(self, results: str) -> set[str]:
+        """The studies whose CSVs its arguments read (paths ``results/STUDY/...``)."""
+        return {
+            arg.split("/")[1]
+            for arg in self.args
+            if arg.startswith(f"{results}/") and arg.split("/")[1] in STUDIES
+        }
+
+
+def _sweep_analyses(results: str, study: str, task: str) -> list[Analysis]:
+    """The control sweep of ``study`` on ``task``: its two models with clustered SEs and its
+    figure, then its transfer to EvoGym."""
+    sweep = f"{results}/{study}"
+    figure = f"{results}/figures/{study}.png"
+    return [
+        Analysis(
+            f"Control sweep on {task}",
+            (f"{sweep}/runs.csv", "--interaction-comparison", "--sweep-figure", figure),
+            f"27 bodies × {task} × hidden sizes 16 to 256 (two layers), held-out fitness. x2 varies "
+            "within each body, so β2 is the slope of fitness on log2 FLOPs for a fixed body; its SE is "
+            "clustered by body, the unit that varies composite.\n\n"
+            f"![control sweep on {task}](figures/{study}.png)",
+        ),
+        Analysis(
+            f"Control sweep on {task}: transfer",
+            (f"{sweep}/runs.csv", "--transfer"),
+            "The sweep's selected policies replayed in real EvoGym on their held-out episodes.",
+        ),
+    ]
+
 
 def analyses(results: str) -> list[Analysis]:
     """The README's analyses, with paths under ``results`` (relative to the repository root)."""
     repro, seeds = f"{results}/reproduction", f"{results}/reproduction-seeds"
     paper, sweep = f"{results}/reproduction-paper-preset", f"{results}/control-sweep"
+    other_seeds, bidirectional = f"{results}/seeds-other-tasks", f"{results}/reproduction-bidirectional"
+    walker_1e6 = f"{results}/paper-budget-walker"
+    # Issue 15's analyses first, then issue 28's, so that a section keeps its number as studies join.
     return [
         Analysis(
             "Regression table beside the paper's (fast-simulator fitness)",
@@ -274,15 +339,68 @@ def analyses(results: str) -> list[Analysis]:
         ),
         Analysis(
             "Control complexity as its own variable",
-            (f"{sweep}/runs.csv", "--interaction-comparison", "--confounded", f"{repro}/runs.csv"),
+            (
+                f"{sweep}/runs.csv",
+                "--interaction-comparison",
+                "--confounded",
+                f"{repro}/runs.csv",
+                "--sweep-figure",
+                f"{results}/figures/control-sweep.png",
+            ),
             "27 bodies × Walker-v0 × hidden sizes 16 to 256 (two layers). Here x2 varies within each "
             "body, so it is not confounded with morphology as in the paper's design: the paper's model "
-            "and the interaction model, then this design's β2 against the reproduction's.",
+            "and the interaction model, then this design's β2 against the reproduction's.\n\n"
+            "![control sweep on Walker-v0](figures/control-sweep.png)",
         ),
         Analysis(
             "Control sweep: transfer",
             (f"{sweep}/runs.csv", "--transfer"),
             "The sweep's runs re-evaluated in real EvoGym.",
+        ),
+        Analysis(
+            "Seed noise on ObstacleTraverser-v1",
+            (f"{repro}/runs.csv", "--noise-ceiling", f"{other_seeds}/runs.csv"),
+            "9 bodies × ObstacleTraverser-v1 and BidirectionalWalker-v0 × seeds 0, 1, 2, held-out "
+            "fitness, against the reproduction. ObstacleTraverser-v1 is deterministic, so its held-out "
+            "fitness is the reproduction's protocol; BidirectionalWalker-v0's is not, and is refused here.",
+        ),
+        *_sweep_analyses(results, "control-sweep-obstacle", "ObstacleTraverser-v1"),
+        Analysis(
+            "BidirectionalWalker-v0 with held-out fitness",
+            (f"{bidirectional}/runs.csv",),
+            "The reproduction's BidirectionalWalker-v0 batch again (81 bodies, 2×256, `sane`, 102,400 "
+            "steps), with 10 goal sequences to select each run's policy and 10 others to score it.",
+        ),
+        Analysis(
+            "BidirectionalWalker-v0 with held-out fitness: transfer",
+            (f"{bidirectional}/runs.csv", "--transfer"),
+            "Its held-out episodes replayed in real EvoGym, with the fast simulator's goals and with "
+            "EvoGym's own draws.",
+        ),
+        Analysis(
+            "Seed noise on BidirectionalWalker-v0",
+            (f"{bidirectional}/runs.csv", "--noise-ceiling", f"{other_seeds}/runs.csv"),
+            "The same 9 bodies × 3 seeds against the held-out re-run of the reproduction's batch.",
+        ),
+        *_sweep_analyses(results, "control-sweep-bidirectional", "BidirectionalWalker-v0"),
+        Analysis(
+            "The paper's budget on Walker-v0",
+            (
+                f"{walker_1e6}/runs.csv",
+                "--budget-sensitivity",
+                "--curves",
+                f"{walker_1e6}/curves.csv",
+                "--figure",
+                f"{results}/figures/budget-sensitivity-1e6.png",
+            ),
+            "The reproduction's 81 Walker-v0 bodies, one 2×256 controller, 1e6 steps each: the regression "
+            "refitted at every evaluation (every 51,200 steps).\n\n"
+            "![budget sensitivity to 1e6 steps](figures/budget-sensitivity-1e6.png)",
+        ),
+        Analysis(
+            "The paper's budget on Walker-v0: transfer",
+            (f"{walker_1e6}/runs.csv", "--transfer"),
+            "Each 1e6-step run's selected policy re-evaluated in real EvoGym.",
         ),
     ]
 
@@ -354,25 +472,35 @@ To reproduce, from the repository root after `make setup` (resumable: run it aga
 .venv/bin/python scripts/publish_results.py run --studies out/results-studies
 ```
 
-It runs `studies/reproduction.toml`, `studies/reproduction-paper-preset.toml`,
-`studies/reproduction-seeds.toml` and `studies/control-sweep.toml` (102,400 env steps per run, the
-paper's 1e6 being out of reach here; the arithmetic is in `studies/reproduction.toml`), and then
-publishes this folder. Each study's CSVs are in its own folder, with the report (Markdown and PNG
-figures) of the reproduction and of the control sweep; `morphcomp report` on a study folder draws
-the others, and `morphcomp render` a run's GIF:
+It runs the specs `studies/STUDY.toml` of the studies below in that order (102,400 env steps per
+run, the paper's 1e6 being out of reach here except on Walker-v0 in `paper-budget-walker`; the
+arithmetic is in `studies/reproduction.toml`), and then publishes this folder. A study joins it once
+it is done; `publish --studies DIR` exports the studies DIR holds (`study-runs/` keeps the stores of
+those that run across sessions) and keeps the others' published CSVs. Each study's CSVs are in its
+own folder, with the report (Markdown and PNG figures) of the reproduction and of the control sweep;
+`morphcomp report` on a study folder draws the others, and `morphcomp render` a run's GIF:
 """
 
 
+FIGURE_FLAGS = ("--figure", "--sweep-figure")
+
+
 def _figure_output(args: tuple[str, ...], cwd: Path, scratch: Path | None) -> str:
-    """``_run_analysis``, with a ``--figure`` written into ``scratch`` where one is given and the
-    printed path put back, so that a check leaves the published figure as it is."""
-    if scratch is None or "--figure" not in args:
+    """``_run_analysis``, with a figure (:data:`FIGURE_FLAGS`) written into ``scratch`` where one is
+    given and the printed path put back, so that a check leaves the published figure as it is."""
+    flags = [flag for flag in FIGURE_FLAGS if flag in args]
+    if scratch is None or not flags:
         return _run_analysis(args, cwd)
     rerun = list(args)
-    at = rerun.index("--figure") + 1
-    published, rerun[at] = rerun[at], str(scratch / Path(rerun[at]).name)
+    published = {}
+    for flag in flags:
+        at = rerun.index(flag) + 1
+        published[flag], rerun[at] = rerun[at], str(scratch / Path(rerun[at]).name)
     output = _run_analysis(tuple(rerun), cwd)
-    return output.replace(str(Path(rerun[at]).with_suffix("")), str(Path(published).with_suffix("")))
+    for flag in flags:
+        scratch_path = Path(rerun[rerun.index(flag) + 1]).with_suffix("")
+        output = output.replace(str(scratch_path), str(Path(published[flag]).with_suffix("")))
+    return output
 
 
 def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
@@ -383,15 +511,22 @@ def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
         scratch: where a figure goes instead of ``results_dir/figures`` (for :func:`check`).
     """
     (scratch or results_dir / "figures").mkdir(exist_ok=True)
+    published = published_studies(results_dir)
     sections = [HEADER]
     sections.append(
         "\n".join(
             (f"- [{n}]({n}/report/report.md): " if n in REPORT_STUDIES else f"- {n}: ")
             + f"`{n}/runs.csv`, `{n}/curves.csv`"
-            for n in STUDIES
+            for n in published
         )
     )
-    for number, analysis in enumerate(analyses(results_dir.name), start=1):
+    if unpublished := [n for n in STUDIES if n not in published]:
+        sections.append(
+            "Not published yet (still running across sessions; `study-runs/README.md` says how far "
+            "each is): " + ", ".join(f"`studies/{n}.toml`" for n in unpublished) + "."
+        )
+    shown = [a for a in analyses(results_dir.name) if a.studies(results_dir.name) <= set(published)]
+    for number, analysis in enumerate(shown, start=1):
         output = _figure_output(analysis.args, results_dir.parent, scratch)
         sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
     sections += ["## Wall times and machines", _wall_times(results_dir)]
@@ -449,8 +584,8 @@ def main() -> int:
     parser.add_argument(
         "--study",
         action="append",
-        choices=(*STUDIES, *RUNNING_STUDIES),
-        help="run only this study (repeatable), and publish nothing; default: the published four, then publish",
+        choices=STUDIES,
+        help="run only this study (repeatable), and publish nothing; default: every study, then publish",
     )
     args = parser.parse_args()
     if args.action == "run":

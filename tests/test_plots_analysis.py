@@ -38,6 +38,23 @@ def assert_saved_and_not_blank(figure, path: Path) -> np.ndarray:
     return pixels
 
 
+def test_a_figure_drawn_twice_is_the_same_file(tmp_path, study) -> None:
+    """No date and no random ids: a republished figure changes only where its data does."""
+    dataset, analysis, _ = study
+    files = []
+    for name in ("a", "b"):
+        figure = tradeoff_figure(
+            dataset.task_frame("Walker-v0"), analysis.regression["Walker-v0"], task="Walker-v0"
+        )
+        files.append(
+            [
+                p.read_bytes()
+                for p in save_figure(figure, tmp_path / f"{name}.png", formats=("png", "svg", "pdf"))
+            ]
+        )
+    assert files[0] == files[1]
+
+
 def test_tradeoff_scatter_over_the_fitted_plane_shares_one_colour_scale(tmp_path, study) -> None:
     dataset, analysis, _ = study
     task = "Walker-v0"

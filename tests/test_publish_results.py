@@ -55,7 +55,7 @@ def _study(**kwargs) -> tuple[pd.DataFrame, pd.DataFrame]:
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
-    """A results/ folder of synthetic studies shaped as the four published ones, with its README."""
+    """A results/ folder of synthetic studies shaped as issue 15's four published ones, with its README."""
     results = tmp_path_factory.mktemp("published") / "results"
     runs, curves = _study(controllers=((256, 256),))
     _write(results / "reproduction", _with_evogym(runs, 1), curves)
@@ -68,7 +68,7 @@ def results(tmp_path_factory) -> Path:
     _write(results / "control-sweep", _with_evogym(runs, 4), curves)
     clocks = {
         name: {"runs": {"done": 81}, "batches": [{}] * 3, "training_s": 3600.0 * (i + 1), "outcomes_s": 60.0}
-        for i, name in enumerate(publish_results.STUDIES)
+        for i, name in enumerate(publish_results.STUDIES[:4])
     }
     provenance = {"studies": clocks, "published_on": {"cpu": "a CPU", "cores": 2}, "commit": "abc1234"}
     (results / publish_results.PROVENANCE).write_text(json.dumps(provenance))
@@ -78,8 +78,11 @@ def results(tmp_path_factory) -> Path:
 
 def test_every_table_is_the_commands_output(results: Path) -> None:
     blocks = publish_results.readme_blocks((results / "README.md").read_text())
+    # Only the analyses of published studies: issue 28's are not in this folder yet.
     assert [args for args, _ in blocks] == [
-        args for args in (a.args for a in publish_results.analyses("results"))
+        a.args
+        for a in publish_results.analyses("results")
+        if a.studies("results") <= set(publish_results.STUDIES[:4])
     ]
     assert [args[0] for args, _ in blocks] == [
         "results/reproduction/runs.csv", "results/reproduction/runs.csv", "results/reproduction/runs.csv",
@@ -96,6 +99,28 @@ def test_every_table_is_the_commands_output(results: Path) -> None:
     assert "Against the paper's Table 2" in published and "  paper " in published
     assert (results / "figures" / "budget-sensitivity.png").stat().st_size > 10_000
     assert publish_results.check(results) == []
+
+
+def test_a_study_joins_the_readme_with_its_analyses_once_published(results: Path, tmp_path: Path) -> None:
+    grown = tmp_path / "results"
+    shutil.copytree(results, grown)
+    assert "Not published yet" in (grown / "README.md").read_text()
+    assert "`studies/control-sweep-obstacle.toml`" in (grown / "README.md").read_text()
+    controllers = ((16, 16), (32, 32), (64, 64), (128, 128), (256, 256))
+    runs, curves = _study(n_bodies=27, tasks=("ObstacleTraverser-v1",), controllers=controllers, rng_seed=5)
+    _write(grown / "control-sweep-obstacle", _with_evogym(runs, 5), curves)
+    publish_results.write_readme(grown)
+    text = (grown / "README.md").read_text()
+    assert "## 11. Control sweep on ObstacleTraverser-v1\n" in text
+    assert "## 12. Control sweep on ObstacleTraverser-v1: transfer\n" in text
+    assert "`studies/control-sweep-obstacle.toml`" not in text and "control-sweep-bidirectional" in text
+    assert "SE clustered by body (27 bodies)" in text
+    assert (grown / "figures" / "control-sweep-obstacle.png").stat().st_size > 10_000
+    drawn = (grown / "figures" / "control-sweep-obstacle.png").stat().st_mtime_ns
+    assert publish_results.check(grown) == []
+    assert (
+        grown / "figures" / "control-sweep-obstacle.png"
+    ).stat().st_mtime_ns == drawn  # check draws elsewhere
 
 
 def test_check_names_a_table_edited_by_hand(results: Path, tmp_path: Path) -> None:
@@ -151,13 +176,13 @@ transfer = true
 """
 
 
-def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
+def test_a_real_study_is_published_with_its_clocks(results: Path, tmp_path: Path) -> None:
     from morphcomp.bodies.body import Body
 
     (tmp_path / "bodies").mkdir()
     Body.from_text("333/303").save(tmp_path / "bodies" / "a.json")
     (tmp_path / "tiny.toml").write_text(TINY_SPEC)
-    study = tmp_path / "study"
+    study = tmp_path / "studies" / "seeds-other-tasks"
     ran = morphcomp("study", "run", str(tmp_path / "tiny.toml"), "--out", str(study), "--no-progress")
     assert ran.returncode == 0, ran.stderr
     # The study's two seeds of one body are replicates of each other: the report gets its noise ceiling.
@@ -180,6 +205,29 @@ def test_a_real_study_is_published_with_its_clocks(tmp_path: Path) -> None:
     assert "| Walker-v0 | 1 | 2 |" in (report / "report.md").read_text()  # 1 replicate group of 2 runs
     linked = re.findall(r"\]\(([^)]+\.png)\)", (report / "report.md").read_text())
     assert linked and all((report / link).exists() for link in linked)
+
+    # Published beside the folder's other studies, which have no store here and keep their CSVs; its
+    # segments join the published ones, each once.
+    published = tmp_path / "results"
+    shutil.copytree(results, published)
+    kept = (published / "reproduction" / "runs.csv").read_bytes()
+    old, new = (
+        {"study": name, "cpu": "a CPU", "cores": 2, "memory_gib": 8}
+        for name in ("reproduction", "seeds-other-tasks")
+    )
+    (published / "segments.jsonl").write_text(json.dumps(old) + "\n")
+    (study.parent / "segments.jsonl").write_text(f"{json.dumps(new)}\n{json.dumps(old)}\n")
+    publish_results.publish(study.parent, published)
+    assert (published / "reproduction" / "runs.csv").read_bytes() == kept
+    assert pd.read_csv(published / "seeds-other-tasks" / "runs.csv").equals(runs)
+    provenance = json.loads((published / "provenance.json").read_text())
+    assert list(provenance["studies"]) == [*publish_results.STUDIES[:5]]
+    assert provenance["studies"]["seeds-other-tasks"] == clocks
+    assert (published / "segments.jsonl").read_text().splitlines() == [json.dumps(old), json.dumps(new)]
+    text = (published / "README.md").read_text()
+    assert "- seeds-other-tasks: `seeds-other-tasks/runs.csv`" in text
+    assert "results/reproduction/runs.csv --noise-ceiling results/seeds-other-tasks/runs.csv" in text
+    assert publish_results.check(published) == []
 
 
 @pytest.mark.skipif(not (ROOT / "results" / "README.md").exists(), reason="results/ is not published yet")

@@ -14,6 +14,9 @@ from morphcomp.fileio import atomic_write_bytes
 # EvoGym's renderer colours: empty, rigid black, soft grey, horizontal actuator orange, vertical blue.
 MATERIAL_COLORS = ("#ffffff", "#262626", "#bfbfbf", "#fc8a32", "#6babdb")
 MATERIAL_LABELS = ("empty", "rigid", "soft", "horizontal actuator", "vertical actuator")
+_UNDATED = {"svg": {"Date": None}, "pdf": {"CreationDate": None}}
+"""Metadata that would date a file: left out, so that a figure drawn again from the same data is
+the same file (a republished results/ then changes only where its numbers do)."""
 
 
 def save_figure(figure, path: Path, formats: Iterable[str] = ("png",), dpi: int = 150) -> list[Path]:
@@ -25,10 +28,14 @@ def save_figure(figure, path: Path, formats: Iterable[str] = ("png",), dpi: int 
         formats: file formats matplotlib understands, e.g. ``("png", "svg")``.
         dpi: resolution of raster formats.
     """
+    import matplotlib
+
     written = []
     for fmt in formats:
         buffer = io.BytesIO()
-        figure.savefig(buffer, format=fmt, dpi=dpi, bbox_inches="tight")
+        # The salt fixes the SVG's element ids, which matplotlib otherwise draws at random.
+        with matplotlib.rc_context({"svg.hashsalt": "morphcomp"}):
+            figure.savefig(buffer, format=fmt, dpi=dpi, bbox_inches="tight", metadata=_UNDATED.get(fmt))
         target = Path(path).with_suffix(f".{fmt}")
         atomic_write_bytes(target, buffer.getvalue())
         written.append(target)
