@@ -1,7 +1,9 @@
-"""Runs the published studies (issue 15's four, issue 28's) and publishes their results in ``results/``.
+"""Runs the published studies (issue 15's four, issue 28's) and co-design (issue 30's) and publishes
+their results in ``results/``.
 
     python scripts/publish_results.py run      [--studies DIR]   # run or resume every study, then publish
     python scripts/publish_results.py run      --study NAME      # run or resume that one only (repeatable)
+    python scripts/publish_results.py run      --study codesign-walker   # the co-design, three algorithms
     python scripts/publish_results.py publish  [--studies DIR]   # export, report and write README.md
     python scripts/publish_results.py check                      # README.md against fresh analyses
 
@@ -27,6 +29,7 @@ import os
 import platform
 import re
 import shlex
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -52,11 +55,18 @@ STUDIES = (
 """The specs in studies/ that make up the published results, in the order ``run`` runs them: issue
 15's four, then issue 28's (held-out fitness), which join results/ as each is done."""
 REPORT_STUDIES = ("reproduction", "control-sweep")
-"""The studies whose report (Markdown and PNG figures) is published: the issue's two studies. The
-other two are read through the README's analyses; their reports, like the reports' SVG copies and
-the GIFs (about 0.8 MB a task), would take results/ past its 5 MB (``morphcomp report`` on their
-study folders draws them)."""
-SIZE_LIMIT_BYTES = 5_000_000
+"""The studies whose report (Markdown and PNG figures) is published: issue 15's two studies. The
+others are read through the README's analyses; their reports, like the reports' SVG copies and the
+studies' GIFs (about 0.8 MB a task), would take results/ past :data:`SIZE_LIMIT_BYTES`
+(``morphcomp report`` on their study folders draws them)."""
+CODESIGN = "codesign-walker"
+"""Issue 30's published co-design: ``studies/codesign-walker.toml``, once per algorithm, each in its
+own folder (:func:`codesign_folder`), published in ``results/codesign/``."""
+CODESIGN_ALGORITHMS = ("map-elites", "ga", "random")
+CODESIGN_RESULTS = "codesign"
+SIZE_LIMIT_BYTES = 8_000_000
+"""results/ stays a small download beside the code: the CSVs its tables are computed from, the
+figures people look at, one GIF (the co-design's best elite)."""
 SEGMENTS = "segments.jsonl"
 PROVENANCE = "provenance.json"
 COMMAND_PROMPT = "$ "
@@ -91,27 +101,59 @@ def _log_segment(studies_dir: Path, record: dict[str, object]) -> None:
         os.fsync(log.fileno())
 
 
-def run_studies(studies_dir: Path, names: tuple[str, ...] = STUDIES) -> int:
-    """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`), in the order of
-    :data:`STUDIES`; returns the first non-zero exit status."""
+def codesign_folder(algorithm: str) -> str:
+    """The folder of the published co-design's run with ``algorithm``."""
+    return CODESIGN if algorithm == CODESIGN_ALGORITHMS[0] else f"{CODESIGN}-{algorithm}"
+
+
+def _run_logged(studies_dir: Path, name: str, command: list[str]) -> int:
+    """Runs ``command`` (a study or a co-design), logging its start and stop in segments.jsonl."""
+    start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
+    _log_segment(studies_dir, {**start, "event": "start"})
+    study = subprocess.Popen([sys.executable, "-m", "morphcomp", *command])
+    try:
+        status = study.wait()
+    except KeyboardInterrupt:  # the study got the same SIGINT: let it finish its own stop
+        status = study.wait()
+    _log_segment(studies_dir, {**start, "event": "stop", "stopped": time.time(), "returncode": status})
+    if status != 0:
+        print(f"study {name} stopped with exit status {status}; run the same command again to resume")
+    return status
+
+
+def run_studies(studies_dir: Path, names: tuple[str, ...] = (*STUDIES, CODESIGN)) -> int:
+    """Runs or resumes the studies ``names`` (default every one of :data:`STUDIES`, then the
+    co-design with each of :data:`CODESIGN_ALGORITHMS`), in that order; returns the first non-zero
+    exit status."""
     studies_dir.mkdir(parents=True, exist_ok=True)
     # A shell that starts a command in the background without job control makes it ignore SIGINT,
     # and its children with it; SIGINT is how this driver and its studies stop cleanly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    for name in (n for n in STUDIES if n in names):
-        spec = REPO / "studies" / f"{name}.toml"
-        start = {"study": name, "started": time.time(), "commit": _commit(), **_machine()}
-        _log_segment(studies_dir, {**start, "event": "start"})
-        study = subprocess.Popen(
-            [sys.executable, "-m", "morphcomp", "study", "run", str(spec), "--out", str(studies_dir / name)]
-        )
-        try:
-            status = study.wait()
-        except KeyboardInterrupt:  # the study got the same SIGINT: let it finish its own stop
-            status = study.wait()
-        _log_segment(studies_dir, {**start, "event": "stop", "stopped": time.time(), "returncode": status})
-        if status != 0:
-            print(f"study {name} stopped with exit status {status}; run the same command again to resume")
+    commands = [
+        (name, ["study", "run", str(REPO / "studies" / f"{name}.toml"), "--out", str(studies_dir / name)])
+        for name in STUDIES
+        if name in names
+    ]
+    if CODESIGN in names:
+        spec = str(REPO / "studies" / f"{CODESIGN}.toml")
+        commands += [
+            (
+                folder,
+                [
+                    "codesign",
+                    spec,
+                    "--out",
+                    str(studies_dir / folder),
+                    "--algorithm",
+                    algorithm,
+                    "--no-report",
+                ],
+            )
+            for algorithm in CODESIGN_ALGORITHMS
+            if (folder := codesign_folder(algorithm))
+        ]
+    for name, command in commands:
+        if (status := _run_logged(studies_dir, name, command)) != 0:
             return status
     return 0
 
@@ -192,14 +234,69 @@ def _merge_segments(studies_dir: Path, results_dir: Path) -> None:
         published.write_text("\n".join(merged) + "\n")
 
 
+def _stored_codesigns(studies_dir: Path) -> list[str]:
+    folders = map(codesign_folder, CODESIGN_ALGORITHMS)
+    return [folder for folder in folders if (studies_dir / folder / "study.sqlite").exists()]
+
+
+def _codesign_unfinished(folder: Path) -> str | None:
+    """Why the co-design in ``folder`` is not finished (its budget, its retrained elites), or None."""
+    from morphcomp.report.codesign import codesign_frames
+
+    frames = codesign_frames(folder)
+    settings = frames["identity"]["codesign"]
+    trained = int(frames["generations"]["evaluations"].iloc[-1])
+    if trained < settings["evaluations"]:
+        return f"{trained} of {settings['evaluations']} children trained"
+    retrained = frames["retrained"]
+    if len(retrained) < min(settings["retrain_top_k"], len(frames["elites"])) or set(retrained["status"]) - {
+        "done"
+    }:
+        return "its best elites are not all retrained"
+    if "evogym_fitness" in retrained and retrained["evogym_fitness"].isna().any():
+        return "its retrained elites are not all re-evaluated in EvoGym"
+    return None
+
+
+def publish_codesign(studies_dir: Path, out: Path) -> dict[str, object]:
+    """Exports each finished run of the co-design that ``studies_dir`` holds into ``out/FOLDER``
+    (``report.codesign.export_codesign``), and, with the MAP-Elites run there, its report beside
+    the others' curves into ``out/report`` (Markdown, PNG figures and the best elite's GIF); returns
+    the runs' clocks. A run ``studies_dir`` does not hold keeps its published export."""
+    from morphcomp.report.codesign import export_codesign, write_codesign_report
+
+    folders = _stored_codesigns(studies_dir)
+    unfinished = {f: why for f in folders if (why := _codesign_unfinished(studies_dir / f)) is not None}
+    if unfinished:
+        raise SystemExit(f"co-design not finished: {unfinished}; run `run --study {CODESIGN}` again")
+    for folder in folders:
+        export_codesign(studies_dir / folder, out / folder)
+    if CODESIGN in folders:
+        drawn = studies_dir / CODESIGN / "report"
+        had_report = drawn.exists()
+        others = [studies_dir / f for f in folders if f != CODESIGN]
+        write_codesign_report(studies_dir / CODESIGN, compare=others)
+        shutil.rmtree(out / "report", ignore_errors=True)
+        (out / "report" / "figures").mkdir(parents=True)
+        for name in ["report.md", *(p.name for p in drawn.glob("*.gif"))]:
+            shutil.copyfile(drawn / name, out / "report" / name)
+        for figure in (drawn / "figures").glob("*.png"):
+            shutil.copyfile(figure, out / "report" / "figures" / figure.name)
+        if not had_report:
+            shutil.rmtree(drawn)
+    return {folder: _study_clocks(studies_dir / folder) for folder in folders}
+
+
 def publish(studies_dir: Path, results_dir: Path) -> None:
     """Exports every study of :data:`STUDIES` that ``studies_dir`` holds into ``results_dir`` and
     writes its README.md. A study without a folder there keeps its published export (a study's store
     outlives its machine only as study-runs/ keeps it), and one never published is left out until
     it is done."""
     stored = [name for name in STUDIES if (studies_dir / name / "study.sqlite").exists()]
-    if not stored:
-        raise SystemExit(f"{studies_dir}: no study folder of {', '.join(STUDIES)}; run `run` first")
+    if not stored and not _stored_codesigns(studies_dir):
+        raise SystemExit(
+            f"{studies_dir}: no study folder of {', '.join(STUDIES)} or {CODESIGN}; run `run` first"
+        )
     unfinished = {
         name: runs for name in stored if set(runs := _study_clocks(studies_dir / name)["runs"]) != {"done"}
     }  # type: ignore[arg-type]
@@ -222,7 +319,9 @@ def publish(studies_dir: Path, results_dir: Path) -> None:
     for name in published_studies(results_dir):
         if name not in stored:
             print(f"kept the published export of {name} (no study folder in {studies_dir})")
-    provenance["studies"] = {n: provenance["studies"][n] for n in STUDIES if n in provenance["studies"]}
+    provenance["studies"] |= publish_codesign(studies_dir, results_dir / CODESIGN_RESULTS)
+    order = [*STUDIES, *map(codesign_folder, CODESIGN_ALGORITHMS)]
+    provenance["studies"] = {n: provenance["studies"][n] for n in order if n in provenance["studies"]}
     _merge_segments(studies_dir, results_dir)
     (results_dir / PROVENANCE).write_text(json.dumps(provenance, indent=2) + "\n")
     write_readme(results_dir)
@@ -503,6 +602,38 @@ def _figure_output(args: tuple[str, ...], cwd: Path, scratch: Path | None) -> st
     return output
 
 
+def _codesign_section(codesign_dir: Path) -> list[str]:
+    """The README's co-design section, from the exported runs in ``codesign_dir`` (none: no section)."""
+    from morphcomp.report.codesign import codesign_comparison
+
+    folders = {
+        a: codesign_dir / f
+        for a in CODESIGN_ALGORITHMS
+        if (codesign_dir / (f := codesign_folder(a))).is_dir()
+    }
+    if not folders:
+        return []
+    report = codesign_dir / "report" / "report.md"
+    figure = codesign_dir / "report" / "figures" / "curves.png"
+    links = []
+    if report.exists():
+        links.append(
+            f"The MAP-Elites run's report: [{CODESIGN_RESULTS}/report/report.md]({CODESIGN_RESULTS}/report/report.md)."
+        )
+    if figure.exists():
+        links.append(f"![co-design curves]({CODESIGN_RESULTS}/report/figures/curves.png)")
+    return [
+        "## Co-design on Walker-v0",
+        f"`studies/{CODESIGN}.toml` with each algorithm at the same budget of children × steps "
+        "(`morphcomp codesign --algorithm`), every child trained by the same batched PPO and told to the "
+        "same scoring archive (composite bin × controller size); then each run's best elites retrained "
+        "at the longer budget and re-evaluated in real EvoGym. CSVs per run in "
+        f"`{CODESIGN_RESULTS}/FOLDER/` (generations, elites, retrained, runs).",
+        *links,
+        codesign_comparison(folders),
+    ]
+
+
 def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
     """The README of ``results_dir``: every analysis run afresh on its CSVs.
 
@@ -520,7 +651,10 @@ def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
             for n in published
         )
     )
-    if unpublished := [n for n in STUDIES if n not in published]:
+    unpublished = [n for n in STUDIES if n not in published]
+    if not (results_dir / CODESIGN_RESULTS).is_dir():
+        unpublished.append(CODESIGN)
+    if unpublished:
         sections.append(
             "Not published yet (still running across sessions; `study-runs/README.md` says how far "
             "each is): " + ", ".join(f"`studies/{n}.toml`" for n in unpublished) + "."
@@ -529,6 +663,7 @@ def readme_text(results_dir: Path, *, scratch: Path | None = None) -> str:
     for number, analysis in enumerate(shown, start=1):
         output = _figure_output(analysis.args, results_dir.parent, scratch)
         sections += [f"## {number}. {analysis.title}", analysis.intro, _render(analysis.args, output)]
+    sections += _codesign_section(results_dir / CODESIGN_RESULTS)
     sections += ["## Wall times and machines", _wall_times(results_dir)]
     return "\n\n".join(sections) + "\n"
 
@@ -584,12 +719,13 @@ def main() -> int:
     parser.add_argument(
         "--study",
         action="append",
-        choices=STUDIES,
-        help="run only this study (repeatable), and publish nothing; default: every study, then publish",
+        choices=(*STUDIES, CODESIGN),
+        help=f"run only this study (repeatable; {CODESIGN}: its three algorithms), and publish nothing; "
+        "default: every study and the co-design, then publish",
     )
     args = parser.parse_args()
     if args.action == "run":
-        status = run_studies(args.studies, tuple(args.study or STUDIES))
+        status = run_studies(args.studies, tuple(args.study or (*STUDIES, CODESIGN)))
         if status != 0 or args.study:
             return status
     if args.action in ("run", "publish"):

@@ -233,3 +233,93 @@ def test_a_real_study_is_published_with_its_clocks(results: Path, tmp_path: Path
 @pytest.mark.skipif(not (ROOT / "results" / "README.md").exists(), reason="results/ is not published yet")
 def test_the_published_results_reproduce_from_their_csvs() -> None:
     assert publish_results.check(ROOT / "results") == []
+
+
+TINY_CODESIGN = """
+name = "codesign-tiny"
+tasks = ["Walker-v0"]
+controllers = [[8, 8], [16, 16]]
+preset = "sane"
+backend = "fast"
+timesteps = 512
+
+[overrides]
+eval_interval = 256
+
+[codesign]
+evaluations = 4
+batch_size = 2
+composite_bins = 3
+reference = 500
+retrain_top_k = 1
+retrain_timesteps = 512
+
+[executor]
+max_attempts = 1
+
+[outcomes]
+transfer = true
+"""
+
+
+@pytest.fixture(scope="module")
+def codesigns(tmp_path_factory) -> Path:
+    """Real tiny co-designs, MAP-Elites and random, in the folders the published one uses."""
+    from morphcomp.codesign.driver import run_codesign
+    from morphcomp.codesign.spec import CodesignSpec
+
+    studies = tmp_path_factory.mktemp("codesigns")
+    (studies / "spec.toml").write_text(TINY_CODESIGN)
+    spec = CodesignSpec.load(studies / "spec.toml")
+    for algorithm in ("map-elites", "random"):
+        folder = studies / publish_results.codesign_folder(algorithm)
+        run_codesign(spec, TINY_CODESIGN, folder, algorithm=algorithm, progress=False)
+    return studies
+
+
+def test_a_codesign_is_published_with_its_curves_elites_and_retrained_elites(
+    codesigns: Path, results: Path, tmp_path: Path
+) -> None:
+    from morphcomp.report.codesign import codesign_frames
+
+    published = tmp_path / "results"
+    shutil.copytree(results, published)
+    assert "`studies/codesign-walker.toml`" in (published / "README.md").read_text()  # not published yet
+    publish_results.publish(codesigns, published)
+    out = published / "codesign"
+    for algorithm, folder in (("map-elites", "codesign-walker"), ("random", "codesign-walker-random")):
+        frames = codesign_frames(codesigns / folder)
+        generations = pd.read_csv(out / folder / "generations.csv")
+        assert (
+            generations["env_steps"].tolist() == frames["generations"]["env_steps"].tolist() == [1024, 2048]
+        )
+        elites = pd.read_csv(out / folder / "elites.csv")
+        assert elites["fitness"].max() == generations["best"].iloc[-1]
+        retrained = pd.read_csv(out / folder / "retrained.csv")
+        assert len(retrained) == 1 and retrained["evogym_fitness"].notna().all()
+        runs = pd.read_csv(out / folder / "runs.csv")
+        assert set(retrained["run_key"]) < set(runs["run_key"]) and len(runs) == 5  # 4 children, 1 retrained
+        row = f"| {algorithm} | 4 | 2 | 2,048 | "
+        text = (published / "README.md").read_text()
+        assert (
+            row in text
+            and f"| 512 | {retrained['fitness'].max():.4g} | {retrained['evogym_fitness'].max():.4g} | 2,560 |"
+            in text
+        )
+    assert (out / "report" / "report.md").exists() and (out / "report" / "figures" / "curves.png").exists()
+    assert list((out / "report").glob("*.gif")), "the best retrained elite's GIF in EvoGym"
+    assert not (codesigns / "codesign-walker" / "report").exists()  # drawn there, moved, not left behind
+    assert "`studies/codesign-walker.toml`" not in (published / "README.md").read_text().split("## 1.")[0]
+    provenance = json.loads((published / "provenance.json").read_text())
+    assert list(provenance["studies"])[-2:] == ["codesign-walker", "codesign-walker-random"]
+    assert publish_results.check(published) == []
+
+
+def test_an_unfinished_codesign_is_not_published(codesigns: Path, tmp_path: Path) -> None:
+    studies = tmp_path / "studies"
+    shutil.copytree(codesigns / "codesign-walker", studies / "codesign-walker")
+    with sqlite3.connect(studies / "codesign-walker" / "study.sqlite") as db:
+        db.execute("DELETE FROM codesign_retrained")
+    with pytest.raises(SystemExit, match="its best elites are not all retrained"):
+        publish_results.publish(studies, tmp_path / "results")
+    assert not (tmp_path / "results" / "codesign").exists()

@@ -25,6 +25,7 @@ from morphcomp.studies.store import StudyStore
 FRONTIER_QUANTILES = (0.5, 0.75, 0.9)
 """The fitness thresholds of the frontier: these quantiles of the elites' fitness."""
 GALLERY_SIZE = 8
+RETRAINED_COLUMNS = ["rank", "child", "run_key", "controller", "status", "fitness", "log2_flops"]
 
 
 def codesign_frames(study_dir: Path) -> dict[str, Any]:
@@ -48,7 +49,7 @@ def codesign_frames(study_dir: Path) -> dict[str, Any]:
         retrained = pd.DataFrame(store.query(
             "SELECT t.rank, t.child, t.run_key, runs.controller, runs.status, r.fitness, r.log2_flops "
             "FROM codesign_retrained t JOIN runs USING (run_key) LEFT JOIN results r USING (run_key) ORDER BY t.rank"
-        ))  # fmt: skip
+        ), columns=RETRAINED_COLUMNS)  # fmt: skip
     if not retrained.empty:
         dataset = study_frame(study_dir)
         if "evogym_fitness" in dataset:
@@ -179,3 +180,71 @@ def write_codesign_report(
                 page.paragraph(reason)
         write_pages(page, f"co-design {identity['study']['name']}")
     return out_dir / "report.html"
+
+
+EXPORTED_TABLES = ("generations", "elites", "retrained")
+"""The frames of :func:`codesign_frames` that :func:`export_codesign` writes, each as ``NAME.csv``."""
+EVOGYM_GA_ANCHOR = (10.56, 2.6e7)
+"""EvoGym's GA on Walker-v0 (shared notes, codesign.md): best reward 10.56 with 100 bodies × 500 PPO
+iterations × 512 steps, about 2.6e7 env steps."""
+
+
+def export_codesign(study_dir: Path, out_dir: Path) -> None:
+    """Writes a co-design's ``generations.csv``, ``elites.csv`` (the final archive, without the
+    grids that ``body`` spells) and ``retrained.csv`` into ``out_dir``, and ``runs.csv``, every
+    child and retrained elite as a dataset row (``morphcomp study export``'s columns)."""
+    from morphcomp.dataset.rows import export_dataset
+    from morphcomp.fileio import atomic_write_text
+
+    frames = codesign_frames(study_dir)
+    frames["elites"] = (
+        frames["elites"]
+        .drop(columns=["grid_json"])
+        .assign(cell=frames["elites"]["cell"].map(lambda cell: "/".join(map(str, cell))))
+    )
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    for name in EXPORTED_TABLES:
+        atomic_write_text(Path(out_dir) / f"{name}.csv", frames[name].to_csv(index=False))
+    export_dataset(study_dir, Path(out_dir) / "runs.csv")
+
+
+def codesign_comparison(folders: dict[str, Path]) -> str:
+    """Markdown tables of exported co-designs (:func:`export_codesign`), one row per label: the
+    search's final coverage, QD-score and best fitness at its env steps, then the retrained
+    elites, the best one beside EvoGym's GA; and each search's statistics generation by
+    generation."""
+    summary = [
+        "| algorithm | children | generations | search env steps | coverage | QD-score | best fitness "
+        "| retrained | retraining env steps | best retrained (fast) | best retrained in EvoGym | env steps in all |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    by_generation = ["| algorithm | generation | children | env steps | coverage | QD-score | best fitness |",
+                     "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+
+    def value(number: float) -> str:
+        return f"{number:.4g}" if math.isfinite(number) else "–"
+
+    for label, folder in folders.items():
+        generations = pd.read_csv(folder / "generations.csv")
+        retrained = pd.read_csv(folder / "retrained.csv")
+        runs = pd.read_csv(folder / "runs.csv")
+        last = generations.iloc[-1]
+        retraining_steps = int(runs.loc[runs["run_key"].isin(retrained["run_key"]), "timesteps"].sum())
+        evogym = retrained["evogym_fitness"] if "evogym_fitness" in retrained else pd.Series(dtype=float)
+        summary.append(
+            f"| {label} | {int(last['evaluations'])} | {len(generations)} | {int(last['env_steps']):,} "
+            f"| {last['coverage']:.1%} | {last['qd_score']:.3f} | {value(last['best'])} | {len(retrained)} "
+            f"| {retraining_steps:,} | {value(retrained['fitness'].max())} | {value(evogym.max())} "
+            f"| {int(last['env_steps']) + retraining_steps:,} |"
+        )
+        by_generation += [
+            f"| {label} | {int(g.generation)} | {int(g.evaluations)} | {int(g.env_steps):,} | {g.coverage:.1%} "
+            f"| {g.qd_score:.3f} | {value(g.best)} |"
+            for g in generations.itertuples()
+        ]
+    reward, steps = EVOGYM_GA_ANCHOR
+    anchor = (
+        f"EvoGym's GA on Walker-v0 reaches {reward} with about {steps / 1e7:.1f}e7 env steps (shared notes, "
+        "codesign.md); `best retrained in EvoGym` is the number to set beside it."
+    )
+    return "\n".join(summary) + "\n\n" + anchor + "\n\n" + "\n".join(by_generation)
