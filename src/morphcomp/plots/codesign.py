@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 from matplotlib import rc_context
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import EngFormatter, MaxNLocator
 
 from morphcomp.plots.analysis import STYLE
 
@@ -69,6 +69,8 @@ def search_curves(curves: pd.DataFrame) -> Figure:
         for ax, (column, label) in zip(axes, CURVE_QUANTITIES, strict=True):
             for name, rows in curves.groupby("label", sort=False):
                 ax.plot(rows["env_steps"], rows[column], marker=".", drawstyle="steps-post", label=str(name))
+            # Engineering notation (250k, 10M): a co-design's step counts overlap as plain integers.
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
             ax.set_xlabel("env steps")
             ax.set_ylabel(label)
         axes[0].legend(fontsize=8)
