@@ -324,6 +324,11 @@ def resolve_config(
         value = parse_value(raw) if isinstance(raw, str) else raw
         if key in setting_values:
             setting_values[key] = _coerce(key, value, setting_values[key])
+        elif key == "use_sde" and value is not False:
+            raise MorphcompError(
+                f"--set use_sde={raw} (gSDE exploration) is not supported: every run writes its actor as a "
+                "portable .npz policy, which has no state-dependent noise layer; leave use_sde unset"
+            )
         elif key in allowed:
             hyperparameters[key] = _coerce(key, value, base[key]) if key in base else value
         else:
