@@ -269,11 +269,20 @@ def codesigns(tmp_path_factory) -> Path:
     from morphcomp.codesign.spec import CodesignSpec
 
     studies = tmp_path_factory.mktemp("codesigns")
-    (studies / "spec.toml").write_text(TINY_CODESIGN)
-    spec = CodesignSpec.load(studies / "spec.toml")
-    for algorithm in ("map-elites", "random"):
+    # The random search retrains nothing, to keep the suite short; MAP-Elites retrains its best.
+    for algorithm, text in (
+        ("map-elites", TINY_CODESIGN),
+        ("random", TINY_CODESIGN.replace("retrain_top_k = 1", "retrain_top_k = 0")),
+    ):
+        (studies / f"{algorithm}.toml").write_text(text)
         folder = studies / publish_results.codesign_folder(algorithm)
-        run_codesign(spec, TINY_CODESIGN, folder, algorithm=algorithm, progress=False)
+        run_codesign(
+            CodesignSpec.load(studies / f"{algorithm}.toml"),
+            text,
+            folder,
+            algorithm=algorithm,
+            progress=False,
+        )
     return studies
 
 
@@ -296,16 +305,16 @@ def test_a_codesign_is_published_with_its_curves_elites_and_retrained_elites(
         elites = pd.read_csv(out / folder / "elites.csv")
         assert elites["fitness"].max() == generations["best"].iloc[-1]
         retrained = pd.read_csv(out / folder / "retrained.csv")
-        assert len(retrained) == 1 and retrained["evogym_fitness"].notna().all()
         runs = pd.read_csv(out / folder / "runs.csv")
-        assert set(retrained["run_key"]) < set(runs["run_key"]) and len(runs) == 5  # 4 children, 1 retrained
-        row = f"| {algorithm} | 4 | 2 | 2,048 | "
         text = (published / "README.md").read_text()
-        assert (
-            row in text
-            and f"| 512 | {retrained['fitness'].max():.4g} | {retrained['evogym_fitness'].max():.4g} | 2,560 |"
-            in text
-        )
+        assert f"| {algorithm} | 4 | 2 | 2,048 | " in text
+        if algorithm == "random":
+            assert retrained.empty and len(runs) == 4 and "| 0 | 0 | – | – | 2,048 |" in text
+            continue
+        assert len(retrained) == 1 and retrained["evogym_fitness"].notna().all()
+        assert set(retrained["run_key"]) < set(runs["run_key"]) and len(runs) == 5  # 4 children, 1 retrained
+        best, in_evogym = retrained["fitness"].max(), retrained["evogym_fitness"].max()
+        assert f"| 1 | 512 | {best:.4g} | {in_evogym:.4g} | 2,560 |" in text
     assert (out / "report" / "report.md").exists() and (out / "report" / "figures" / "curves.png").exists()
     assert list((out / "report").glob("*.gif")), "the best retrained elite's GIF in EvoGym"
     assert not (codesigns / "codesign-walker" / "report").exists()  # drawn there, moved, not left behind
