@@ -250,7 +250,10 @@ def test_same_seed_same_run_and_another_seed_differs(tmp_path) -> None:
         ({"overrides": {"eval_interval": "0"}}, "eval_interval must be a whole number of at least 1"),
         ({"overrides": {"batch_size": "1"}}, "invalid ppo hyperparameters"),
         ({"overrides": {"use_sde": "true"}}, "--set use_sde=true (gSDE exploration) is not supported"),
-        ({"algo": "sac", "overrides": {"use_sde": True}}, "--set use_sde=True (gSDE exploration) is not supported"),
+        (
+            {"algo": "sac", "overrides": {"use_sde": True}},
+            "--set use_sde=True (gSDE exploration) is not supported",
+        ),
         ({"hidden": (256, 0)}, "hidden sizes must be positive"),
         ({"timesteps": 0}, "timesteps must be a whole number of at least 1"),
         ({"seed": -1}, "seed must be a non-negative integer"),
