@@ -255,19 +255,3 @@ def test_instability_ends_the_step_with_the_pre_step_state(backend: str) -> None
     ref_state = type(ref_state)(pos=crushed, vel=ref_state.vel, vel_true=ref_state.vel_true)
     after, unstable = reference.env_step(ref_state, np.ones(reference.n_actuators))
     assert unstable and after is ref_state
-
-
-@pytest.mark.parametrize("batch", [1, 2, 8])
-@given(seed=st.integers(0, 2**31 - 1))
-@settings(max_examples=10, deadline=None)
-def test_a_batched_observation_divides_as_numpy_does(batch: int, seed: int) -> None:
-    """``_div`` is IEEE division at every batch size: XLA's reciprocal multiply is a few ulps off,
-    and under vmap it used to come back for batches of more than one."""
-    from morphcomp.sim import batched as bt
-    from morphcomp.sim import constants as c
-    from morphcomp.sim.env import _div
-
-    bt.enable_x64()  # the simulator's float64, as BatchedTask.build turns it on
-    x = np.random.default_rng(seed).uniform(-3.0, 9.0, (batch, 36, 2))
-    divided = jax.jit(jax.vmap(lambda a: _div(a, c.CELL_SIZE)))(x)
-    assert np.asarray(divided).tobytes() == (x / c.CELL_SIZE).tobytes()

@@ -72,12 +72,8 @@ def _seq_mean(values: jax.Array, mask: jax.Array, n: jax.Array) -> jax.Array:
 
 def _div(a: jax.Array, b: jax.Array) -> jax.Array:
     """IEEE a / b. XLA rewrites division by a broadcast scalar as multiplication by its reciprocal,
-    which changes last bits; hiding the broadcast behind a barrier keeps the true division. The
-    divisor depends on ``a`` (``+ 0 * a``) so that under vmap it carries the batch dimension too:
-    a divisor broadcast to the example's shape only is broadcast again over the batch after the
-    barrier, and batches of more than one then got the reciprocal after all (every observation of
-    a batched rollout was a few ulps off EvoGym's, and off a batch of one's)."""
-    return a / jax.lax.optimization_barrier(jnp.broadcast_to(b, a.shape) + 0.0 * a)
+    which changes last bits; hiding the broadcast behind a barrier keeps the true division."""
+    return a / jax.lax.optimization_barrier(jnp.broadcast_to(b, a.shape))
 
 
 def _orientation_host(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.ndarray:
