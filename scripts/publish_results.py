@@ -229,7 +229,8 @@ def _merge_segments(studies_dir: Path, results_dir: Path) -> None:
     published = results_dir / SEGMENTS
     kept = published.read_text().splitlines() if published.exists() else []
     new = (studies_dir / SEGMENTS).read_text().splitlines() if (studies_dir / SEGMENTS).exists() else []
-    merged = kept + [line for line in new if line not in set(kept)]
+    seen = set(kept)
+    merged = kept + [line for line in new if line not in seen]
     if merged:
         published.write_text("\n".join(merged) + "\n")
 
