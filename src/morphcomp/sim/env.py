@@ -1,7 +1,7 @@
 """The three tasks on the batched physics: a pure functional API, batched over bodies and environments.
 
 The physics of ``step`` is :mod:`morphcomp.sim.batched` (JAX, any device) or
-:mod:`morphcomp.sim.kernel_numba` (a compiled CPU kernel behind ``jax.pure_callback``); see
+:mod:`morphcomp.sim.kernel_numba` (a compiled CPU kernel behind :func:`~morphcomp.sim.host_call.host_call`); see
 :class:`BatchedTask`'s ``backend``.
 
 ``reset(key, params) -> (state, obs)`` and ``step(state, action) -> (state, obs, reward, done, info)``
@@ -28,6 +28,7 @@ from morphcomp.errors import MorphcompError
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
 from morphcomp.sim import kernel_numba
+from morphcomp.sim.host_call import host_call
 from morphcomp.sim.orientation_numba import orientations
 from morphcomp.sim.padding import Padding, padding_for
 from morphcomp.sim.tasks import UNSTABLE_PENALTY, TaskSpec, task_spec, task_world
@@ -76,7 +77,7 @@ def _div(a: jax.Array, b: jax.Array) -> jax.Array:
     return a / jax.lax.optimization_barrier(jnp.broadcast_to(b, a.shape))
 
 
-def _orientation_host(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.ndarray:
+def _orientation_host(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> tuple[np.ndarray]:
     """``reference.orientation`` for a batch of padded bodies: (..., P, 2), (..., P, 2), (...) -> (...).
 
     Runs on the host (compiled: :mod:`morphcomp.sim.orientation_numba`) because XLA contracts
@@ -89,13 +90,13 @@ def _orientation_host(pos: np.ndarray, pos0: np.ndarray, n: np.ndarray) -> np.nd
     pos = pos.reshape(-1, *pos.shape[-2:])
     pos0 = pos0.reshape(-1, *pos0.shape[-2:])
     n = np.asarray(n).reshape(-1)
-    return orientations(pos, pos0, n).reshape(batch).astype(pos.dtype)
+    return (orientations(pos, pos0, n).reshape(batch).astype(pos.dtype),)
 
 
 def orientation_obs(pos: jax.Array, pos0: jax.Array, n: jax.Array) -> jax.Array:
     """EvoGym's orientation observation, computed bit-exactly on the host (see ``_orientation_host``)."""
     shape = jax.ShapeDtypeStruct(n.shape, pos.dtype)
-    return jax.pure_callback(_orientation_host, shape, pos, pos0, n, vmap_method="expand_dims")
+    return host_call(_orientation_host, [shape], pos, pos0, n, vmap_method="expand_dims")[0]
 
 
 def floor_obs(
@@ -148,7 +149,7 @@ class BatchedTask:
         window: world columns searched for terrain contacts per substep.
         backend: the physics of ``step``: ``"jax"`` (:mod:`morphcomp.sim.batched`, any device) or
             ``"numba"`` (:mod:`morphcomp.sim.kernel_numba`, a compiled CPU kernel called through
-            ``jax.pure_callback``; float64 only, no contact slots so never an overflow). Both pass
+            :func:`~morphcomp.sim.host_call.host_call`; float64 only, no contact slots so never an overflow). Both pass
             the same parity tests against EvoGym.
     """
 

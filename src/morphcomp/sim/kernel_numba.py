@@ -29,7 +29,7 @@ rounded.
 
 :func:`env_step` runs one env step (30 substeps) for N independent robots in parallel (``prange``
 over contiguous chunks of robots, each of which allocates its scratch and copies the terrain into
-its tables once); :func:`env_step_callback` calls it from JAX through ``jax.pure_callback``, so
+its tables once); :func:`env_step_callback` calls it from JAX through :mod:`morphcomp.sim.host_call`, so
 :class:`morphcomp.sim.env.BatchedTask` keeps its pure, jittable, vmappable API on this backend. The
 JAX path (:mod:`morphcomp.sim.batched`) stays the one for GPUs.
 """
@@ -44,6 +44,7 @@ from numba import get_num_threads, njit, prange
 
 from morphcomp.sim import batched as bt
 from morphcomp.sim import constants as c
+from morphcomp.sim.host_call import host_call
 from morphcomp.sim.neighbours_numba import (
     BOX_MARGIN,
     build_neighbours,
@@ -452,7 +453,7 @@ def env_step(
 def env_step_callback(
     terrain: tuple, params: bt.BodyParams, state: bt.State, action: jax.Array
 ) -> tuple[bt.State, jax.Array, jax.Array]:
-    """:func:`morphcomp.sim.batched.env_step` on this kernel, through ``jax.pure_callback``.
+    """:func:`morphcomp.sim.batched.env_step` on this kernel, through :func:`~morphcomp.sim.host_call.host_call`.
 
     Same signature and results as the JAX function (``overflow`` is always False: the kernel has no
     fixed contact slots), jittable and vmappable (vmapped calls reach the kernel as one batch).
@@ -483,5 +484,5 @@ def env_step_callback(
         jax.ShapeDtypeStruct(state.pos.shape[:-2], np.bool_),
     )
     args = (state.pos, state.vel, state.vel_true, action, *(getattr(params, name) for name in names))
-    pos, vel, vel_true, unstable = jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+    pos, vel, vel_true, unstable = host_call(host, shapes, *args, vmap_method="broadcast_all")
     return bt.State(pos=pos, vel=vel, vel_true=vel_true), unstable, jax.numpy.zeros_like(unstable)

@@ -5,15 +5,12 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from morphcomp.training.episodes import Episode
 from morphcomp.training.portable import PortablePolicy
-
-if TYPE_CHECKING:
-    pass
 
 
 def portable_policy(params: Any, lane: int, *, obs_dim: int, act_dim: int, rescale: bool) -> PortablePolicy:
@@ -41,19 +38,29 @@ class LaneEvaluator:
 
     def __init__(self, sim: Any, body_index: np.ndarray) -> None:
         import jax
+        import jax.numpy as jnp
 
+        from morphcomp.sim.env import EnvState
         from morphcomp.sim.gym import next_reset_key
 
         self._sim = sim
         self._params = [jax.tree.map(lambda x, b=b: x[b : b + 1], sim.params) for b in body_index]
         self._reset = jax.jit(jax.vmap(sim.reset))
-        self._step = jax.jit(jax.vmap(sim.step))
+
+        def step(params: Any, dynamic: tuple, actions: jax.Array) -> tuple:
+            # The body's parameters go in but not out: returned, each of its 20 tables would be
+            # copied every step. The flags come back as one array, since each array read back to
+            # NumPy is a transfer of its own. Neither changes a bit of the step (tested).
+            state, obs, reward, _, info = jax.vmap(sim.step)(EnvState(params, *dynamic), actions)
+            flags = jnp.stack([info["unstable"], info["terminated"] | info["truncated"]])
+            return tuple(state)[1:], obs, reward, flags
+
+        self._step = jax.jit(step)
         self._next_reset_key = next_reset_key
 
     def run(self, lane: int, policy: PortablePolicy, seed: int) -> Episode | None:
         """One episode of lane ``lane`` reset with ``seed``; None if its simulation diverged."""
         import jax
-        import jax.numpy as jnp
         from gymnasium.spaces import Box
         from gymnasium.wrappers.utils import rescale_box
 
@@ -64,24 +71,21 @@ class LaneEvaluator:
             box = Box(c.ACTION_LOW, c.ACTION_HIGH, shape=(policy.act_dim,), dtype=np.float64)
             to_env = rescale_box(box, -1.0, 1.0)[2]  # the function gymnasium's RescaleAction applies
         key = self._next_reset_key(jax.random.key(seed))[1]
-        state, obs = self._reset(key[None], self._params[lane])
+        params = self._params[lane]
+        state, obs = self._reset(key[None], params)
+        dynamic = tuple(state)[1:]
         actions = np.zeros((1, self._sim.padding.actuators))
         total, length, unstable = 0.0, 0, False
         obs = np.asarray(obs)
         while True:
             action, _ = policy.predict(obs[0, : policy.obs_dim], deterministic=True)
             actions[0, : policy.act_dim] = action if to_env is None else to_env(action)
-            state, obs, reward, _, info = self._step(state, jnp.asarray(actions))
-            # One transfer to NumPy per step rather than indexing the JAX arrays, which dispatches an op
-            # for each value read (measured: 1.01-1.06x on a whole episode; the step itself dominates).
-            obs, reward, flags = jax.device_get(
-                (obs, reward, (info["unstable"], info["terminated"], info["truncated"]))
-            )
-            reward = float(reward[0])
+            dynamic, obs, reward, flags = self._step(params, dynamic, actions)
+            obs, reward, flags = np.asarray(obs), float(np.asarray(reward)[0]), np.asarray(flags)
             if not (np.all(np.isfinite(obs[0, : policy.obs_dim])) and math.isfinite(reward)):
                 return None
             total += reward
             length += 1
-            unstable = unstable or bool(flags[0][0])
-            if bool(flags[1][0]) or bool(flags[2][0]):
+            unstable = unstable or bool(flags[0, 0])
+            if flags[1, 0]:
                 return Episode(total_return=total, length=length, unstable=unstable)
