@@ -31,7 +31,6 @@ TASKS = ("Walker-v0", "BidirectionalWalker-v0", "ObstacleTraverser-v1")
 def _play(bodies: int, episodes: int) -> dict:
     """Child process: every task's episodes with the LaneEvaluator importable here, timed."""
     import numpy as np
-
     from ppo_bound import archive_bodies
 
     from morphcomp.sim.env import BatchedTask
