@@ -125,3 +125,27 @@ def test_the_evaluator_plays_the_episodes_of_the_full_step(task: str) -> None:
         assert episode is not None
         expected = _full_step_episode(sim, lane, policy, seed=lane + 1)
         assert (episode.total_return, episode.length, episode.unstable) == expected
+
+
+def test_the_evaluator_ends_an_unstable_episode_as_the_full_step_does() -> None:
+    """NaN actions make the kernel keep its last state and flag the step unstable: the episode ends
+    there with EvoGym's penalty, in the evaluator's loop as in the plain step's."""
+    from morphcomp.sim.env import BatchedTask
+    from morphcomp.sim.tasks import UNSTABLE_PENALTY
+    from morphcomp.training.fast_evaluation import LaneEvaluator
+    from morphcomp.training.portable import PortablePolicy
+
+    sim = BatchedTask.build("Walker-v0", list(GAIT_BODIES.values())[:1], backend="numba")
+    obs_dim, act_dim = int(sim.obs_dims[0]), int(sim.act_dims[0])
+    nan_policy = PortablePolicy(
+        kernels=(np.full((obs_dim, act_dim), np.nan),),
+        biases=(np.zeros(act_dim),),
+        log_std=np.zeros(act_dim),
+        rescale_actions=True,
+    )
+    episode = LaneEvaluator(sim, np.arange(1)).run(0, nan_policy, seed=1)
+    assert episode is not None and (episode.length, episode.unstable) == (1, True)
+    assert episode.total_return == UNSTABLE_PENALTY
+    assert (episode.total_return, episode.length, episode.unstable) == _full_step_episode(
+        sim, 0, nan_policy, seed=1
+    )
