@@ -61,7 +61,7 @@ def _play(bodies: int, episodes: int) -> dict:
                 assert episode is not None, "a random policy's episode diverged"
                 steps += episode.length
                 played.append([episode.total_return, episode.length, episode.unstable])
-        out[task] = {"ms_per_step": 1e3 * seconds / steps, "steps": steps, "episodes": played}
+        out[task] = {"ms_per_step": 1e3 * seconds / steps, "episodes": played}
     return out
 
 

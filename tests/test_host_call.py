@@ -70,9 +70,14 @@ def test_host_call_refuses_what_it_cannot_batch_or_unpack() -> None:
     x = jnp.ones(3)
     with pytest.raises(ValueError, match="broadcast_all or expand_dims"):
         host_call(_affine, _shapes(x), x, x, vmap_method="sequential")
-    lone = jax.jit(lambda v: host_call(lambda a: a * 2.0, _shapes(v)[:1], v, vmap_method="broadcast_all"))
+
+    def lone(v: jax.Array) -> list[jax.Array]:
+        return host_call(lambda a: a * 2.0, _shapes(v)[:1], v, vmap_method="broadcast_all")
+
     with pytest.raises(Exception, match="not a tuple of arrays"):
-        jax.block_until_ready(lone(x))
+        jax.block_until_ready(jax.jit(lone)(x))
+    with pytest.raises(TypeError, match="not a tuple of arrays"):
+        lone(x)  # eagerly too
 
 
 def _full_step_episode(sim, lane: int, policy, seed: int) -> tuple[float, int, bool]:

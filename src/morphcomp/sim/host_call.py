@@ -55,19 +55,28 @@ def _abstract_eval(*avals: Any, callback: Callable, result_avals: tuple, vmap_me
     return result_avals
 
 
+def _results(callback: Callable, arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """``callback(*arrays)`` as a tuple, eagerly and under jit alike."""
+    results = callback(*arrays)
+    if not isinstance(results, tuple | list):  # a lone array would be unpacked row by row
+        raise TypeError(f"host_call's callback returned {type(results).__name__}, not a tuple of arrays")
+    return tuple(results)
+
+
 def _impl(*args: Any, callback: Callable, result_avals: tuple, vmap_method: str) -> list[jax.Array]:
-    return [jax.numpy.asarray(x) for x in callback(*(np.asarray(a) for a in args))]
+    return [jax.numpy.asarray(x) for x in _results(callback, [np.asarray(a) for a in args])]
 
 
 def _lowering(ctx: Any, *args: Any, callback: Callable, result_avals: tuple, vmap_method: str) -> Any:
-    def flat(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
-        results = callback(*arrays)
-        if not isinstance(results, tuple | list):  # a lone array would be unpacked row by row
-            raise TypeError(f"host_call's callback returned {type(results).__name__}, not a tuple of arrays")
-        return tuple(results)
-
     results, _, _ = emit_python_callback(
-        ctx, flat, None, list(args), ctx.avals_in, ctx.avals_out, has_side_effect=False, returns_token=False
+        ctx,
+        lambda *arrays: _results(callback, arrays),
+        None,
+        list(args),
+        ctx.avals_in,
+        ctx.avals_out,
+        has_side_effect=False,
+        returns_token=False,
     )
     return results
 
