@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sqlite3
 import subprocess
@@ -25,8 +26,12 @@ from morphcomp.evaluation.measures import ENERGY_COLUMNS
 from morphcomp.evaluation.outcomes import energy_outcomes, robustness_columns
 from morphcomp.report.inputs import ReportInputs
 from morphcomp.report.writer import write_report
-from morphcomp.studies.spec import SpecError, StudySpec
+from morphcomp.studies.driver import make_executor, training_executor
+from morphcomp.studies.outcome_stage import RUNS_PER_BATCHED_JOB, run_outcome_stage
+from morphcomp.studies.spec import ExecutorSpec, OutcomesSpec, SpecError, StudySpec
 from morphcomp.studies.store import StudyStore
+from morphcomp.studies.workers import GroupOutcome, OutcomeJob, OutcomeResults, compute_outcomes
+from morphcomp.training.backends import get_backend
 from morphcomp.training.run_folder import pack_run_dir
 from tests.analysis_helpers import synthetic_study
 from tests.cli_helpers import assert_one_line_error, morphcomp
@@ -139,6 +144,43 @@ def test_the_store_computes_each_outcome_once_and_retries_a_failed_one(tmp_path)
     a, b = frame.iloc[0], frame.iloc[1]
     assert a["effort"] == 2.5 and math.isnan(a["work"]) and a["robustness_error"] == "Boom: x at y.py:1"
     assert math.isnan(b["effort"])  # b has no outcomes yet
+
+
+@pytest.mark.parametrize(("batched", "sizes"), [(True, [4, 4, 2]), (False, [1] * 10)])
+def test_the_outcome_stage_splits_a_batch_into_jobs_of_a_few_runs(tmp_path, batched, sizes) -> None:
+    # Ten done runs of one task and controller (one training batch): a batched backend's stage
+    # sends them in jobs of up to RUNS_PER_BATCHED_JOB, so that a kill loses at most that many
+    # runs' outcomes and the workers share the batch; each run once, in run order.
+    keys = [f"r{i}" for i in range(10)]
+    jobs: list[OutcomeJob] = []
+
+    def schedule(tasks, *, on_start, on_outcome) -> None:
+        for job in tasks:
+            on_start(job)
+            jobs.append(job)
+            on_outcome(OutcomeResults(tuple(
+                GroupOutcome(run.run_key, group, {"evogym_fitness": 1.0}, None, 0.5)
+                for run in job.runs for group in run.groups
+            )))  # fmt: skip
+
+    with _store_with_done_runs(tmp_path / "s", keys) as store:
+        run_outcome_stage(
+            store, OutcomesSpec(transfer=True), schedule=schedule, max_attempts=1, batched=batched
+        )
+        assert [len(job.runs) for job in jobs] == sizes and max(sizes) <= RUNS_PER_BATCHED_JOB
+        assert [run.run_key for job in jobs for run in job.runs] == keys
+        assert all(run.groups == ("transfer",) for job in jobs for run in job.runs)
+        assert store.outcomes_to_compute(("transfer",), 1) == []  # every job's groups committed
+
+
+def test_training_runs_one_fast_batch_at_a_time_and_the_outcome_stage_one_job_per_core() -> None:
+    fast, evogym = get_backend("fast"), get_backend("evogym")
+    assert training_executor(ExecutorSpec(), fast).workers == 1  # a fast batch uses every core
+    assert training_executor(ExecutorSpec(), evogym).workers is None  # one run per core
+    assert training_executor(ExecutorSpec(workers=3), fast).workers == 3  # the spec's own wins
+    assert training_executor(ExecutorSpec(kind="ray"), fast).workers is None
+    # The outcome stage gets the spec's executor, whose LocalExecutor has a worker per core.
+    assert make_executor(ExecutorSpec(), compute_outcomes).workers == os.cpu_count()
 
 
 def test_a_store_older_than_the_outcomes_table_reads_and_gains_it(tmp_path) -> None:

@@ -29,7 +29,7 @@ from morphcomp.bodies.metrics import compute_metrics
 from morphcomp.codesign.search import SEARCHES, Child, Descriptors, ScoringArchive, Search, survivor_count
 from morphcomp.codesign.spec import CodesignSpec
 from morphcomp.errors import MorphcompError
-from morphcomp.studies.driver import add_planned_runs, make_executor, train_runs
+from morphcomp.studies.driver import add_planned_runs, make_executor, train_runs, training_executor
 from morphcomp.studies.outcome_stage import run_outcome_stage
 from morphcomp.studies.spec import ExecutorSpec, RunPlan, run_key
 from morphcomp.studies.store import StudyStore
@@ -296,9 +296,8 @@ def run_codesign(
     from tqdm import tqdm
 
     backend = get_backend(spec.study.backend)
-    executor = executor or spec.study.executor
-    if executor.kind == "local" and executor.workers is None and backend.local_workers is not None:
-        executor = dataclasses.replace(executor, workers=backend.local_workers)
+    outcomes_executor = executor or spec.study.executor
+    executor = training_executor(outcomes_executor, backend)
     state = _Codesign(spec, spec_text, out_dir)
     with state.store as store:
         store.recover_interrupted()
@@ -320,16 +319,27 @@ def run_codesign(
                 generation += 1
             bar.set_postfix_str(_postfix(told, generation - 1, total))
         retrained = _retrain(
-            state, backend=backend, executor=executor, worker=worker, write=print if progress else None
+            state,
+            backend=backend,
+            executors=(executor, outcomes_executor),
+            worker=worker,
+            write=print if progress else None,
         )
         return CodesignResult(state.generations, state.archive.elites(), retrained)
 
 
 def _retrain(
-    state: _Codesign, *, backend: Any, executor: ExecutorSpec, worker: Worker, write: Any
+    state: _Codesign,
+    *,
+    backend: Any,
+    executors: tuple[ExecutorSpec, ExecutorSpec],
+    worker: Worker,
+    write: Any,
 ) -> list[tuple[int, str]]:
-    """Retrains the best elites at ``retrain_timesteps`` and computes the spec's outcomes of them."""
+    """Retrains the best elites at ``retrain_timesteps`` (with the first of ``executors``) and
+    computes the spec's outcomes of them (with the second)."""
     spec, store = state.spec, state.store
+    executor, outcomes_executor = executors
     chosen = state.elites_to_retrain()
     if not chosen:
         return []
@@ -352,7 +362,7 @@ def _retrain(
         run_outcome_stage(
             store,
             spec.study.outcomes,
-            schedule=make_executor(executor, compute_outcomes).run,
+            schedule=make_executor(outcomes_executor, compute_outcomes).run,
             max_attempts=executor.max_attempts,
             batched=backend.batched,
             write=write or (lambda line: None),

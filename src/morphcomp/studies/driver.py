@@ -200,6 +200,16 @@ def batch_runs(
     return batches
 
 
+def training_executor(spec: ExecutorSpec, backend: TrainingBackend) -> ExecutorSpec:
+    """The executor that trains a study's batches: the spec's, except that a local one with no
+    ``workers`` runs the backend's ``local_workers`` at a time where it has a number (a fast batch
+    already uses every core). The outcome stage keeps the spec's own: its EvoGym episodes use a
+    core each."""
+    if spec.kind == "local" and spec.workers is None and backend.local_workers is not None:
+        return dataclasses.replace(spec, workers=backend.local_workers)
+    return spec
+
+
 def make_executor(spec: ExecutorSpec, worker: Worker = execute) -> Executor:
     """The executor an :class:`ExecutorSpec` names."""
     if spec.kind == "ray":
@@ -292,9 +302,8 @@ def run_study(
     from tqdm import tqdm
 
     backend = get_backend(spec.backend)
-    executor = executor or spec.executor
-    if executor.kind == "local" and executor.workers is None and backend.local_workers is not None:
-        executor = dataclasses.replace(executor, workers=backend.local_workers)
+    outcomes_executor = executor or spec.executor
+    executor = training_executor(outcomes_executor, backend)
     study_dir = Path(study_dir)
     opened = open_study(spec, spec_text, study_dir, progress=progress)
     with opened.store as store:
@@ -336,7 +345,7 @@ def run_study(
                 run_outcome_stage(
                     store,
                     spec.outcomes,
-                    schedule=make_executor(executor, compute_outcomes).run,
+                    schedule=make_executor(outcomes_executor, compute_outcomes).run,
                     max_attempts=executor.max_attempts,
                     batched=backend.batched,
                     write=bar.write,

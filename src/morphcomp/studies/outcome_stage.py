@@ -2,12 +2,13 @@
 
 It runs after a study's runs are trained, when the spec's ``[outcomes]`` table enables a group.
 Its unit of work (:class:`~morphcomp.studies.workers.OutcomeJob`: committed run folders as tars, and the
-groups still to compute) is one done run, or for a batched backend the runs of a task and
-controller (a training batch, whose simulator shapes they share, so that its worker compiles the
-simulator once); the study's executor schedules it on :func:`~morphcomp.studies.workers.compute_outcomes`.
-Each group's result is committed to the store's ``outcomes`` table in its own transaction, so a
-study killed during the stage resumes with every committed group kept and only the others
-computed; a group that failed is tried again while it has attempts left (``max_attempts``).
+groups still to compute) is one done run, or for a batched backend up to :data:`RUNS_PER_BATCHED_JOB`
+runs of one task and controller (a training batch's, whose simulator shapes they share, so that
+its worker compiles the simulator once for them); the study's executor schedules it on
+:func:`~morphcomp.studies.workers.compute_outcomes`. Each group's result is committed to the store's
+``outcomes`` table in its own transaction, so a study killed during the stage resumes with every
+committed group kept and only the others computed; a group that failed is tried again while it
+has attempts left (``max_attempts``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,12 @@ from morphcomp.training.run_folder import pack_run_dir
 
 Schedule = Callable[..., None]
 """An executor's ``run(tasks, *, on_start, on_outcome)``."""
+
+RUNS_PER_BATCHED_JOB = 4
+"""The most runs a batched backend's job holds. A job's groups are committed when its worker ends,
+so this bounds what a kill loses (a BidirectionalWalker-v0 transfer takes about 40 s a run), and it
+splits a training batch over the executor's workers: EvoGym's episodes use one core each. Each job
+compiles the fast simulator once, for a few seconds, against minutes of episodes."""
 
 
 def run_outcome_stage(
@@ -40,10 +47,12 @@ def run_outcome_stage(
     Args:
         store: the study's store, opened by its driver.
         outcomes: the spec's ``[outcomes]``.
-        schedule: the study executor's ``run``, with :func:`~morphcomp.studies.workers.compute_outcomes`
-            as its worker.
+        schedule: an executor's ``run``, with :func:`~morphcomp.studies.workers.compute_outcomes` as its
+            worker: the study's, with one worker per core unless the spec says (not the batched
+            backend's one batch at a time, :func:`~morphcomp.studies.driver.training_executor`).
         max_attempts: how often a group may be computed before it stays failed.
-        batched: group the runs of a task and controller into one task (a batched backend's).
+        batched: group the runs of a task and controller into jobs of up to
+            :data:`RUNS_PER_BATCHED_JOB` (a batched backend's).
         write: where a failure's line goes (the driver's progress bar).
     """
     groups = outcomes.groups
@@ -78,7 +87,8 @@ def _tasks(
 ) -> tuple[list[OutcomeJob], OutcomeResults]:
     """The tasks of the runs ``by_run`` (run key: its groups still to do), in run order, and the
     failed groups of the runs whose folders cannot be sent (a key that is a path, a symbolic link
-    inside): their damage fails those runs' outcomes only, never their batch-mates'."""
+    inside): their damage fails those runs' outcomes only, never their batch-mates'. A batched
+    backend's runs of one task and controller go in jobs of up to :data:`RUNS_PER_BATCHED_JOB`."""
     rows = {row.run_key: row for row in store.runs("done")}
     tasks: dict[tuple[str, ...], list[OutcomeRun]] = {}
     refused = []
@@ -90,8 +100,10 @@ def _tasks(
             refused += [GroupOutcome(run_key, group, None, first_line(err), None) for group in groups]
             continue
         tasks.setdefault(key, []).append(OutcomeRun(run_key=run_key, groups=tuple(groups), artefacts=folder))
+    size = RUNS_PER_BATCHED_JOB if batched else 1
     work = [
-        OutcomeJob(runs=tuple(runs), episodes=outcomes.episodes, seed=outcomes.seed)
+        OutcomeJob(runs=tuple(runs[start : start + size]), episodes=outcomes.episodes, seed=outcomes.seed)
         for runs in tasks.values()
+        for start in range(0, len(runs), size)
     ]
     return work, OutcomeResults(tuple(refused))
