@@ -153,6 +153,7 @@ def test_the_outcome_stage_splits_a_batch_into_jobs_of_a_few_runs(tmp_path, batc
     # runs' outcomes and the workers share the batch; each run once, in run order.
     keys = [f"r{i}" for i in range(10)]
     jobs: list[OutcomeJob] = []
+    progress: list[tuple[int, int]] = []
 
     def schedule(tasks, *, on_start, on_outcome) -> None:
         for job in tasks:
@@ -165,12 +166,19 @@ def test_the_outcome_stage_splits_a_batch_into_jobs_of_a_few_runs(tmp_path, batc
 
     with _store_with_done_runs(tmp_path / "s", keys) as store:
         run_outcome_stage(
-            store, OutcomesSpec(transfer=True), schedule=schedule, max_attempts=1, batched=batched
+            store,
+            OutcomesSpec(transfer=True),
+            schedule=schedule,
+            max_attempts=1,
+            batched=batched,
+            on_progress=lambda done, total: progress.append((done, total)),
         )
         assert [len(job.runs) for job in jobs] == sizes and max(sizes) <= RUNS_PER_BATCHED_JOB
         assert [run.run_key for job in jobs for run in job.runs] == keys
         assert all(run.groups == ("transfer",) for job in jobs for run in job.runs)
         assert store.outcomes_to_compute(("transfer",), 1) == []  # every job's groups committed
+    # The bar's count: none refused as the stage starts, then each job's groups.
+    assert progress == [(0, 10), *[(sum(sizes[: i + 1]), 10) for i in range(len(sizes))]]
 
 
 def test_training_runs_one_fast_batch_at_a_time_and_the_outcome_stage_one_job_per_core() -> None:

@@ -349,6 +349,7 @@ def run_study(
                     max_attempts=executor.max_attempts,
                     batched=backend.batched,
                     write=bar.write,
+                    on_progress=lambda done, total: ticker.show(f"{done}/{total} outcome groups committed"),
                 )
         finally:
             ticker.stop()

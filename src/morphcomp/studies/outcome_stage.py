@@ -40,6 +40,7 @@ def run_outcome_stage(
     batched: bool,
     write: Callable[[str], None] = print,
     run_keys: Collection[str] | None = None,
+    on_progress: Callable[[int, int], None] = lambda _done, _total: None,
 ) -> None:
     """Computes every enabled outcome group not yet done for the store's done runs (or for those
     of them in ``run_keys``: a co-design measures only its retrained elites).
@@ -54,6 +55,9 @@ def run_outcome_stage(
         batched: group the runs of a task and controller into jobs of up to
             :data:`RUNS_PER_BATCHED_JOB` (a batched backend's).
         write: where a failure's line goes (the driver's progress bar).
+        on_progress: called with (groups committed, groups to compute) once the refused runs'
+            groups are (as the stage starts) and after each job, for a progress bar; a retry of
+            failed groups starts a new count.
     """
     groups = outcomes.groups
     while todo := [
@@ -65,8 +69,10 @@ def run_outcome_stage(
         for run_key, group in todo:
             by_run.setdefault(run_key, []).append(group)
         tasks, refused = _tasks(store, by_run, outcomes, batched=batched)
+        committed = 0
 
         def on_outcome(results: OutcomeResults) -> None:
+            nonlocal committed
             for result in results.groups:
                 store.record_outcome(
                     result.run_key,
@@ -77,6 +83,8 @@ def run_outcome_stage(
                 )
                 if result.error is not None:
                     write(f"{result.group} outcomes of run {result.run_key} failed: {result.error}")
+            committed += len(results.groups)
+            on_progress(committed, len(todo))
 
         on_outcome(refused)
         schedule(tasks, on_start=lambda _task: None, on_outcome=on_outcome)
