@@ -25,6 +25,7 @@ from morphcomp.analysis.budget import (
 from morphcomp.analysis.comparisons import (
     design_comparison,
     interaction_comparison,
+    own_goals_transfer_summary,
     paired_comparison,
     transfer_summary,
 )
@@ -551,6 +552,48 @@ def test_transfer_summary_by_hand() -> None:
     assert summary.ratio_runs == 4
     assert summary.ratio_median == pytest.approx(0.95, abs=1e-12)
     assert summary.kept_80 == pytest.approx(0.75, abs=1e-12)
+
+
+def test_the_transfer_with_evogyms_own_goal_draws_is_its_own_table_for_random_goal_tasks(tmp_path) -> None:
+    # Walker-v0 repeats its EvoGym fitness in the own-goals column (its episodes are deterministic);
+    # BidirectionalWalker-v0's own-goals values are other numbers, summarised by hand.
+    walker = _runs(n=4).assign(fitness=[1.0, 2.0, 3.0, 4.0], evogym_fitness=[1.0, 2.0, 3.0, 4.0])
+    walker["evogym_own_goals_fitness"] = walker["evogym_fitness"]
+    goals = _runs(n=4, task="BidirectionalWalker-v0", seed=1).assign(
+        fitness=[1.0, 2.0, 4.0, -1.0], evogym_fitness=[1.0, 2.0, 4.0, -1.0],
+        evogym_own_goals_fitness=[0.5, 1.0, 5.0, 0.0],
+    )  # fmt: skip
+    dataset = prepare_dataset(pd.concat([walker, goals], ignore_index=True), source="constructed")
+    own = own_goals_transfer_summary(dataset)
+    assert list(own) == ["BidirectionalWalker-v0"]
+    summary = own["BidirectionalWalker-v0"]
+    assert (summary.n, summary.fitness_mean, summary.evogym_mean) == (
+        4,
+        pytest.approx(1.5),
+        pytest.approx(1.625),
+    )
+    assert summary.difference == pytest.approx(0.125)  # differences -0.5, -1, 1, 1
+    assert summary.spearman == pytest.approx(1.0)  # ranks 2 3 4 1 in both
+    # Ratios over the three positive fitness values: 0.5, 0.5, 1.25.
+    assert (summary.ratio_runs, summary.ratio_median, summary.kept_80) == (3, 0.5, pytest.approx(1 / 3))
+    assert transfer_summary(dataset)["BidirectionalWalker-v0"].difference == 0.0  # the episodes' goals
+
+    data = tmp_path / "data.csv"
+    dataset.frame.to_csv(data, index=False)
+    shown = morphcomp("analyze", str(data), "--transfer")
+    assert shown.returncode == 0, shown.stderr
+    title = "with EvoGym's own goal draws"
+    assert shown.stdout.count(title) == 1
+    own_rows = [
+        line for line in shown.stdout.split(title)[1].splitlines() if line.startswith(("Walker", "Bidir"))
+    ]
+    assert [row.split()[:2] for row in own_rows] == [["BidirectionalWalker-v0", "4"]]
+    document = json.loads(morphcomp("analyze", str(data), "--transfer", "--json").stdout)
+    assert list(document["transfer_own_goals"]) == ["BidirectionalWalker-v0"]
+    assert document["transfer_own_goals"]["BidirectionalWalker-v0"]["evogym_mean"] == pytest.approx(1.625)
+    walker_only = tmp_path / "walker.csv"
+    prepare_dataset(walker, source="w").frame.to_csv(walker_only, index=False)
+    assert title not in morphcomp("analyze", str(walker_only), "--transfer").stdout
 
 
 def test_transfer_needs_the_evogym_column(tmp_path) -> None:

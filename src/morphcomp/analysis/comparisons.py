@@ -268,6 +268,10 @@ TRANSFER_COLUMNS = ("fitness", "evogym_fitness")
 """What :func:`transfer_summary` compares: the training backend's fitness and the ``[outcomes]
 transfer`` group's re-evaluation of the same best policy in real EvoGym (docs/outcomes.md)."""
 
+OWN_GOALS_COLUMN = "evogym_own_goals_fitness"
+"""The transfer group's EvoGym fitness with EvoGym's own goal draws instead of the episodes' goal
+sequences: another value only on a task whose goals are random (BidirectionalWalker-v0)."""
+
 
 @dataclass(frozen=True)
 class TransferSummary:
@@ -302,27 +306,31 @@ class TransferSummary:
     kept_80: float
 
 
-def transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
+def transfer_summary(
+    dataset: Dataset, *, evogym_column: str = "evogym_fitness"
+) -> dict[str, TransferSummary]:
     """Per task, the training backend's fitness against the EvoGym re-evaluation of the same runs.
 
     Args:
         dataset: a study's dataset with the ``evogym_fitness`` column (``[outcomes] transfer = true``).
+        evogym_column: the EvoGym fitness to compare with, ``evogym_fitness`` (the episodes the
+            fitness was measured on) or :data:`OWN_GOALS_COLUMN`.
 
     Raises:
-        MorphcompError: the dataset has no ``evogym_fitness`` column.
+        MorphcompError: the dataset has no ``evogym_column``.
     """
     from scipy import stats
 
-    if "evogym_fitness" not in dataset.frame:
+    if evogym_column not in dataset.frame:
         raise MorphcompError(
-            f"{dataset.source}: no evogym_fitness column; run the study with [outcomes] transfer = true"
+            f"{dataset.source}: no {evogym_column} column; run the study with [outcomes] transfer = true"
         )
     summaries = {}
     for task in dataset.tasks:
         frame = dataset.task_frame(task)
-        both = frame[list(TRANSFER_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+        both = frame[["fitness", evogym_column]].apply(pd.to_numeric, errors="coerce")
         both = both[np.isfinite(both).all(axis=1)]
-        fast, evogym = both["fitness"].to_numpy(float), both["evogym_fitness"].to_numpy(float)
+        fast, evogym = both["fitness"].to_numpy(float), both[evogym_column].to_numpy(float)
         n = len(both)
         difference = evogym - fast
         ci = _paired_t_interval(difference)
@@ -344,6 +352,17 @@ def transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
             kept_80=float((ratio >= 0.8).mean()) if len(ratio) else math.nan,
         )
     return summaries
+
+
+def own_goals_transfer_summary(dataset: Dataset) -> dict[str, TransferSummary]:
+    """:func:`transfer_summary` against EvoGym's own goal draws, for the tasks whose goals are random
+    (elsewhere that column repeats ``evogym_fitness``); empty without the column or such a task."""
+    from morphcomp.tasks import has_random_goals
+
+    if OWN_GOALS_COLUMN not in dataset.frame:
+        return {}
+    summaries = transfer_summary(dataset, evogym_column=OWN_GOALS_COLUMN)
+    return {task: summary for task, summary in summaries.items() if has_random_goals(task)}
 
 
 def controller_means(frame: pd.DataFrame, outcome: str = "fitness") -> pd.DataFrame:

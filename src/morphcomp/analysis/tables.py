@@ -161,14 +161,23 @@ def format_paired(comparisons: dict[str, PairedComparison], dataset: Dataset, ot
     return lines
 
 
-def format_transfer(summaries: dict[str, TransferSummary]) -> list[str]:
+TRANSFER_TITLE = (
+    "Transfer: the training backend's fitness against the same best policies re-evaluated in real EvoGym"
+)
+OWN_GOALS_TITLE = (
+    "The same in real EvoGym with EvoGym's own goal draws, not the episodes' goal sequences "
+    "(tasks whose goals are random)"
+)
+
+
+def format_transfer(summaries: dict[str, TransferSummary], *, title: str = TRANSFER_TITLE) -> list[str]:
     """The transfer table: training-backend fitness against EvoGym fitness, per task."""
 
     def num(value: float, spec: str) -> str:
         return format_number(none_if_nan(value), spec)
 
     lines = [
-        "Transfer: the training backend's fitness against the same best policies re-evaluated in real EvoGym",
+        title,
         f"{'task':<24}{'N':>5}{'fitness':>10}{'EvoGym':>10}{'difference':>12}{'95% CI':>22}"
         f"{'Pearson':>9}{'Spearman':>10}{'ratio N':>9}{'median':>9}{'≥80 %':>8}",
     ]

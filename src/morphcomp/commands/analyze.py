@@ -176,6 +176,11 @@ def _run_analyses(args: argparse.Namespace) -> int:
         summaries = comparisons.transfer_summary(dataset)
         text += ["", *tables.format_transfer(summaries)]
         document["transfer"] = {task: comparisons.json_object(t) for task, t in summaries.items()}
+        if own_goals := comparisons.own_goals_transfer_summary(dataset):
+            text += ["", *tables.format_transfer(own_goals, title=tables.OWN_GOALS_TITLE)]
+            document["transfer_own_goals"] = {
+                task: comparisons.json_object(t) for task, t in own_goals.items()
+            }
     if args.interaction_comparison:
         frame = comparisons.interaction_comparison(dataset, x2=args.x2)
         text += ["", *tables.format_interaction(frame)]

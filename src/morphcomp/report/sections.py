@@ -16,6 +16,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from morphcomp import __version__
+from morphcomp.analysis.comparisons import TransferSummary
 from morphcomp.analysis.regression import (
     COST_OUTCOMES,
     Analysis,
@@ -376,6 +377,16 @@ def beyond_section(page: Page, inputs: ReportInputs, analysis: Analysis, out: Ou
         "Each run's best policy played again in real EvoGym (evogym_fitness) against the fitness the "
         "training backend measured: the regression above uses the latter."
     )
+    _transfer_table(page, summaries)
+    if own_goals := comparisons.own_goals_transfer_summary(dataset):
+        page.paragraph(
+            "The same policies in EvoGym with EvoGym's own goal draws (evogym_own_goals_fitness), "
+            "not the goal sequences of the episodes the fitness was measured on:"
+        )
+        _transfer_table(page, own_goals)
+
+
+def _transfer_table(page: Page, summaries: dict[str, TransferSummary]) -> None:
     page.table(
         ["Task", "N", "fitness", "EvoGym", "difference [95% CI]", "Spearman", "median ratio", "≥ 80% kept"],
         [
