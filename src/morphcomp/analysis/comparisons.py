@@ -264,10 +264,6 @@ def paired_comparison(dataset: Dataset, other: Dataset) -> dict[str, PairedCompa
 # --------------------------------------------------------------------------------------------------
 # Transfer: the training backend's fitness against the same policies' fitness in real EvoGym
 
-TRANSFER_COLUMNS = ("fitness", "evogym_fitness")
-"""What :func:`transfer_summary` compares: the training backend's fitness and the ``[outcomes]
-transfer`` group's re-evaluation of the same best policy in real EvoGym (docs/outcomes.md)."""
-
 OWN_GOALS_COLUMN = "evogym_own_goals_fitness"
 """The transfer group's EvoGym fitness with EvoGym's own goal draws instead of the episodes' goal
 sequences: another value only on a task whose goals are random (BidirectionalWalker-v0)."""
@@ -313,8 +309,9 @@ def transfer_summary(
 
     Args:
         dataset: a study's dataset with the ``evogym_fitness`` column (``[outcomes] transfer = true``).
-        evogym_column: the EvoGym fitness to compare with, ``evogym_fitness`` (the episodes the
-            fitness was measured on) or :data:`OWN_GOALS_COLUMN`.
+        evogym_column: the EvoGym fitness to compare with: ``evogym_fitness``, the transfer group's
+            re-evaluation of the same best policy on the episodes the fitness was measured on
+            (docs/outcomes.md), or :data:`OWN_GOALS_COLUMN`.
 
     Raises:
         MorphcompError: the dataset has no ``evogym_column``.

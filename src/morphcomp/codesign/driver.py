@@ -321,7 +321,8 @@ def run_codesign(
         retrained = _retrain(
             state,
             backend=backend,
-            executors=(executor, outcomes_executor),
+            executor=executor,
+            outcomes_executor=outcomes_executor,
             worker=worker,
             write=print if progress else None,
         )
@@ -332,14 +333,14 @@ def _retrain(
     state: _Codesign,
     *,
     backend: Any,
-    executors: tuple[ExecutorSpec, ExecutorSpec],
+    executor: ExecutorSpec,
+    outcomes_executor: ExecutorSpec,
     worker: Worker,
     write: Any,
 ) -> list[tuple[int, str]]:
-    """Retrains the best elites at ``retrain_timesteps`` (with the first of ``executors``) and
-    computes the spec's outcomes of them (with the second)."""
+    """Retrains the best elites at ``retrain_timesteps`` with ``executor`` and computes the spec's
+    outcomes of them with ``outcomes_executor``."""
     spec, store = state.spec, state.store
-    executor, outcomes_executor = executors
     chosen = state.elites_to_retrain()
     if not chosen:
         return []

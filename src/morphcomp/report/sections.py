@@ -10,13 +10,13 @@ import platform
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from morphcomp import __version__
-from morphcomp.analysis.comparisons import TransferSummary
 from morphcomp.analysis.regression import (
     COST_OUTCOMES,
     Analysis,
@@ -44,6 +44,9 @@ from morphcomp.fileio import (
 from morphcomp.report.gif import render_gif
 from morphcomp.report.inputs import VERSION_PACKAGES, ReportInputs
 from morphcomp.report.page import Page, format_cell
+
+if TYPE_CHECKING:
+    from morphcomp.analysis.comparisons import TransferSummary
 
 
 @dataclass

@@ -108,10 +108,10 @@ def _tasks(
             refused += [GroupOutcome(run_key, group, None, first_line(err), None) for group in groups]
             continue
         tasks.setdefault(key, []).append(OutcomeRun(run_key=run_key, groups=tuple(groups), artefacts=folder))
-    size = RUNS_PER_BATCHED_JOB if batched else 1
+    step = RUNS_PER_BATCHED_JOB  # a key of a backend that does not batch holds one run anyway
     work = [
-        OutcomeJob(runs=tuple(runs[start : start + size]), episodes=outcomes.episodes, seed=outcomes.seed)
+        OutcomeJob(runs=tuple(runs[start : start + step]), episodes=outcomes.episodes, seed=outcomes.seed)
         for runs in tasks.values()
-        for start in range(0, len(runs), size)
+        for start in range(0, len(runs), step)
     ]
     return work, OutcomeResults(tuple(refused))
