@@ -290,6 +290,7 @@ def test_a_codesign_is_published_with_its_curves_elites_and_retrained_elites(
     codesigns: Path, results: Path, tmp_path: Path
 ) -> None:
     from morphcomp.report.codesign import codesign_frames
+    from morphcomp.sim.tasks import finish_line_return
 
     published = tmp_path / "results"
     shutil.copytree(results, published)
@@ -309,12 +310,15 @@ def test_a_codesign_is_published_with_its_curves_elites_and_retrained_elites(
         text = (published / "README.md").read_text()
         assert f"| {algorithm} | 4 | 2 | 2,048 | " in text
         if algorithm == "random":
-            assert retrained.empty and len(runs) == 4 and "| 0 | 0 | – | – | 2,048 |" in text
+            assert retrained.empty and len(runs) == 4 and "| 0 | 0 | – | – | – | 2,048 |" in text
             continue
         assert len(retrained) == 1 and retrained["evogym_fitness"].notna().all()
         assert set(retrained["run_key"]) < set(runs["run_key"]) and len(runs) == 5  # 4 children, 1 retrained
         best, in_evogym = retrained["fitness"].max(), retrained["evogym_fitness"].max()
-        assert f"| 1 | 512 | {best:.4g} | {in_evogym:.4g} | 2,560 |" in text
+        body = json.loads(frames["elites"].set_index("child").loc[retrained["child"].iloc[0], "grid_json"])
+        finish = finish_line_return("Walker-v0", np.array(body))
+        assert retrained["finish_line_return"].tolist() == pytest.approx([finish], abs=1e-12)
+        assert f"| 1 | 512 | {best:.4g} | {in_evogym:.4g} | {finish:.4g} | 2,560 |" in text
     assert (out / "report" / "report.md").exists() and (out / "report" / "figures" / "curves.png").exists()
     assert list((out / "report").glob("*.gif")), "the best retrained elite's GIF in EvoGym"
     assert not (codesigns / "codesign-walker" / "report").exists()  # drawn there, moved, not left behind

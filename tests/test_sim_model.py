@@ -14,12 +14,14 @@ from morphcomp.errors import MorphcompError
 from morphcomp.sim import constants as c
 from morphcomp.sim.model import WorldError, build_world, full_connectivity, load_terrain
 from morphcomp.sim.reference import ReferenceEnv
-from morphcomp.sim.tasks import task_spec, task_terrain, task_world
+from morphcomp.sim.tasks import finish_line_return, task_spec, task_terrain, task_world
 from tests.sim_helpers import (
     EDGE_CASES,
     TASK_IDS,
+    action_sequence,
     evogym_all_pos,
     evogym_goals,
+    evogym_robot_pos,
     grid_of,
     make_evogym,
     random_bodies,
@@ -204,3 +206,35 @@ def test_disconnected_terrain_is_rejected(tmp_path) -> None:
 def test_unknown_task_names_the_choices() -> None:
     with pytest.raises(MorphcompError, match="Walker-v0"):
         task_spec("Walker-v9")
+
+
+def test_the_finish_line_return_of_a_full_body_by_hand() -> None:
+    # A full 5x5 body's 36 points sit on a 6x6 lattice, so its mass starts at the lattice's middle
+    # column: x = (robot cell + 2.5 voxels) * 0.1 m.
+    full = grid_of("33333/33333/33333/33333/33333")
+    assert finish_line_return("Walker-v0", full) == pytest.approx(99 * 0.1 + 1.0 - 0.35, abs=1e-12)
+    assert finish_line_return("ObstacleTraverser-v1", full) == pytest.approx(59 * 0.1 + 2.0 - 0.45, abs=1e-12)
+    assert finish_line_return("BidirectionalWalker-v0", full) is None
+
+
+@pytest.mark.parametrize("task", ["Walker-v0", "ObstacleTraverser-v1"])
+def test_evogym_returns_telescope_to_the_finish_line_return(task: str) -> None:
+    # EvoGym's own rewards: after any number of steps short of the finish, the return so far is the
+    # finish-line return less the bonus and the distance still to go.
+    spec = task_spec(task)
+    for grid in random_bodies(4, seed=5):
+        env, _ = make_evogym(task, grid)
+        try:
+            n = task_world(task, grid).robot.n_points
+            actions = action_sequence("sinusoid", env.action_space.shape[0], 60, seed=2)
+            total = 0.0
+            for action in actions:
+                _, reward, terminated, _, _ = env.step(action.copy())
+                total += reward
+                assert not terminated
+            still_to_go = spec.success_x - evogym_robot_pos(env, n)[:, 0].mean()
+            assert total == pytest.approx(
+                finish_line_return(task, grid) - spec.success_bonus - still_to_go, abs=1e-9
+            )
+        finally:
+            env.close()

@@ -20,6 +20,7 @@ from morphcomp.fileio import staged_folder
 from morphcomp.report.gif import render_gif
 from morphcomp.report.page import Page, format_cell
 from morphcomp.report.writer import prepare_out_dir, write_pages
+from morphcomp.sim.tasks import finish_line_return, task_spec
 from morphcomp.studies.store import StudyStore
 
 FRONTIER_QUANTILES = (0.5, 0.75, 0.9)
@@ -30,8 +31,9 @@ RETRAINED_COLUMNS = ["rank", "child", "run_key", "controller", "status", "fitnes
 
 def codesign_frames(study_dir: Path) -> dict[str, Any]:
     """What a co-design folder's store holds, as frames: its settings, generations, final elites
-    (with each elite's run, controller and log2 FLOPs) and retrained elites (with fitness, and
-    evogym_fitness where the outcome stage measured it)."""
+    (with each elite's run, controller and log2 FLOPs) and retrained elites (with fitness,
+    evogym_fitness where the outcome stage measured it, and finish_line_return where the task ends
+    at a finish line: ``sim.tasks.finish_line_return``)."""
     with StudyStore(study_dir) as store:
         identity = json.loads(store.get_meta("spec_json") or "{}")
         if "codesign" not in identity:
@@ -47,9 +49,16 @@ def codesign_frames(study_dir: Path) -> dict[str, Any]:
             (int(generations["generation"].max()),),
         ))  # fmt: skip
         retrained = pd.DataFrame(store.query(
-            "SELECT t.rank, t.child, t.run_key, runs.controller, runs.status, r.fitness, r.log2_flops "
-            "FROM codesign_retrained t JOIN runs USING (run_key) LEFT JOIN results r USING (run_key) ORDER BY t.rank"
-        ), columns=RETRAINED_COLUMNS)  # fmt: skip
+            "SELECT t.rank, t.child, t.run_key, runs.controller, runs.status, r.fitness, r.log2_flops, "
+            "bodies.grid_json FROM codesign_retrained t JOIN runs USING (run_key) "
+            "JOIN bodies ON bodies.body_key = runs.body_key LEFT JOIN results r USING (run_key) ORDER BY t.rank"
+        ), columns=[*RETRAINED_COLUMNS, "grid_json"])  # fmt: skip
+    task = identity["study"]["tasks"][0]
+    if task_spec(task).success_x is not None:
+        retrained["finish_line_return"] = [
+            finish_line_return(task, np.array(json.loads(grid))) for grid in retrained["grid_json"]
+        ]
+    retrained = retrained.drop(columns=["grid_json"])
     if not retrained.empty:
         dataset = study_frame(study_dir)
         if "evogym_fitness" in dataset:
@@ -160,7 +169,15 @@ def write_codesign_report(
         best_key = elites.iloc[0]["run_key"]
         if not retrained.empty:
             page.heading(2, f"Retrained at {settings['retrain_timesteps']:,} steps")
-            columns = ["rank", "controller", "status", "fitness", "evogym_fitness"]
+            columns = ["rank", "controller", "status", "fitness", "evogym_fitness", "finish_line_return"]
+            columns = [c for c in columns if c in retrained]
+            if "finish_line_return" in retrained:
+                page.paragraph(
+                    f"{task} ends when the robot's centre of mass crosses its finish line, with a bonus. "
+                    "An episode that finishes scores `finish_line_return` (set by where the body's mass "
+                    "starts) plus its last step's overshoot, however fast it walked: fitness at or above "
+                    "it says the robot finished, and differences among finishers are the bodies' starts."
+                )
             page.table(
                 columns,
                 [
@@ -215,8 +232,9 @@ def codesign_comparison(folders: dict[str, Path]) -> str:
     generation."""
     summary = [
         "| algorithm | children | generations | search env steps | coverage | QD-score | best fitness "
-        "| retrained | retraining env steps | best retrained (fast) | best retrained in EvoGym | env steps in all |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| retrained | retraining env steps | best retrained (fast) | best retrained in EvoGym "
+        "| its finish line | env steps in all |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     by_generation = ["| algorithm | generation | children | env steps | coverage | QD-score | best fitness |",
                      "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
@@ -231,11 +249,14 @@ def codesign_comparison(folders: dict[str, Path]) -> str:
         last = generations.iloc[-1]
         retraining_steps = int(runs.loc[runs["run_key"].isin(retrained["run_key"]), "timesteps"].sum())
         evogym = retrained["evogym_fitness"] if "evogym_fitness" in retrained else pd.Series(dtype=float)
+        finish = math.nan
+        if "finish_line_return" in retrained and evogym.notna().any():
+            finish = float(retrained.loc[evogym.idxmax(), "finish_line_return"])
         summary.append(
             f"| {label} | {int(last['evaluations'])} | {len(generations)} | {int(last['env_steps']):,} "
             f"| {last['coverage']:.1%} | {last['qd_score']:.3f} | {value(last['best'])} | {len(retrained)} "
             f"| {retraining_steps:,} | {value(retrained['fitness'].max())} | {value(evogym.max())} "
-            f"| {int(last['env_steps']) + retraining_steps:,} |"
+            f"| {value(finish)} | {int(last['env_steps']) + retraining_steps:,} |"
         )
         by_generation += [
             f"| {label} | {int(g.generation)} | {int(g.evaluations)} | {int(g.env_steps):,} | {g.coverage:.1%} "
@@ -245,6 +266,9 @@ def codesign_comparison(folders: dict[str, Path]) -> str:
     reward, steps = EVOGYM_GA_ANCHOR
     anchor = (
         f"EvoGym's GA on Walker-v0 reaches {reward} with about {steps / 1e7:.1f}e7 env steps (shared notes, "
-        "codesign.md); `best retrained in EvoGym` is the number to set beside it."
+        "codesign.md); `best retrained in EvoGym` is the number to set beside it. `its finish line` is "
+        "what that elite's body scores by reaching Walker-v0's finish line (`sim.tasks.finish_line_return`): "
+        "a return at or above it means the robot finished, and beyond it only the body's starting "
+        "position and the last step's overshoot count."
     )
     return "\n".join(summary) + "\n\n" + anchor + "\n\n" + "\n".join(by_generation)

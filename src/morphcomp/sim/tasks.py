@@ -100,3 +100,20 @@ def task_world(name: str, body_grid: np.ndarray) -> World:
     """The robot placed in the task's world as the EvoGym env places it."""
     spec = task_spec(name)
     return build_world(body_grid, task_terrain(name), spec.robot_cell)
+
+
+def finish_line_return(name: str, body_grid: np.ndarray) -> float | None:
+    """The return of an episode of ``body_grid`` that ends as its centre of mass reaches the task's
+    finish line, or None where the task has none.
+
+    The reward of these tasks is the centre of mass's advance plus the finish bonus, so a return
+    telescopes to ``x_end - x_start + bonus``. An episode that finishes scores this plus its last
+    step's overshoot, however fast it got there; one that does not scores at least the bonus less.
+    Where most elites finish, their fitness is therefore this ceiling, set by where the body's mass
+    starts, and not by how well they walk.
+    """
+    spec = task_spec(name)
+    if spec.success_x is None:
+        return None
+    start_x = float(task_world(name, np.asarray(body_grid)).robot.pos[:, 0].mean())
+    return spec.success_x + spec.success_bonus - start_x
