@@ -163,15 +163,21 @@ def run_studies(studies_dir: Path, names: tuple[str, ...] = (*STUDIES, CODESIGN)
 
 
 def _study_clocks(study_dir: Path) -> dict[str, object]:
-    """Training wall time per task × controller, read from the study's store: the longest clock of
-    its runs (a batch's clock is kept in its checkpoints, so work lost to a kill is not in it; where a
-    retry trained some of its runs in a second batch, only the longer batch counts). And the outcome
-    stage's time summed over runs (its runs may overlap on two workers, so it is no wall time)."""
+    """Training wall time per batch, read from the study's store: the longest clock of its runs (a
+    batch's clock is kept in its checkpoints, so work lost to a kill is not in it; where a retry
+    trained some of its runs in a second batch, only the longer batch counts). A study's batch is a
+    task × controller; a co-design's is that within one generation, or its retraining. And the
+    outcome stage's time summed over runs (its runs may overlap on two workers, so it is no wall
+    time)."""
     store = sqlite3.connect(f"file:{study_dir / 'study.sqlite'}?mode=ro", uri=True)
     try:
+        codesign = store.execute("SELECT 1 FROM sqlite_master WHERE name = 'codesign_children'").fetchone()
+        generation = "c.generation" if codesign else "NULL"
+        children = "LEFT JOIN codesign_children c USING (run_key) " if codesign else ""
         batches = store.execute(
             "SELECT r.task, r.controller, COUNT(*), COALESCE(MAX(s.wall_time_s), 0), SUM(s.timesteps) FROM runs r "
-            "JOIN results s USING (run_key) WHERE r.status = 'done' GROUP BY r.task, r.controller, r.algo"
+            f"JOIN results s USING (run_key) {children}WHERE r.status = 'done' "
+            f"GROUP BY r.task, r.controller, r.algo, {generation}"
         ).fetchall()
         outcome_s = store.execute("SELECT COALESCE(SUM(wall_time_s), 0) FROM outcomes").fetchone()[0]
         counts = dict(store.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall())
@@ -529,7 +535,7 @@ def _run_analysis(args: tuple[str, ...], cwd: Path) -> str:
 def _wall_times(results_dir: Path) -> str:
     provenance = json.loads((results_dir / PROVENANCE).read_text())
     lines = [
-        "| study | runs | task × controller | training wall time | outcome stage, summed over runs |",
+        "| study | runs | batches | training wall time | outcome stage, summed over runs |",
         "|---|---:|---:|---:|---:|",
     ]
     total = 0.0
@@ -550,7 +556,8 @@ def _wall_times(results_dir: Path) -> str:
     published = provenance["published_on"]
     machine_lines = [f"- {m}" for m in sorted(machines)] or ["- not recorded (no segments.jsonl)"]
     return (
-        "Wall times from the study stores: a batch's training clock is kept in its checkpoints, so "
+        "Wall times from the study stores: a batch (a study's task × controller; a co-design's within "
+        "one generation, or its retraining) keeps its training clock in its checkpoints, so "
         "work lost to a stop is not counted; the outcome stage (each run's best policy re-evaluated "
         "in EvoGym) is the sum of its runs' times.\n\n"
         + "\n".join(lines)
@@ -623,6 +630,11 @@ def _codesign_section(codesign_dir: Path) -> list[str]:
         )
     if figure.exists():
         links.append(f"![co-design curves]({CODESIGN_RESULTS}/report/figures/curves.png)")
+    if missing := [a for a in CODESIGN_ALGORITHMS if a not in folders]:
+        links.append(
+            f"Not published yet (still running; `study-runs/README.md` says how far): {', '.join(missing)}. "
+            "Until they are, the table compares no algorithms."
+        )
     return [
         "## Co-design on Walker-v0",
         f"`studies/{CODESIGN}.toml` with each algorithm at the same budget of children × steps "

@@ -28,6 +28,7 @@ from morphcomp.codesign.search import (
 )
 from morphcomp.codesign.spec import ALGORITHMS, CodesignSpec, SearchSettings
 from morphcomp.commands.codesign import ALGORITHM_CHOICES
+from morphcomp.sim.tasks import finish_line_return
 from morphcomp.studies.spec import SpecError
 from tests.cli_helpers import assert_one_line_error, morphcomp
 
@@ -297,6 +298,13 @@ def test_the_codesign_report_draws_the_archive_it_stores(through) -> None:
     table = frontier(frames["elites"], quantiles=(0.0,))
     by_bin = frames["elites"].groupby(frames["elites"]["cell"].map(lambda c: c[0]))["log2_flops"].min()
     assert table.set_index("composite_bin")["log2_flops"].to_dict() == by_bin.to_dict()
+    with sqlite3.connect(folder / "study.sqlite") as db:
+        children = db.execute(
+            "SELECT r.fitness, b.grid_json FROM codesign_children JOIN results r USING (run_key) "
+            "JOIN runs USING (run_key) JOIN bodies b USING (body_key)"
+        ).fetchall()
+    finished = sum(f >= finish_line_return("Walker-v0", np.array(json.loads(g))) for f, g in children)
+    assert f"{finished} of {len(children)} children reached Walker-v0's finish line" in text
 
 
 def test_a_codesign_killed_mid_generation_resumes_to_the_same_archive(through, tmp_path: Path) -> None:

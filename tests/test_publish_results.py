@@ -318,13 +318,24 @@ def test_a_codesign_is_published_with_its_curves_elites_and_retrained_elites(
         body = json.loads(frames["elites"].set_index("child").loc[retrained["child"].iloc[0], "grid_json"])
         finish = finish_line_return("Walker-v0", np.array(body))
         assert retrained["finish_line_return"].tolist() == pytest.approx([finish], abs=1e-12)
-        assert f"| 1 | 512 | {best:.4g} | {in_evogym:.4g} | {finish:.4g} | 2,560 |" in text
+        assert f"| 1 | 512 | {best:.3f} | {in_evogym:.3f} | {finish:.3f} | 2,560 |" in text
     assert (out / "report" / "report.md").exists() and (out / "report" / "figures" / "curves.png").exists()
     assert list((out / "report").glob("*.gif")), "the best retrained elite's GIF in EvoGym"
     assert not (codesigns / "codesign-walker" / "report").exists()  # drawn there, moved, not left behind
     assert "`studies/codesign-walker.toml`" not in (published / "README.md").read_text().split("## 1.")[0]
     provenance = json.loads((published / "provenance.json").read_text())
     assert list(provenance["studies"])[-2:] == ["codesign-walker", "codesign-walker-random"]
+    # A co-design trains a batch per controller in each generation, and its retraining apart.
+    with sqlite3.connect(codesigns / "codesign-walker" / "study.sqlite") as db:
+        clocks = db.execute(
+            "SELECT c.generation, r.controller, s.wall_time_s FROM runs r JOIN results s USING (run_key) "
+            "LEFT JOIN codesign_children c USING (run_key)"
+        ).fetchall()
+    batch_clock: dict[tuple, float] = {}
+    for generation, controller, wall in clocks:
+        batch_clock[generation, controller] = max(batch_clock.get((generation, controller), 0.0), wall)
+    assert len({g for g, _ in batch_clock}) == 3  # two generations and the retraining
+    assert provenance["studies"]["codesign-walker"]["training_s"] == pytest.approx(sum(batch_clock.values()))
     assert publish_results.check(published) == []
 
 

@@ -33,7 +33,8 @@ def codesign_frames(study_dir: Path) -> dict[str, Any]:
     """What a co-design folder's store holds, as frames: its settings, generations, final elites
     (with each elite's run, controller and log2 FLOPs) and retrained elites (with fitness,
     evogym_fitness where the outcome stage measured it, and finish_line_return where the task ends
-    at a finish line: ``sim.tasks.finish_line_return``)."""
+    at a finish line: ``sim.tasks.finish_line_return``) and every trained child (its generation
+    and fitness, with finish_line_return likewise)."""
     with StudyStore(study_dir) as store:
         identity = json.loads(store.get_meta("spec_json") or "{}")
         if "codesign" not in identity:
@@ -53,18 +54,30 @@ def codesign_frames(study_dir: Path) -> dict[str, Any]:
             "bodies.grid_json FROM codesign_retrained t JOIN runs USING (run_key) "
             "JOIN bodies ON bodies.body_key = runs.body_key LEFT JOIN results r USING (run_key) ORDER BY t.rank"
         ), columns=[*RETRAINED_COLUMNS, "grid_json"])  # fmt: skip
+        children = pd.DataFrame(store.query(
+            "SELECT c.child, c.generation, r.fitness, bodies.grid_json FROM codesign_children c "
+            "JOIN results r USING (run_key) JOIN runs USING (run_key) "
+            "JOIN bodies ON bodies.body_key = runs.body_key ORDER BY c.child"
+        ), columns=["child", "generation", "fitness", "grid_json"])  # fmt: skip
     task = identity["study"]["tasks"][0]
-    if task_spec(task).success_x is not None:
-        retrained["finish_line_return"] = [
-            finish_line_return(task, np.array(json.loads(grid))) for grid in retrained["grid_json"]
-        ]
-    retrained = retrained.drop(columns=["grid_json"])
+    for frame in (retrained, children):
+        if task_spec(task).success_x is not None:
+            frame["finish_line_return"] = [
+                finish_line_return(task, np.array(json.loads(grid))) for grid in frame["grid_json"]
+            ]
+        frame.drop(columns=["grid_json"], inplace=True)
     if not retrained.empty:
         dataset = study_frame(study_dir)
         if "evogym_fitness" in dataset:
             retrained = retrained.merge(dataset[["run_key", "evogym_fitness"]], on="run_key", how="left")
     elites["cell"] = elites["cell"].map(lambda text: tuple(json.loads(text)))
-    return {"identity": identity, "generations": generations, "elites": elites, "retrained": retrained}
+    return {
+        "identity": identity,
+        "generations": generations,
+        "elites": elites,
+        "retrained": retrained,
+        "children": children,
+    }
 
 
 def frontier(elites: pd.DataFrame, quantiles: tuple[float, ...] = FRONTIER_QUANTILES) -> pd.DataFrame:
@@ -137,6 +150,14 @@ def write_codesign_report(
             f"in {len(frames['generations'])} generations, {int(last['env_steps']):,} env steps; coverage "
             f"{last['coverage']:.0%}, QD-score {last['qd_score']:.3f}, best fitness {format_cell(last['best'])}."
         )
+        children = frames["children"]
+        if "finish_line_return" in children and not children.empty:
+            finished = int((children["fitness"] >= children["finish_line_return"]).sum())
+            page.paragraph(
+                f"{finished} of {len(children)} children reached {task}'s finish line in training (fitness at or "
+                "above their body's finish-line return, below), whose bodies' finish lines span "
+                f"{children['finish_line_return'].min():.3f} to {children['finish_line_return'].max():.3f}."
+            )
         if notes:
             page.bullets(notes)
         grid, body_labels, size_labels, axis = _heatmap(frames)
@@ -174,17 +195,15 @@ def write_codesign_report(
             if "finish_line_return" in retrained:
                 page.paragraph(
                     f"{task} ends when the robot's centre of mass crosses its finish line, with a bonus. "
-                    "An episode that finishes scores `finish_line_return` (set by where the body's mass "
-                    "starts) plus its last step's overshoot, however fast it walked: fitness at or above "
-                    "it says the robot finished, and differences among finishers are the bodies' starts."
+                    "An episode that finishes scores its body's finish-line return (set by where the body's "
+                    "mass starts) plus its last step's overshoot, however fast it walked: fitness at or "
+                    "above it says the robot finished, and differences among finishers are the bodies' starts."
                 )
-            page.table(
-                columns,
-                [
-                    [format_cell(row.get(c, math.nan)) for c in columns]
-                    for row in retrained.to_dict("records")
-                ],
-            )
+
+            def cell(value: Any) -> str:  # three decimals: finishers differ in the second
+                return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+            page.table(columns, [[cell(row[c]) for c in columns] for row in retrained.to_dict("records")])
             done = retrained.dropna(subset=["fitness"])
             if not done.empty:
                 best_key = done.sort_values("fitness", ascending=False).iloc[0]["run_key"]
@@ -239,8 +258,8 @@ def codesign_comparison(folders: dict[str, Path]) -> str:
     by_generation = ["| algorithm | generation | children | env steps | coverage | QD-score | best fitness |",
                      "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
 
-    def value(number: float) -> str:
-        return f"{number:.4g}" if math.isfinite(number) else "–"
+    def value(number: float) -> str:  # three decimals: Walker-v0's finishers differ in the second
+        return f"{number:.3f}" if math.isfinite(number) else "–"
 
     for label, folder in folders.items():
         generations = pd.read_csv(folder / "generations.csv")
